@@ -1,0 +1,119 @@
+"""The basis interface and the registry.
+
+A *basis* is a fixed set of K real functions of light direction. Every basis
+family is one module in :mod:`btfcompress.bases` that subclasses
+:class:`Basis` and registers itself with :func:`register_basis`.
+
+Contract
+--------
+``evaluate(dirs)``
+    ``(N, 3)`` unit vectors -> ``(N, K)`` values, in the dtype of ``dirs``.
+    Differentiable with respect to ``dirs``.
+``num_coeffs``
+    K.
+``labels``
+    K hashable labels, one per function, in column order.
+``to_config()`` / ``from_config(config)``
+    A JSON-serialisable dict (with key ``"name"``) that rebuilds the basis,
+    so a compressed file carries its basis inside.
+
+Data-driven bases (PCA, neural) follow the same contract once learned; how
+they learn is their own module's business.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import torch
+
+from ..errors import BtfError
+
+_REGISTRY: dict[str, type[Basis]] = {}
+
+
+class Basis:
+    """Base class of every basis family."""
+
+    #: The registry name, e.g. ``"legendre-fourier"``.
+    name: ClassVar[str] = ""
+
+    @property
+    def num_coeffs(self) -> int:
+        return len(self.labels)
+
+    @property
+    def labels(self) -> list:
+        raise NotImplementedError
+
+    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def to_config(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> Basis:
+        options = {k: v for k, v in config.items() if k != "name"}
+        return cls(**options)
+
+    def __repr__(self) -> str:
+        opts = ", ".join(f"{k}={v!r}" for k, v in self.to_config().items() if k != "name")
+        return f"{type(self).__name__}({opts})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Basis) and self.to_config() == other.to_config()
+
+    def __hash__(self) -> int:
+        return hash(repr(self))
+
+
+def check_dirs(dirs: torch.Tensor, where: str) -> torch.Tensor:
+    """Validate an ``(N, 3)`` floating tensor of directions."""
+    if not torch.is_tensor(dirs):
+        raise BtfError(f"{where}: dirs must be a torch.Tensor, got {type(dirs).__name__}")
+    if dirs.ndim != 2 or dirs.shape[-1] != 3:
+        raise BtfError(f"{where}: expected dirs of shape (N, 3), got {tuple(dirs.shape)}")
+    if not dirs.is_floating_point():
+        raise BtfError(f"{where}: expected floating-point dirs, got {dirs.dtype}")
+    return dirs
+
+
+def register_basis(cls: type[Basis]) -> type[Basis]:
+    """Class decorator: make ``cls`` available to :func:`get_basis` by ``cls.name``."""
+    if not cls.name:
+        raise TypeError(f"{cls.__name__} has no registry name")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def available_bases() -> list[str]:
+    """The registered basis names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def get_basis(name: str, **options: Any) -> Basis:
+    """Build a registered basis by name.
+
+    >>> get_basis("legendre-fourier", order=2).num_coeffs
+    9
+    """
+    cls = _lookup(name)
+    try:
+        return cls(**options)
+    except TypeError as exc:
+        raise BtfError(f"basis {name!r}: {exc}") from None
+
+
+def basis_from_config(config: dict[str, Any]) -> Basis:
+    """Rebuild a basis from :meth:`Basis.to_config` output."""
+    if not isinstance(config, dict) or "name" not in config:
+        raise BtfError(f"basis config: expected a dict with a 'name', got {config!r}")
+    return _lookup(config["name"]).from_config(config)
+
+
+def _lookup(name: str) -> Callable[..., Basis]:
+    if name not in _REGISTRY:
+        raise BtfError(f"unknown basis {name!r}; expected one of: {', '.join(available_bases())}")
+    return _REGISTRY[name]

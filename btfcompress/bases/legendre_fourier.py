@@ -1,0 +1,196 @@
+"""The paper's analytic cast-shadow basis, eq. (14) of Ramamoorthi et al.
+
+    W_mn(theta, phi) = sqrt((4m + 3) / pi) * P_{2m+1}(cos theta) * az_n(phi)
+    az_n = cos(n phi) (n > 0),  sin(|n| phi) (n < 0),  1/sqrt(2) (n = 0)
+
+orthonormal on the upper hemisphere (``dw = sin theta dtheta dphi``).
+
+Coefficient order (defined here, once): by order ``k = 0, 1, ..., K``; inside
+an order by ``n = -k .. k``; ``m = k - |n|``. Order K holds ``(K + 1)^2``
+functions, labelled ``(m, n)``.
+
+Options
+-------
+constant=True
+    Appends one function, label ``"constant"``: the constant ``1`` made
+    orthogonal to every ``W_mn`` (only the ``n = 0`` ones overlap it) and
+    normalised. It is a polynomial in ``cos theta`` of degree ``2K + 1``, equal
+    to a nonzero value at grazing light, so the basis can represent data that
+    does not vanish at ``theta = pi/2``.
+even=True
+    Appends ``(K + 1)^2`` functions, labels ``("even", m, n)`` in the same
+    order: ``P_{2m}(cos theta) az_n(phi)`` made orthogonal (float64
+    Gram-Schmidt, exact Gauss-Legendre quadrature in ``cos theta``) to every
+    odd term and to the earlier even terms, then normalised. For each ``n``,
+    the odd and even terms together span every polynomial in ``cos theta`` of
+    degree ``<= 2(K - |n|) + 1`` times ``az_n``. ``even`` includes the
+    constant, so ``constant`` and ``even`` are exclusive.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..errors import BtfError
+from .base import Basis, check_dirs, register_basis
+from .legendre import legendre_table
+
+__all__ = ["LegendreFourier", "lf_labels", "lf_index"]
+
+
+def lf_labels(order: int) -> list[tuple[int, int]]:
+    """The ``(m, n)`` labels of order ``order``, in coefficient order.
+
+    >>> lf_labels(1)
+    [(0, 0), (0, -1), (1, 0), (0, 1)]
+    """
+    return [(k - abs(n), n) for k in range(order + 1) for n in range(-k, k + 1)]
+
+
+def lf_index(m: int, n: int) -> int:
+    """Column of ``(m, n)``: ``k^2 + (n + k)`` with ``k = m + |n|``.
+
+    >>> lf_index(1, 0)
+    2
+    """
+    k = m + abs(n)
+    return k * k + n + k
+
+
+def azimuth_table(phi: torch.Tensor, order: int) -> torch.Tensor:
+    """``az_n(phi)`` for ``n = -order .. order``: columns ``n + order``."""
+    n = torch.arange(1, order + 1, dtype=phi.dtype, device=phi.device)
+    angle = phi[:, None] * n[None, :]
+    sin = torch.sin(angle).flip(-1)  # n = -order .. -1
+    const = torch.full_like(phi, 1.0 / math.sqrt(2.0))[:, None]
+    return torch.cat([sin, const, torch.cos(angle)], dim=1)
+
+
+@register_basis
+class LegendreFourier(Basis):
+    """Odd-Legendre x Fourier basis of eq. (14), optionally with a constant or even terms.
+
+    Parameters
+    ----------
+    order : int
+        K >= 0; ``(K + 1)^2`` core functions.
+    constant, even : bool
+        See the module docstring.
+
+    >>> b = LegendreFourier(order=3, constant=True)
+    >>> b.num_coeffs, b.labels[:3], b.labels[-1]
+    (17, [(0, 0), (0, -1), (1, 0)], 'constant')
+    """
+
+    name = "legendre-fourier"
+
+    def __init__(self, order: int = 4, *, constant: bool = False, even: bool = False):
+        if not isinstance(order, int) or isinstance(order, bool) or order < 0:
+            raise BtfError(f"legendre-fourier: order must be an integer >= 0, got {order!r}")
+        if constant and even:
+            raise BtfError("legendre-fourier: even=True already contains the constant; "
+                           "pass only one of constant, even")
+        self.order = order
+        self.constant = bool(constant)
+        self.even = bool(even)
+        core = lf_labels(order)
+        self._core_l = torch.tensor([2 * m + 1 for m, _ in core])
+        self._core_n = torch.tensor([n + order for _, n in core])
+        self._core_scale = torch.tensor([math.sqrt((4 * m + 3) / math.pi) for m, _ in core],
+                                        dtype=torch.float64)
+        self._labels: list = list(core)
+        extra_n: list[int] = []
+        extra_poly: list[np.ndarray] = []
+        if self.constant or self.even:
+            wanted = [(0, 0)] if self.constant else core
+            extra_poly = _orthogonal_completion(order, wanted)
+            extra_n = [n for _, n in wanted]
+            self._labels += ["constant"] if self.constant else [("even", m, n) for m, n in core]
+        self._extra_n = torch.tensor([n + order for n in extra_n], dtype=torch.long)
+        self._extra_poly = (torch.as_tensor(np.stack(extra_poly, axis=1)) if extra_poly
+                            else torch.zeros(2 * order + 2, 0, dtype=torch.float64))
+
+    @property
+    def labels(self) -> list:
+        return list(self._labels)
+
+    def to_config(self) -> dict:
+        return {"name": self.name, "order": self.order, "constant": self.constant,
+                "even": self.even}
+
+    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+        """Values at ``dirs``.
+
+        Parameters
+        ----------
+        dirs : (N, 3) torch.Tensor
+            Directions (normalised here); the output has their dtype.
+
+        Returns
+        -------
+        values : (N, num_coeffs) torch.Tensor
+        """
+        dirs = check_dirs(dirs, self.name)
+        norm = torch.linalg.vector_norm(dirs, dim=-1)
+        x = torch.clamp(dirs[:, 2] / norm, -1.0, 1.0)
+        phi = torch.atan2(dirs[:, 1], dirs[:, 0])
+        legendre = legendre_table(x, 2 * self.order + 1)
+        az = azimuth_table(phi, self.order)
+        scale = self._core_scale.to(dirs.dtype)
+        out = legendre[:, self._core_l] * az[:, self._core_n] * scale
+        if self._extra_n.numel():
+            poly = _shifted_table(x, 2 * self.order + 1) @ self._extra_poly.to(dirs.dtype)
+            out = torch.cat([out, poly * az[:, self._extra_n]], dim=1)
+        return out
+
+
+def _orthogonal_completion(order: int, wanted: list[tuple[int, int]]) -> list[np.ndarray]:
+    """Coefficients of the orthonormalised extra terms in the shifted Legendre basis.
+
+    For azimuth ``n`` every function is ``f(cos theta) az_n(phi) / sqrt(pi)``
+    with ``integral_0^1 f^2 dx = 1``, and different ``n`` are orthogonal, so
+    Gram-Schmidt runs per ``n`` in one variable. It runs in the coordinates of
+    the *shifted* Legendre polynomials ``sqrt(2j + 1) P_j(2x - 1)``, which are
+    orthonormal on ``[0, 1]``: the odd terms are orthonormal vectors there too,
+    so the completion is computed and evaluated without cancellation, even
+    though odd and even Legendre polynomials are nearly dependent on ``[0, 1]``.
+    Coordinates come from a Gauss-Legendre rule on ``[0, 1]`` exact for the
+    degree-``2(2K+1)`` products.
+    """
+    degree = 2 * order + 1
+    nodes, w = np.polynomial.legendre.leggauss(degree + 2)
+    x, w = 0.5 * (nodes + 1.0), 0.5 * w
+    plain = legendre_table(torch.as_tensor(x), degree).numpy()  # P_l(x)
+    shifted = _shifted_table(torch.as_tensor(x), degree).numpy()  # orthonormal on [0, 1]
+
+    def coords(values: np.ndarray) -> np.ndarray:
+        return (shifted.T * w) @ values
+
+    done: dict[int, list[np.ndarray]] = {}
+    out = []
+    for m, n in wanted:
+        if n not in done:
+            done[n] = [coords(math.sqrt(4 * mo + 3) * plain[:, 2 * mo + 1])
+                       for mo in range(order - abs(n) + 1)]
+        v = coords(plain[:, 2 * m])
+        start = float(np.linalg.norm(v))
+        for _ in range(2):  # Gram-Schmidt, twice for float64 orthogonality
+            for u in done[n]:
+                v = v - (u @ v) * u
+        norm = float(np.linalg.norm(v))
+        if norm < 1e-12 * start:
+            raise BtfError(f"legendre-fourier: even term (m={m}, n={n}) is numerically "
+                           f"dependent on the others at order {order}")
+        v = v / norm
+        done[n].append(v)
+        out.append(v / math.sqrt(math.pi))
+    return out
+
+
+def _shifted_table(x: torch.Tensor, degree: int) -> torch.Tensor:
+    """``sqrt(2j + 1) P_j(2x - 1)``, ``j = 0..degree``: orthonormal on ``[0, 1]``."""
+    scale = torch.sqrt(2 * torch.arange(degree + 1, dtype=x.dtype) + 1)
+    return legendre_table(2 * x - 1, degree) * scale

@@ -1,0 +1,18 @@
+"""The project's exception and warning types.
+
+Every error a user can cause (bad file, bad option, ill-posed fit) is a
+:class:`BtfError`. Its message is one line that names the file or field and
+says what was expected; the CLI prints exactly that line.
+"""
+
+
+class BtfError(ValueError):
+    """A user-facing error with a one-line message."""
+
+
+class HorizonWarning(UserWarning):
+    """A light direction below the horizon was clamped onto it."""
+
+
+class IllConditionedWarning(UserWarning):
+    """A least-squares fit is ill-conditioned; its high-order terms are unreliable."""
