@@ -22,10 +22,27 @@ import torch
 
 from .errors import BtfError
 
-__all__ = ["BTF", "BYTES_PER_SAMPLE"]
+__all__ = ["BTF", "BYTES_PER_SAMPLE", "heldout_indices"]
 
 #: Bytes per stored sample by bit depth (32 = float32, 16 = uint16 or half).
 BYTES_PER_SAMPLE = {8: 1, 16: 2, 32: 4}
+
+
+def heldout_indices(
+    num_lights: int, *, every: int = 5, offset: int = 2
+) -> tuple[list[int], list[int]]:
+    """Light indices ``(fitted, held_out)``, holding out ``index % every == offset``.
+
+    >>> heldout_indices(7)
+    ([0, 1, 3, 4, 5, 6], [2])
+    """
+    if every < 2 or not 0 <= offset < every:
+        raise BtfError(
+            f"held-out split: expected every >= 2 and 0 <= offset < every, "
+            f"got every={every}, offset={offset}"
+        )
+    held = [i for i in range(num_lights) if i % every == offset]
+    return [i for i in range(num_lights) if i % every != offset], held
 
 
 @dataclass
@@ -64,12 +81,18 @@ class BTF:
 
     def __post_init__(self) -> None:
         if self.values.ndim != 4:
-            raise BtfError(f"BTF values: expected shape (L, H, W, C), got {tuple(self.values.shape)}")
+            raise BtfError(
+                f"BTF values: expected shape (L, H, W, C), got {tuple(self.values.shape)}"
+            )
         if self.light_dirs.shape != (self.values.shape[0], 3):
-            raise BtfError(f"BTF light_dirs: expected shape ({self.values.shape[0]}, 3), "
-                           f"got {tuple(self.light_dirs.shape)}")
+            raise BtfError(
+                f"BTF light_dirs: expected shape ({self.values.shape[0]}, 3), "
+                f"got {tuple(self.light_dirs.shape)}"
+            )
         if self.color_space not in ("linear", "srgb"):
-            raise BtfError(f"BTF color_space: expected 'linear' or 'srgb', got {self.color_space!r}")
+            raise BtfError(
+                f"BTF color_space: expected 'linear' or 'srgb', got {self.color_space!r}"
+            )
         if self.bit_depth not in BYTES_PER_SAMPLE:
             raise BtfError(f"BTF bit_depth: expected 8, 16 or 32, got {self.bit_depth!r}")
 
@@ -111,6 +134,24 @@ class BTF:
         """A BTF with only the lights at ``index`` (a list, slice or bool mask)."""
         idx = torch.as_tensor(index) if not isinstance(index, slice) else index
         return replace(self, values=self.values[idx], light_dirs=self.light_dirs[idx])
+
+    def split_lights(self, *, every: int = 5, offset: int = 2) -> tuple[BTF, BTF]:
+        """``(fitted, held_out)``: every ``every``-th light (index % every == offset) held out.
+
+        The project's standard held-out protocol (DESIGN.md section 7).
+
+        >>> up = torch.tensor([[0.0, 0.0, 1.0]] * 10, dtype=torch.float64)
+        >>> b = BTF(torch.zeros(10, 1, 1, 1), up)
+        >>> fitted, held = b.split_lights()
+        >>> fitted.num_lights, held.num_lights, held.metadata["light_indices"]
+        (8, 2, [2, 7])
+        """
+        fit_idx, held_idx = heldout_indices(self.num_lights, every=every, offset=offset)
+        fitted = self.select_lights(fit_idx)
+        held = self.select_lights(held_idx)
+        fitted.metadata = {**self.metadata, "light_indices": fit_idx}
+        held.metadata = {**self.metadata, "light_indices": held_idx}
+        return fitted, held
 
     def crop(self, y0: int, y1: int, x0: int, x1: int) -> BTF:
         """The texel region ``[y0:y1, x0:x1]``."""

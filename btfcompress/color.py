@@ -18,8 +18,13 @@ import torch
 
 from .errors import BtfError
 
-__all__ = ["COLOR_MODES", "from_decorrelated", "linear_to_srgb", "srgb_to_linear",
-           "to_decorrelated"]
+__all__ = [
+    "COLOR_MODES",
+    "from_decorrelated",
+    "linear_to_srgb",
+    "srgb_to_linear",
+    "to_decorrelated",
+]
 
 COLOR_MODES = ("rgb", "ycbcr", "ycocg")
 
@@ -37,8 +42,9 @@ def srgb_to_linear(encoded: torch.Tensor) -> torch.Tensor:
 def linear_to_srgb(linear: torch.Tensor) -> torch.Tensor:
     """Encode linear values in [0, 1] to sRGB (inverse of :func:`srgb_to_linear`)."""
     x = linear
-    return torch.where(x > 0.0031308, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055,
-                       12.92 * x)
+    return torch.where(
+        x > 0.0031308, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055, 12.92 * x
+    )
 
 
 def _kornia_channels_last(fn, x: torch.Tensor) -> torch.Tensor:

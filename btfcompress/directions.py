@@ -63,7 +63,8 @@ def angles_to_dirs(theta, phi) -> torch.Tensor:
     dirs : (..., 3) torch.Tensor
         ``(sin t cos p, sin t sin p, cos t)``.
 
-    >>> angles_to_dirs(torch.tensor(0.0, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64))
+    >>> zero = torch.tensor(0.0, dtype=torch.float64)
+    >>> angles_to_dirs(zero, zero)
     tensor([0., 0., 1.], dtype=torch.float64)
     """
     theta = torch.as_tensor(theta, dtype=theta.dtype if torch.is_tensor(theta) else torch.float64)
@@ -101,7 +102,9 @@ def elevation_deg(dirs: torch.Tensor) -> torch.Tensor:
     return 90.0 - torch.rad2deg(theta)
 
 
-def normalize_lights(vectors, *, below_horizon: str = "clamp", source: str = "lights") -> torch.Tensor:
+def normalize_lights(
+    vectors, *, below_horizon: str = "clamp", source: str = "lights"
+) -> torch.Tensor:
     """Normalise measured light vectors and apply the below-horizon policy.
 
     Parameters
@@ -189,8 +192,9 @@ def paper_grid_weights(dtype: torch.dtype = torch.float64) -> torch.Tensor:
     return w.reshape(-1).to(dtype)
 
 
-def gauss_hemisphere(n_theta: int = 64, n_phi: int | None = None,
-                     dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+def gauss_hemisphere(
+    n_theta: int = 64, n_phi: int | None = None, dtype: torch.dtype = torch.float64
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A product quadrature on the upper hemisphere with exact weights.
 
     Gauss-Legendre in ``x = cos(theta)`` on ``[0, 1]`` (``n_theta`` nodes) times
@@ -265,6 +269,6 @@ def solid_angle_weights(dirs: torch.Tensor, *, samples: int = 200_000) -> torch.
     pts = fibonacci_hemisphere(samples)
     counts = torch.zeros(d.shape[0], dtype=torch.float64)
     for start in range(0, samples, 16384):
-        owner = (pts[start:start + 16384] @ d.T).argmax(dim=1)
+        owner = (pts[start : start + 16384] @ d.T).argmax(dim=1)
         counts += torch.bincount(owner, minlength=d.shape[0]).to(torch.float64)
     return counts * (2 * math.pi / samples)

@@ -70,8 +70,15 @@ class FitOperator:
     ``matrix`` is ``(K, N)``: ``coeffs = values @ matrix.T``.
     """
 
-    def __init__(self, basis: Basis, dirs: torch.Tensor, *, weights: torch.Tensor | None = None,
-                 ridge: float = 0.0, warn_condition: float = WARN_CONDITION):
+    def __init__(
+        self,
+        basis: Basis,
+        dirs: torch.Tensor,
+        *,
+        weights: torch.Tensor | None = None,
+        ridge: float = 0.0,
+        warn_condition: float = WARN_CONDITION,
+    ):
         design = basis.evaluate(torch.as_tensor(dirs).to(torch.float64))
         n, k = design.shape
         if not math.isfinite(ridge) or ridge < 0:
@@ -87,9 +94,10 @@ class FitOperator:
         if n < k and ridge == 0.0:
             raise BtfError(
                 f"{basis.name}: {k} coefficients from {n} lights is underdetermined; "
-                f"lower the order or pass a ridge > 0")
+                f"lower the order or pass a ridge > 0"
+            )
         weighted = design if sqrt_w is None else design * sqrt_w[:, None]
-        sv = torch.linalg.svdvals(weighted)
+        sv = torch.linalg.svdvals(weighted.detach())
         tol = max(n, k) * torch.finfo(torch.float64).eps * float(sv[0]) if sv.numel() else 0.0
         rank = int((sv > tol).sum())
         smin = float(sv[-1]) if sv.numel() and n >= k else 0.0
@@ -98,16 +106,19 @@ class FitOperator:
             raise BtfError(
                 f"{basis.name}: the design matrix has rank {rank} < {k} coefficients "
                 f"(condition number {cond:.3g}) over these {n} lights; "
-                f"lower the order or pass a ridge > 0")
+                f"lower the order or pass a ridge > 0"
+            )
         if ridge == 0.0 and cond > warn_condition:
             warnings.warn(
                 f"{basis.name}: condition number {cond:.3g} over these {n} lights; "
                 f"high-order coefficients are unreliable (consider a ridge)",
-                IllConditionedWarning, stacklevel=3)
+                IllConditionedWarning,
+                stacklevel=3,
+            )
         aug = weighted
         if ridge > 0:
             aug = torch.cat([weighted, math.sqrt(ridge) * torch.eye(k, dtype=torch.float64)])
-        sv_aug = torch.linalg.svdvals(aug)
+        sv_aug = torch.linalg.svdvals(aug.detach())
         q, r = torch.linalg.qr(aug, mode="reduced")
         # coeffs = R^-1 Q[:N]^T W^(1/2) v  ->  matrix = R^-1 Q[:N]^T W^(1/2)
         qt = q[:n].T
@@ -118,9 +129,14 @@ class FitOperator:
         self.basis = basis
         self.diagnostics = FitDiagnostics(
             condition_number=cond,
-            effective_condition_number=float(sv_aug[0] / sv_aug[-1]) if float(sv_aug[-1]) > 0
+            effective_condition_number=float(sv_aug[0] / sv_aug[-1])
+            if float(sv_aug[-1]) > 0
             else math.inf,
-            rank=rank, num_lights=n, num_coeffs=k, ridge=float(ridge))
+            rank=rank,
+            num_lights=n,
+            num_coeffs=k,
+            ridge=float(ridge),
+        )
 
     def apply(self, values: torch.Tensor, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """Coefficients of ``values`` of shape ``(..., N)`` -> ``(..., K)``.
@@ -131,8 +147,10 @@ class FitOperator:
         n = self.matrix.shape[1]
         values = torch.as_tensor(values)
         if values.ndim < 1 or values.shape[-1] != n:
-            raise BtfError(f"values: expected shape (..., {n}) with one entry per light, "
-                           f"got {tuple(values.shape)}")
+            raise BtfError(
+                f"values: expected shape (..., {n}) with one entry per light, "
+                f"got {tuple(values.shape)}"
+            )
         check_finite(values, "values")
         return torch.matmul(values.to(dtype), self.matrix.T.to(dtype))
 
@@ -144,19 +162,36 @@ def check_finite(values: torch.Tensor, name: str) -> None:
         if bad.any():
             count = int(bad.sum())
             first = tuple(int(i) for i in torch.nonzero(bad)[0])
-            raise BtfError(f"{name}: {count} non-finite value(s) (NaN or Inf), "
-                           f"the first at index {first}")
+            raise BtfError(
+                f"{name}: {count} non-finite value(s) (NaN or Inf), the first at index {first}"
+            )
 
 
-def fit_operator(basis: Basis, dirs: torch.Tensor, *, weights: torch.Tensor | None = None,
-                 ridge: float = 0.0) -> FitOperator:
-    """Build the reusable float64 projection operator for ``basis`` at ``dirs``."""
-    return FitOperator(basis, dirs, weights=weights, ridge=ridge)
+def fit_operator(
+    basis: Basis,
+    dirs: torch.Tensor,
+    *,
+    weights: torch.Tensor | None = None,
+    ridge: float = 0.0,
+    warn_condition: float = WARN_CONDITION,
+) -> FitOperator:
+    """Build the reusable float64 projection operator for ``basis`` at ``dirs``.
+
+    Its ``diagnostics`` report the condition number and rank; it warns
+    (:class:`~btfcompress.errors.IllConditionedWarning`) above ``warn_condition``.
+    """
+    return FitOperator(basis, dirs, weights=weights, ridge=ridge, warn_condition=warn_condition)
 
 
-def fit(basis: Basis, dirs: torch.Tensor, values: torch.Tensor, *,
-        weights: torch.Tensor | None = None, ridge: float = 0.0,
-        return_diagnostics: bool = False):
+def fit(
+    basis: Basis,
+    dirs: torch.Tensor,
+    values: torch.Tensor,
+    *,
+    weights: torch.Tensor | None = None,
+    ridge: float = 0.0,
+    return_diagnostics: bool = False,
+):
     """Least-squares coefficients of ``values`` in ``basis``.
 
     Parameters
@@ -210,7 +245,8 @@ def reconstruct(basis: Basis, coeffs: torch.Tensor, dirs: torch.Tensor) -> torch
     """
     coeffs = torch.as_tensor(coeffs)
     if coeffs.shape[-1] != basis.num_coeffs:
-        raise BtfError(f"coeffs: expected last dim {basis.num_coeffs} for {basis!r}, "
-                       f"got {tuple(coeffs.shape)}")
+        raise BtfError(
+            f"coeffs: expected last dim {basis.num_coeffs} for {basis!r}, got {tuple(coeffs.shape)}"
+        )
     design = basis.evaluate(torch.as_tensor(dirs).to(coeffs.dtype))
     return torch.matmul(coeffs, design.T)

@@ -14,10 +14,18 @@ T = TypeVar("T")
 QUIET = False
 
 
-def progress(iterable: Iterable[T], *, desc: str, total: int | None = None,
-             quiet: bool | None = None) -> Iterable[T]:
+def progress(
+    iterable: Iterable[T], *, desc: str, total: int | None = None, quiet: bool | None = None
+) -> Iterable[T]:
     """Wrap ``iterable`` in a progress bar on stderr, only when stderr is a TTY."""
     silent = QUIET if quiet is None else quiet
     disable = silent or not sys.stderr.isatty()
-    return tqdm(iterable, desc=desc, total=total, disable=disable, leave=False,
-                file=sys.stderr, dynamic_ncols=True)
+    return tqdm(
+        iterable,
+        desc=desc,
+        total=total,
+        disable=disable,
+        leave=False,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )

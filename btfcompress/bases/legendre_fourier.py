@@ -24,7 +24,10 @@ even=True
     odd term and to the earlier even terms, then normalised. For each ``n``,
     the odd and even terms together span every polynomial in ``cos theta`` of
     degree ``<= 2(K - |n|) + 1`` times ``az_n``. ``even`` includes the
-    constant, so ``constant`` and ``even`` are exclusive.
+    constant, so ``constant`` and ``even`` are exclusive. Supported up to order
+    16: beyond it some even terms are numerically dependent on the odd ones on
+    ``[0, 1]`` (an odd polynomial of high degree approximates an even one there
+    very well), and the constructor says so.
 """
 
 from __future__ import annotations
@@ -91,16 +94,19 @@ class LegendreFourier(Basis):
         if not isinstance(order, int) or isinstance(order, bool) or order < 0:
             raise BtfError(f"legendre-fourier: order must be an integer >= 0, got {order!r}")
         if constant and even:
-            raise BtfError("legendre-fourier: even=True already contains the constant; "
-                           "pass only one of constant, even")
+            raise BtfError(
+                "legendre-fourier: even=True already contains the constant; "
+                "pass only one of constant, even"
+            )
         self.order = order
         self.constant = bool(constant)
         self.even = bool(even)
         core = lf_labels(order)
         self._core_l = torch.tensor([2 * m + 1 for m, _ in core])
         self._core_n = torch.tensor([n + order for _, n in core])
-        self._core_scale = torch.tensor([math.sqrt((4 * m + 3) / math.pi) for m, _ in core],
-                                        dtype=torch.float64)
+        self._core_scale = torch.tensor(
+            [math.sqrt((4 * m + 3) / math.pi) for m, _ in core], dtype=torch.float64
+        )
         self._labels: list = list(core)
         extra_n: list[int] = []
         extra_poly: list[np.ndarray] = []
@@ -110,16 +116,23 @@ class LegendreFourier(Basis):
             extra_n = [n for _, n in wanted]
             self._labels += ["constant"] if self.constant else [("even", m, n) for m, n in core]
         self._extra_n = torch.tensor([n + order for n in extra_n], dtype=torch.long)
-        self._extra_poly = (torch.as_tensor(np.stack(extra_poly, axis=1)) if extra_poly
-                            else torch.zeros(2 * order + 2, 0, dtype=torch.float64))
+        self._extra_poly = (
+            torch.as_tensor(np.stack(extra_poly, axis=1))
+            if extra_poly
+            else torch.zeros(2 * order + 2, 0, dtype=torch.float64)
+        )
 
     @property
     def labels(self) -> list:
         return list(self._labels)
 
     def to_config(self) -> dict:
-        return {"name": self.name, "order": self.order, "constant": self.constant,
-                "even": self.even}
+        return {
+            "name": self.name,
+            "order": self.order,
+            "constant": self.constant,
+            "even": self.even,
+        }
 
     def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
         """Values at ``dirs``.
@@ -140,7 +153,8 @@ class LegendreFourier(Basis):
         legendre = legendre_table(x, 2 * self.order + 1)
         az = azimuth_table(phi, self.order)
         scale = self._core_scale.to(dirs.dtype)
-        out = legendre[:, self._core_l] * az[:, self._core_n] * scale
+        out = legendre[:, self._core_l] * scale
+        out = out * az[:, self._core_n]  # not in place: autograd needs both factors
         if self._extra_n.numel():
             poly = _shifted_table(x, 2 * self.order + 1) @ self._extra_poly.to(dirs.dtype)
             out = torch.cat([out, poly * az[:, self._extra_n]], dim=1)
@@ -173,8 +187,10 @@ def _orthogonal_completion(order: int, wanted: list[tuple[int, int]]) -> list[np
     out = []
     for m, n in wanted:
         if n not in done:
-            done[n] = [coords(math.sqrt(4 * mo + 3) * plain[:, 2 * mo + 1])
-                       for mo in range(order - abs(n) + 1)]
+            done[n] = [
+                coords(math.sqrt(4 * mo + 3) * plain[:, 2 * mo + 1])
+                for mo in range(order - abs(n) + 1)
+            ]
         v = coords(plain[:, 2 * m])
         start = float(np.linalg.norm(v))
         for _ in range(2):  # Gram-Schmidt, twice for float64 orthogonality
@@ -182,8 +198,10 @@ def _orthogonal_completion(order: int, wanted: list[tuple[int, int]]) -> list[np
                 v = v - (u @ v) * u
         norm = float(np.linalg.norm(v))
         if norm < 1e-12 * start:
-            raise BtfError(f"legendre-fourier: even term (m={m}, n={n}) is numerically "
-                           f"dependent on the others at order {order}")
+            raise BtfError(
+                f"legendre-fourier: even term (m={m}, n={n}) is numerically "
+                f"dependent on the others at order {order}"
+            )
         v = v / norm
         done[n].append(v)
         out.append(v / math.sqrt(math.pi))

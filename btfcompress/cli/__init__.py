@@ -24,7 +24,8 @@ COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate", "rep
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="btfcompress",
-        description="Compress BTFs and multi-light image stacks (RTI, photometric stereo).")
+        description="Compress BTFs and multi-light image stacks (RTI, photometric stereo).",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
@@ -53,7 +54,8 @@ def print_result(result: dict, as_json: bool) -> None:
         if isinstance(value, float):
             value = f"{value:.6g}"
         elif isinstance(value, list) and len(value) > 8:
-            value = f"[{', '.join(f'{v:.4g}' if isinstance(v, float) else str(v) for v in value[:8])}, ...] ({len(value)} values)"
+            head = ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in value[:8])
+            value = f"[{head}, ...] ({len(value)} values)"
         print(f"{key}: {value}")
 
 

@@ -50,8 +50,10 @@ def open_native(path: str | Path) -> NativeSource:
     if header.get("format") != FORMAT:
         raise BtfError(f"{header_path}: expected format 'btfd', got {header.get('format')!r}")
     if int(header.get("version", 0)) > VERSION:
-        raise BtfError(f"{header_path}: version {header.get('version')} is newer than this "
-                       f"btfcompress reads ({VERSION}); upgrade btfcompress")
+        raise BtfError(
+            f"{header_path}: version {header.get('version')} is newer than this "
+            f"btfcompress reads ({VERSION}); upgrade btfcompress"
+        )
     try:
         values = np.load(path / "values.npy", mmap_mode="r")
     except (OSError, ValueError) as exc:
@@ -65,11 +67,18 @@ def open_native(path: str | Path) -> NativeSource:
     mask = None
     if (path / "mask.npy").is_file():
         mask = torch.from_numpy(np.load(path / "mask.npy").astype(bool))
-    src = NativeSource(path=str(path), format=FORMAT, light_dirs=dirs, height=shape[1],
-                       width=shape[2], channels=shape[3],
-                       color_space=header.get("color_space", "linear"),
-                       bit_depth=int(header.get("bit_depth", 32)),
-                       metadata=dict(header.get("metadata", {})), mask=mask)
+    src = NativeSource(
+        path=str(path),
+        format=FORMAT,
+        light_dirs=dirs,
+        height=shape[1],
+        width=shape[2],
+        channels=shape[3],
+        color_space=header.get("color_space", "linear"),
+        bit_depth=int(header.get("bit_depth", 32)),
+        metadata=dict(header.get("metadata", {})),
+        mask=mask,
+    )
     src._values = values
     return src
 
@@ -78,8 +87,11 @@ def write_native(btf: BTF, path: str | Path) -> Path:
     """Write ``btf`` as a ``.btfd`` directory, atomically."""
     path = Path(path)
     header = {
-        "format": FORMAT, "version": VERSION, "shape": list(btf.values.shape),
-        "light_dirs": btf.light_dirs.tolist(), "color_space": btf.color_space,
+        "format": FORMAT,
+        "version": VERSION,
+        "shape": list(btf.values.shape),
+        "light_dirs": btf.light_dirs.tolist(),
+        "color_space": btf.color_space,
         "bit_depth": btf.bit_depth,
         "metadata": {k: v for k, v in btf.metadata.items() if _jsonable(v)},
     }

@@ -43,8 +43,13 @@ class StackSource:
         """lights x texels x channels x bytes per stored sample."""
         from ..btf import BYTES_PER_SAMPLE
 
-        return (self.num_lights * self.height * self.width * self.channels
-                * BYTES_PER_SAMPLE[self.bit_depth])
+        return (
+            self.num_lights
+            * self.height
+            * self.width
+            * self.channels
+            * BYTES_PER_SAMPLE[self.bit_depth]
+        )
 
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         """Linear float32 values of image rows ``[y0, y1)``: ``(L, y1 - y0, W, C)``."""
@@ -59,6 +64,11 @@ class StackSource:
     def read(self) -> BTF:
         """The whole stack as a :class:`~btfcompress.btf.BTF`."""
         values = self.read_rows(0, self.height)
-        return BTF(values=values, light_dirs=self.light_dirs, color_space=self.color_space,
-                   bit_depth=self.bit_depth, mask=self.mask,
-                   metadata={"format": self.format, "source": self.path, **self.metadata})
+        return BTF(
+            values=values,
+            light_dirs=self.light_dirs,
+            color_space=self.color_space,
+            bit_depth=self.bit_depth,
+            mask=self.mask,
+            metadata={"format": self.format, "source": self.path, **self.metadata},
+        )

@@ -1,0 +1,44 @@
+"""``btfcompress info PATH``: what a capture (or a ``.btfc`` file) holds, from headers."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+from ..errors import BtfError
+from . import common_options
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "info", help="describe a light stack or a .btfc file (headers only)",
+        description="Light count, size, bit depth and elevation range of a capture, read from "
+                    "headers. --check decodes every image and fails on the first problem.")
+    p.add_argument("path", metavar="PATH", help="a capture folder/file or a .btfc file")
+    p.add_argument("--check", action="store_true",
+                   help="decode every image; exit non-zero on the first problem")
+    p.add_argument("--linear", dest="assume_linear", action="store_true",
+                   help="8-bit images are already linear (no sRGB decoding)")
+    p.add_argument("--format", dest="format", default=None,
+                   help="skip detection and read as this format")
+    p.add_argument("--view", default=None,
+                   help="UBO2003: the view to describe, e.g. tv000_pv000")
+    common_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> dict:
+    path = Path(args.path)
+    if path.suffix.lower() == ".btfc":
+        if importlib.util.find_spec("btfcompress.container") is None:
+            raise BtfError(f"{path}: describing .btfc files needs btfcompress.container, "
+                           f"which this installation lacks")
+        from ..container import describe
+
+        return describe(path)
+    from ..io.describe import describe_stack
+
+    options = {"assume_linear": args.assume_linear}
+    if args.view is not None:
+        options["view"] = args.view
+    return describe_stack(path, check=args.check, format=args.format, **options)

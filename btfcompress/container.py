@@ -1,0 +1,248 @@
+"""The compressed file format, ``.btfc`` (version 1).
+
+Layout of one ``.btfc`` file (all integers little-endian)::
+
+    offset 0        MAGIC  = b"\\x89BTFC\\r\\n\\x1a"                 8 bytes
+    8 ...           tensor blobs, back to back (each zstd or raw bytes)
+    header_offset   header: UTF-8 JSON                        header_length bytes
+    end - 24        trailer: u64 header_offset, u64 header_length,
+                    u32 crc32(header), b"BTFE"                  24 bytes
+
+The header is written last so that tensors stream to disk as they are made
+(an encoder never holds the whole file in memory); a reader seeks to the
+trailer, checks the header's crc32, then reads only the tensors it needs.
+
+Header keys (JSON object):
+
+``format``, ``version``
+    ``"btfc"`` and :data:`VERSION`; a file with a newer version is refused.
+``tensors``
+    ``name -> {"dtype", "shape", "offset", "nbytes", "codec", "blake2b"}``:
+    ``offset`` counts from the start of the file, ``codec`` is ``"zstd"`` or
+    ``"raw"``, ``blake2b`` is the hex digest (16 bytes) of the stored bytes,
+    checked on every read. Arrays are C order.
+``meta``
+    Free JSON set by the codec (:mod:`btfcompress.codec` documents its keys:
+    source size and lights, colour mode, the light model's configuration,
+    quantisation, spatial stage, the row-block ``tiles`` and
+    ``coefficients``).
+
+Random access: the codec stores the coefficient planes as separate tensors
+per row block (``tiles``), so decoding a texel region reads and decompresses
+only the blocks that overlap it.
+
+Room for later issues: ``meta["coefficients"]`` holds ``per_channel`` (the
+coefficient count of each channel) and ``texel_groups`` (``null`` today; a
+target- or scene-driven encoder may set ``{"map": tensor name of an (H, W)
+int group map, "counts": [[count per channel] per group]}``). Readers of
+version 1 must refuse a file whose ``texel_groups`` is not ``null`` if they
+cannot honour it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+
+from .atomic import atomic_file
+from .errors import BtfError
+
+__all__ = ["MAGIC", "VERSION", "ContainerReader", "ContainerWriter", "describe"]
+
+MAGIC = b"\x89BTFC\r\n\x1a"
+TRAILER = struct.Struct("<QQI4s")
+TRAILER_MAGIC = b"BTFE"
+VERSION = 1
+FORMAT = "btfc"
+ZSTD_LEVEL = 9
+
+
+def _digest(data: bytes) -> str:
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
+class ContainerWriter:
+    """Write a ``.btfc`` atomically: tensors as they come, the header at :meth:`close`.
+
+    Use as a context manager; nothing appears at ``path`` unless the block
+    finishes without an exception.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.btfc"
+    >>> with ContainerWriter(p) as w:
+    ...     w.add("a", np.arange(6, dtype=np.uint8).reshape(2, 3))
+    ...     w.meta["note"] = "hi"
+    >>> r = ContainerReader(p)
+    >>> r.read("a").tolist(), r.meta["note"]
+    ([[0, 1, 2], [3, 4, 5]], 'hi')
+    """
+
+    def __init__(self, path: str | os.PathLike, *, level: int = ZSTD_LEVEL):
+        self.path = Path(path)
+        self.meta: dict[str, Any] = {}
+        self.tensors: dict[str, dict[str, Any]] = {}
+        self._compressor = zstandard.ZstdCompressor(level=level)
+        self._atomic = None
+        self._file = None
+
+    def __enter__(self) -> ContainerWriter:
+        self._atomic = atomic_file(self.path)
+        tmp = self._atomic.__enter__()
+        self._file = open(tmp, "wb")  # noqa: SIM115 (closed in __exit__)
+        self._file.write(MAGIC)
+        return self
+
+    def add(self, name: str, array: np.ndarray, *, compress: bool = True) -> None:
+        """Append one tensor (any numpy dtype with a fixed size, C order)."""
+        if name in self.tensors:
+            raise ValueError(f"tensor {name!r} written twice")
+        array = np.ascontiguousarray(array)
+        raw = array.tobytes()
+        data = self._compressor.compress(raw) if compress else raw
+        offset = self._file.tell()
+        self._file.write(data)
+        self.tensors[name] = {"dtype": array.dtype.str, "shape": list(array.shape),
+                              "offset": offset, "nbytes": len(data),
+                              "codec": "zstd" if compress else "raw", "blake2b": _digest(data)}
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            self._file.close()
+            return bool(self._atomic.__exit__(exc_type, exc, tb))
+        try:
+            header = {"format": FORMAT, "version": VERSION, "tensors": self.tensors,
+                      "meta": self.meta}
+            blob = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
+            offset = self._file.tell()
+            self._file.write(blob)
+            self._file.write(TRAILER.pack(offset, len(blob), zlib.crc32(blob), TRAILER_MAGIC))
+            self._file.close()
+        except BaseException as error:
+            self._file.close()
+            self._atomic.__exit__(type(error), error, error.__traceback__)
+            raise
+        return bool(self._atomic.__exit__(None, None, None))
+
+
+class ContainerReader:
+    """Read a ``.btfc``: the header at once, each tensor on request (checksum verified).
+
+    Raises :class:`~btfcompress.errors.BtfError` for a file that is not a
+    ``.btfc``, is truncated or corrupt, or has a newer version.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        try:
+            size = self.path.stat().st_size
+            with open(self.path, "rb") as f:
+                head = f.read(len(MAGIC))
+                if head != MAGIC:
+                    raise BtfError(f"{self.path}: not a .btfc file (bad magic bytes)")
+                if size < len(MAGIC) + TRAILER.size:
+                    raise BtfError(f"{self.path}: truncated .btfc file ({size} bytes)")
+                f.seek(size - TRAILER.size)
+                offset, length, crc, tag = TRAILER.unpack(f.read(TRAILER.size))
+                if tag != TRAILER_MAGIC or offset + length + TRAILER.size != size:
+                    raise BtfError(f"{self.path}: truncated or corrupt .btfc file "
+                                   f"(no valid trailer)")
+                f.seek(offset)
+                blob = f.read(length)
+        except IsADirectoryError:
+            raise BtfError(f"{self.path}: is a directory, expected a .btfc file") from None
+        except FileNotFoundError:
+            raise BtfError(f"{self.path}: no such file") from None
+        if zlib.crc32(blob) != crc:
+            raise BtfError(f"{self.path}: corrupt .btfc header (crc32 mismatch)")
+        try:
+            header = json.loads(blob)
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise BtfError(f"{self.path}: corrupt .btfc header (not JSON)") from None
+        if not isinstance(header, dict) or header.get("format") != FORMAT:
+            raise BtfError(f"{self.path}: header format is not 'btfc'")
+        version = header.get("version")
+        if not isinstance(version, int) or version < 1:
+            raise BtfError(f"{self.path}: invalid .btfc version {version!r}")
+        if version > VERSION:
+            raise BtfError(f"{self.path}: .btfc version {version} is newer than this "
+                           f"btfcompress reads ({VERSION}); upgrade btfcompress")
+        self.version = version
+        self.size = size
+        self.tensors: dict[str, dict[str, Any]] = header.get("tensors", {})
+        self.meta: dict[str, Any] = header.get("meta", {})
+        self._data_end = offset
+        self._decompressor = zstandard.ZstdDecompressor()
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.tensors
+
+    def read(self, name: str) -> np.ndarray:
+        """The tensor ``name`` as a writable numpy array."""
+        if name not in self.tensors:
+            raise BtfError(f"{self.path}: no tensor {name!r} in the file")
+        entry = self.tensors[name]
+        start, nbytes = int(entry["offset"]), int(entry["nbytes"])
+        if start < len(MAGIC) or start + nbytes > self._data_end:
+            raise BtfError(f"{self.path}: tensor {name!r} lies outside the data section")
+        with open(self.path, "rb") as f:
+            f.seek(start)
+            data = f.read(nbytes)
+        if _digest(data) != entry["blake2b"]:
+            raise BtfError(f"{self.path}: tensor {name!r} is corrupt (checksum mismatch)")
+        dtype, shape = np.dtype(entry["dtype"]), tuple(entry["shape"])
+        expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        try:
+            raw = (self._decompressor.decompress(data, max_output_size=expected)
+                   if entry["codec"] == "zstd" else data)
+        except zstandard.ZstdError as exc:
+            raise BtfError(f"{self.path}: tensor {name!r} is corrupt ({exc})") from None
+        if len(raw) != expected:
+            raise BtfError(f"{self.path}: tensor {name!r} has {len(raw)} bytes, "
+                           f"expected {expected}")
+        return np.frombuffer(bytearray(raw), dtype=dtype).reshape(shape)
+
+    def tensor_bytes(self, prefix: str = "") -> int:
+        """Stored bytes of the tensors whose names start with ``prefix``."""
+        return sum(int(e["nbytes"]) for n, e in self.tensors.items() if n.startswith(prefix))
+
+
+def describe(path: str | os.PathLike) -> dict[str, Any]:
+    """A JSON-able summary of a ``.btfc`` without reading its tensors.
+
+    Keys: ``path``, ``format``, ``version``, ``bytes`` (file size), ``height``,
+    ``width``, ``channels``, ``num_lights``, ``raw_bytes``, ``ratio``,
+    ``model`` (kind and configuration), ``num_latents``, ``color``, ``quant``,
+    ``spatial``, ``coefficients``, ``tiles`` (count and rows per tile),
+    ``bytes_by_part`` (stored bytes of model tensors, coefficient tiles,
+    other) and ``num_tensors``.
+    """
+    r = ContainerReader(path)
+    m = r.meta
+    src = m.get("source", {})
+    tiles = m.get("tiles", [])
+    raw = src.get("raw_bytes")
+    model = m.get("model", {}).get("config", {})
+    return {
+        "path": str(r.path), "format": FORMAT, "version": r.version, "bytes": r.size,
+        "height": src.get("height"), "width": src.get("width"),
+        "channels": src.get("channels"), "num_lights": src.get("num_lights"),
+        "raw_bytes": raw, "ratio": (raw / r.size) if raw else None,
+        "model": model, "num_latents": m.get("num_latents"), "color": m.get("color"),
+        "quant": m.get("quant", {}).get("dtype"), "spatial": m.get("spatial", {}).get("kind"),
+        "spatial_rank": m.get("spatial", {}).get("rank"),
+        "coefficients": m.get("coefficients"),
+        "tiles": {"count": len(tiles), "rows": m.get("tile_rows")},
+        "bytes_by_part": {"model": r.tensor_bytes("model/"), "tiles": r.tensor_bytes("tile/"),
+                          "spatial": r.tensor_bytes("spatial/"),
+                          "other": r.size - r.tensor_bytes("model/") - r.tensor_bytes("tile/")
+                          - r.tensor_bytes("spatial/")},
+        "num_tensors": len(r.tensors),
+    }

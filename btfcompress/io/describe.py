@@ -1,0 +1,57 @@
+"""What ``btfcompress info`` reports about a light stack: headers only, unless checking."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..directions import elevation_deg
+from ..errors import BtfError
+from . import open_stack
+from .stack import ImageStackSource
+
+__all__ = ["describe_stack"]
+
+#: .btfd value files up to this size are scanned for ``max_value`` without --check.
+_CHEAP_SCAN_BYTES = 64 * 2**20
+
+
+def describe_stack(path: str | Path, *, check: bool = False, **options) -> dict:
+    """Header facts of the stack at ``path``; with ``check``, decode every image first.
+
+    ``max_value`` is the largest stored sample on the stored full scale (an
+    8-bit 255 is 1.0), before sRGB decoding or intensity division; it is
+    ``None`` when only a full decode would give it and ``check`` is off.
+    """
+    src = open_stack(path, **options)
+    elev = elevation_deg(src.light_dirs)
+    max_value = None
+    if isinstance(src, ImageStackSource):
+        if check:
+            max_value = src.check()
+    else:
+        values = getattr(src, "_values", None)
+        if values is not None and (check or values.nbytes <= _CHEAP_SCAN_BYTES):
+            max_value = float(np.max(values))
+            if check and not np.isfinite(values).all():
+                raise BtfError(f"{path}: values.npy holds non-finite values")
+    out = {
+        "path": str(path),
+        "format": src.format,
+        "lights": src.num_lights,
+        "width": src.width,
+        "height": src.height,
+        "channels": src.channels,
+        "bit_depth": src.bit_depth,
+        "color_space": src.color_space,
+        "elevation_deg": [round(float(elev.min()), 4), round(float(elev.max()), 4)],
+        "max_value": max_value,
+        "raw_bytes": src.raw_bytes(),
+        "mask_texels": None if src.mask is None else int(src.mask.sum()),
+        "checked": bool(check),
+    }
+    for key in ("view", "views"):
+        if key in src.metadata:
+            out[key] = src.metadata[key]
+    return out

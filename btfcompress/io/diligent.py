@@ -1,0 +1,81 @@
+"""DiLiGenT photometric-stereo folders (Shi et al., CVPR 2016).
+
+A folder (``path`` itself, or its only subfolder, e.g. ``catPNG/``) holding
+
+* ``filenames.txt``: one image name per line (16-bit RGB PNGs, linear);
+* ``light_directions.txt``: one ``lx ly lz`` row per image (unit, in the
+  frame of :mod:`btfcompress.directions`);
+* ``light_intensities.txt``: one ``R G B`` row per image; each image channel
+  is divided by its row, so values are radiance per unit light intensity
+  (full scale 1.0 = 65535 / intensity);
+* ``mask.png`` (optional): the object mask, exposed as ``StackSource.mask``.
+
+All 16 bits of every sample are kept (see :mod:`btfcompress.io.images`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import BtfError
+from .images import ImageRef, decode
+from .stack import ImageStackSource, open_image_stack
+from .textfiles import parse_names, parse_rows, read_text
+
+FORMAT = "diligent"
+_REQUIRED = ("filenames.txt", "light_directions.txt")
+
+__all__ = ["FORMAT", "is_diligent", "open_diligent"]
+
+
+def _folder(path: Path) -> Path | None:
+    if not path.is_dir():
+        return None
+    if all((path / n).is_file() for n in _REQUIRED):
+        return path
+    subs = [p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".")]
+    if len(subs) == 1 and all((subs[0] / n).is_file() for n in _REQUIRED):
+        return subs[0]
+    return None
+
+
+def is_diligent(path: Path) -> bool:
+    return _folder(path) is not None
+
+
+def open_diligent(path: str | Path, *, assume_linear: bool = True, below_horizon: str = "clamp",
+                  normalize_intensities: bool = True, workers: int = 0) -> ImageStackSource:
+    """Open a DiLiGenT object folder lazily (values divided by the light intensities)."""
+    path = Path(path)
+    folder = _folder(path)
+    if folder is None:
+        raise BtfError(f"{path}: not a DiLiGenT folder; expected {', '.join(_REQUIRED)}")
+    names_file = folder / "filenames.txt"
+    names, name_lines = parse_names(read_text(names_file), str(names_file))
+    dirs_file = folder / "light_directions.txt"
+    dirs, _ = parse_rows(read_text(dirs_file), str(dirs_file), columns=3)
+    if dirs.shape[0] != len(names):
+        raise BtfError(f"{dirs_file}: {dirs.shape[0]} light directions for {len(names)} "
+                       f"images in {names_file.name}; expected one per image")
+    divisors = None
+    int_file = folder / "light_intensities.txt"
+    if normalize_intensities and int_file.is_file():
+        divisors, _ = parse_rows(read_text(int_file), str(int_file), columns=3)
+        if divisors.shape[0] != len(names):
+            raise BtfError(f"{int_file}: {divisors.shape[0]} intensity rows for {len(names)} "
+                           f"images in {names_file.name}; expected one per image")
+    mask = None
+    if (folder / "mask.png").is_file():
+        m = decode(ImageRef(folder / "mask.png"))
+        mask = torch.from_numpy(np.ascontiguousarray(m.max(axis=2) > 0))
+    # DiLiGenT's PNGs are linear raw data; assume_linear=False would treat 16-bit as linear too.
+    src = open_image_stack(
+        path=path, format=FORMAT, images=[ImageRef(folder / n) for n in names],
+        light_vectors=dirs, lights_source=str(dirs_file), assume_linear=assume_linear,
+        divisors=divisors, mask=mask, below_horizon=below_horizon,
+        list_lines=[f"{names_file}:{ln}" for ln in name_lines], workers=workers,
+        metadata={"intensities_divided": divisors is not None})
+    return src

@@ -1,0 +1,263 @@
+"""Single images: header probes and full-depth decoding (JPEG, PNG 8/16-bit, EXR).
+
+An image is addressed by an :class:`ImageRef`: a file on disk or a member of a
+zip archive. :func:`probe` reads only the header (size, channels, bit depth);
+:func:`decode` returns the stored samples as a ``(H, W, C)`` numpy array:
+``uint8`` for 8-bit, ``uint16`` for 16-bit PNGs (**all 16 bits**: Pillow
+alone keeps only the high byte of 16-bit RGB PNGs, so the low byte is decoded
+with a second, little-endian pass of Pillow's own PNG decoder and the two are
+merged), ``float16``/``float32`` for EXR. Alpha channels are dropped. Every
+failure is a one-line :class:`~btfcompress.errors.BtfError` naming the file.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BtfError
+
+__all__ = ["EXR_SUFFIXES", "IMAGE_SUFFIXES", "ImageInfo", "ImageRef", "decode", "probe"]
+
+EXR_SUFFIXES = (".exr",)
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp") + EXR_SUFFIXES
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: PNG colour type -> (channels kept, has alpha)
+_PNG_COLOUR = {0: (1, False), 2: (3, False), 3: (3, False), 4: (1, True), 6: (3, True)}
+
+
+@dataclass(frozen=True)
+class ImageRef:
+    """Where an image lives: ``path`` on disk, or ``member`` of the zip at ``path``."""
+
+    path: Path
+    member: str | None = None
+
+    @property
+    def name(self) -> str:
+        return str(self.path) if self.member is None else f"{self.path}!{self.member}"
+
+    @property
+    def suffix(self) -> str:
+        return Path(self.member if self.member is not None else self.path).suffix.lower()
+
+    def exists(self) -> bool:
+        if self.member is None:
+            return self.path.is_file()
+        with zipfile.ZipFile(self.path) as zf:
+            try:
+                zf.getinfo(self.member)
+            except KeyError:
+                return False
+        return True
+
+    def read_bytes(self) -> bytes:
+        try:
+            if self.member is None:
+                return self.path.read_bytes()
+            with zipfile.ZipFile(self.path) as zf:
+                return zf.read(self.member)
+        except (OSError, KeyError, zipfile.BadZipFile) as exc:
+            raise BtfError(f"{self.name}: cannot read ({_reason(exc)})") from None
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """Header facts of one image."""
+
+    width: int
+    height: int
+    channels: int
+    bit_depth: int  # 8, 16 or 32 (EXR half is reported as 16, float as 32)
+
+
+def _reason(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def _png_ihdr(head: bytes, name: str) -> tuple[int, int, int, int]:
+    """``(width, height, bit_depth, colour_type)`` from a PNG's first 29 bytes."""
+    if len(head) < 29 or head[12:16] != b"IHDR":
+        raise BtfError(f"{name}: not a valid PNG (no IHDR header)")
+    width, height, depth, colour = struct.unpack(">IIBB", head[16:26])
+    if colour not in _PNG_COLOUR:
+        raise BtfError(f"{name}: unsupported PNG colour type {colour}")
+    return width, height, depth, colour
+
+
+def probe(ref: ImageRef, data: bytes | None = None) -> ImageInfo:
+    """Size, channels and bit depth from the header only (no pixel decoding)."""
+    suffix = ref.suffix
+    if suffix in EXR_SUFFIXES:
+        return _probe_exr(ref, data)
+    try:
+        if data is None and ref.member is None:
+            with open(ref.path, "rb") as f:
+                head = f.read(64)
+        else:
+            data = ref.read_bytes() if data is None else data
+            head = data[:64]
+    except FileNotFoundError:
+        raise BtfError(f"{ref.name}: image listed but missing") from None
+    except OSError as exc:
+        raise BtfError(f"{ref.name}: cannot read ({_reason(exc)})") from None
+    if head.startswith(_PNG_SIGNATURE):
+        w, h, depth, colour = _png_ihdr(head, ref.name)
+        return ImageInfo(w, h, _PNG_COLOUR[colour][0], 16 if depth == 16 else 8)
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        src = ref.path if data is None else io.BytesIO(data)
+        with Image.open(src) as im:
+            w, h = im.size
+            mode = im.mode
+    except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as exc:
+        raise BtfError(f"{ref.name}: not a readable image ({_reason(exc)})") from None
+    channels = 1 if mode in ("L", "I", "I;16", "I;16B", "LA", "F", "1") else 3
+    depth = 16 if mode.startswith("I;16") else 8
+    return ImageInfo(w, h, channels, depth)
+
+
+def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
+    """The stored samples of one image, ``(H, W, C)``, full bit depth, alpha dropped."""
+    if ref.suffix in EXR_SUFFIXES:
+        return _decode_exr(ref, data)
+    if data is None:
+        try:
+            data = ref.path.read_bytes() if ref.member is None else ref.read_bytes()
+        except FileNotFoundError:
+            raise BtfError(f"{ref.name}: image listed but missing") from None
+        except OSError as exc:
+            raise BtfError(f"{ref.name}: cannot read ({_reason(exc)})") from None
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        if data.startswith(_PNG_SIGNATURE):
+            _, _, depth, colour = _png_ihdr(data[:64], ref.name)
+            if depth == 16 and colour in (2, 6):
+                return _decode_png16_rgb(data)
+        with Image.open(io.BytesIO(data)) as im:
+            return _decode_pil(im)
+    except BtfError:
+        raise
+    except (OSError, UnidentifiedImageError, SyntaxError, ValueError, EOFError, IndexError,
+            struct.error) as exc:
+        raise BtfError(f"{ref.name}: unreadable or truncated image ({_reason(exc)})") from None
+
+
+def _decode_pil(im) -> np.ndarray:
+    """Decode an open Pillow image (8-bit, or 16-bit grey) to ``(H, W, C)``."""
+    im.load()
+    mode = im.mode
+    if mode in ("I;16", "I;16B", "I;16L"):
+        return np.asarray(im).astype(np.uint16)[..., None]
+    if mode in ("L", "1"):
+        return np.asarray(im.convert("L"))[..., None]
+    if mode == "LA":
+        return np.asarray(im)[..., :1]
+    if mode in ("RGB", "RGBA", "RGBX"):
+        return np.asarray(im)[..., :3]
+    return np.asarray(im.convert("RGB"))
+
+
+def _decode_png16_rgb(data: bytes) -> np.ndarray:
+    """A 16-bit RGB(A) PNG with all 16 bits.
+
+    Pillow unpacks these with the raw mode ``RGB;16B`` into 8-bit RGB, keeping
+    the high byte of each big-endian sample. Decoding again with ``RGB;16L``
+    (same unfiltering, other byte order) yields the low byte; merged they are
+    the exact 16-bit samples (checked against pypng in the tests).
+    """
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as hi_im:
+        if len(hi_im.tile) != 1:
+            raise ValueError("interlaced 16-bit PNG is not supported")
+        raw = hi_im.tile[0].args
+        hi_im.load()
+        high = np.asarray(hi_im)
+    with Image.open(io.BytesIO(data)) as lo_im:
+        lo_im.tile = [lo_im.tile[0]._replace(args=raw[:-1] + "L")]
+        lo_im.load()
+        low = np.asarray(lo_im)
+    return ((high.astype(np.uint16) << 8) | low)[..., :3]
+
+
+def _exr_channel_names(names: list[str], ref_name: str) -> list[str]:
+    upper = {n.upper(): n for n in names}
+    if all(c in upper for c in "RGB"):
+        return [upper["R"], upper["G"], upper["B"]]
+    if "Y" in upper:
+        return [upper["Y"]]
+    if len(names) == 1:
+        return names
+    raise BtfError(f"{ref_name}: EXR channels {sorted(names)}; expected R, G, B or Y")
+
+
+def _open_exr(ref: ImageRef, data: bytes | None, *, header_only: bool):
+    import OpenEXR
+
+    try:
+        if data is None and ref.member is None:
+            if not ref.path.is_file():
+                raise BtfError(f"{ref.name}: image listed but missing")
+            return OpenEXR.File(str(ref.path), separate_channels=True, header_only=header_only)
+        data = ref.read_bytes() if data is None else data
+        return OpenEXR.File(io.BytesIO(data), separate_channels=True, header_only=header_only)
+    except BtfError:
+        raise
+    except Exception as exc:  # the bindings raise RuntimeError / generic errors
+        raise BtfError(f"{ref.name}: unreadable or truncated EXR ({_reason(exc)})") from None
+
+
+def _probe_exr(ref: ImageRef, data: bytes | None) -> ImageInfo:
+    f = _open_exr(ref, data, header_only=True)
+    with f:  # the bindings empty the header dict on exit: copy what we need inside
+        header = f.header()
+        lo, hi = (np.array(v) for v in header["dataWindow"])
+        names = [c.name for c in header["channels"]]
+    kept = _exr_channel_names(names, ref.name)
+    depth = _exr_header_depth(ref, data, kept[0])
+    return ImageInfo(int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1), len(kept), depth)
+
+
+def _exr_header_depth(ref: ImageRef, data: bytes | None, channel: str) -> int:
+    """Pixel type of ``channel`` from the raw ``channels`` attribute (16 = half, 32 = float)."""
+    head = (ref.read_bytes() if data is None else data)[:65536] if ref.member else None
+    if head is None:
+        with open(ref.path, "rb") as f:
+            head = f.read(65536)
+    pos = head.find(b"channels\x00chlist\x00")
+    if pos < 0:
+        return 32
+    pos += len(b"channels\x00chlist\x00") + 4
+    while pos < len(head) and head[pos] != 0:
+        end = head.index(b"\x00", pos)
+        name = head[pos:end].decode("latin-1")
+        ptype = struct.unpack("<i", head[end + 1:end + 5])[0]
+        if name == channel:
+            return 16 if ptype == 1 else 32
+        pos = end + 1 + 16
+    return 32
+
+
+def _decode_exr(ref: ImageRef, data: bytes | None) -> np.ndarray:
+    f = _open_exr(ref, data, header_only=False)
+    try:
+        with f:
+            channels = f.channels()
+            kept = _exr_channel_names(list(channels), ref.name)
+            planes = [np.array(channels[n].pixels, copy=True) for n in kept]
+    except BtfError:
+        raise
+    except Exception as exc:
+        raise BtfError(f"{ref.name}: unreadable or truncated EXR ({_reason(exc)})") from None
+    if any(p.dtype.kind != "f" for p in planes):
+        return np.stack(planes, axis=-1).astype(np.float32)
+    return np.stack(planes, axis=-1)

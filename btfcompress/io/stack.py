@@ -1,0 +1,229 @@
+"""A light stack stored as one image file per light (JPEG, PNG 8/16-bit, EXR).
+
+:func:`open_image_stack` is what every image-based reader (``.lp`` folders,
+DiLiGenT, UBO2003, generic stacks) ends with: it checks the image list against
+the lights, probes every image header (no pixel decoding) for missing files and
+mixed resolutions, and returns an :class:`ImageStackSource`.
+
+Values: 8-bit samples are divided by 255 and sRGB-decoded (a 256-entry table
+built with :func:`btfcompress.color.srgb_to_linear`) unless the stack is
+linear (``assume_linear=True`` or the format says so); 16-bit are divided by
+65535; EXR float/half are as stored. Optional per-light, per-channel divisors
+(DiLiGenT's light intensities) are applied last.
+
+Memory: :meth:`ImageStackSource.read_rows` decodes each whole image (JPEG and
+PNG cannot be decoded by rows) but keeps only the requested rows; nothing is
+cached. Images are decoded by a small thread pool (Pillow and numpy release
+the GIL).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..color import srgb_to_linear
+from ..directions import normalize_lights
+from ..errors import BtfError
+from ..progress import progress
+from .images import ImageInfo, ImageRef, decode, probe
+from .source import StackSource
+
+__all__ = ["ImageStackSource", "open_image_stack", "resolve_color_space"]
+
+_FULL_SCALE = {8: 255.0, 16: 65535.0}
+
+
+def _srgb_table(levels: int) -> np.ndarray:
+    codes = torch.arange(levels, dtype=torch.float64) / (levels - 1)
+    return srgb_to_linear(codes).to(torch.float32).numpy()
+
+
+def resolve_color_space(bit_depth: int, color_space: str | None, *, assume_linear: bool,
+                        source: str) -> str:
+    """The stored samples' transfer function.
+
+    ``assume_linear`` wins; otherwise an explicit ``color_space``; otherwise
+    8-bit data is sRGB and 16-bit / float data is linear.
+    """
+    if assume_linear:
+        return "linear"
+    if color_space is not None:
+        if color_space not in ("srgb", "linear"):
+            raise BtfError(f"{source}: color_space: expected 'srgb' or 'linear', "
+                           f"got {color_space!r}")
+        return color_space
+    return "srgb" if bit_depth == 8 else "linear"
+
+
+@dataclass
+class ImageStackSource(StackSource):
+    """One image per light; rows are decoded on request."""
+
+    images: list[ImageRef] = field(default_factory=list)
+    divisors: np.ndarray | None = None  # (L, C) float32, applied after normalisation
+    workers: int = 0  # 0: min(2, cpu count)
+
+    def _pool_size(self) -> int:
+        return self.workers or max(1, min(2, os.cpu_count() or 1))
+
+    def _to_linear(self, stored: np.ndarray, index: int, y0: int, y1: int,
+                   out: np.ndarray) -> None:
+        """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``."""
+        rows = stored[y0:y1]
+        if rows.dtype == np.uint8:
+            table = self._table if self.color_space == "srgb" else self._linear8
+            np.take(table, rows, out=out)
+        elif rows.dtype == np.uint16:
+            if self.color_space == "srgb":
+                np.take(self._table, rows, out=out)
+            else:
+                np.multiply(rows, np.float32(1.0 / 65535.0), out=out)
+        else:
+            out[...] = rows
+            if self.color_space == "srgb":
+                out[...] = srgb_to_linear(torch.from_numpy(out)).numpy()
+        if self.divisors is not None:
+            out /= self.divisors[index]
+
+    def _decode_checked(self, index: int) -> np.ndarray:
+        ref = self.images[index]
+        arr = decode(ref)
+        if arr.shape != (self.height, self.width, self.channels):
+            raise BtfError(f"{ref.name}: decoded size {arr.shape[1]}x{arr.shape[0]}x"
+                           f"{arr.shape[2]}, expected {self.width}x{self.height}x"
+                           f"{self.channels} (truncated or mixed image?)")
+        return arr
+
+    @property
+    def _table(self) -> np.ndarray:
+        if not hasattr(self, "_srgb_cache"):
+            self._srgb_cache = _srgb_table(256 if self.bit_depth == 8 else 65536)
+        return self._srgb_cache
+
+    @property
+    def _linear8(self) -> np.ndarray:
+        return (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)
+
+    def read_rows(self, y0: int, y1: int) -> torch.Tensor:
+        """Linear float32 values of image rows ``[y0, y1)``: ``(L, y1 - y0, W, C)``."""
+        if not 0 <= y0 <= y1 <= self.height:
+            raise BtfError(f"{self.path}: rows [{y0}, {y1}) outside [0, {self.height})")
+        out = np.empty((self.num_lights, y1 - y0, self.width, self.channels), np.float32)
+        if self.color_space == "srgb":
+            _ = self._table  # build once, before the threads start
+
+        def work(i: int) -> None:
+            self._to_linear(self._decode_checked(i), i, y0, y1, out[i])
+
+        self._run(work, desc="decoding images")
+        return torch.from_numpy(out)
+
+    def _run(self, work, *, desc: str) -> None:
+        indices = range(self.num_lights)
+        n = self._pool_size()
+        if n <= 1 or self.num_lights < 2:
+            for i in progress(indices, desc=desc, total=self.num_lights):
+                work(i)
+            return
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            for _ in progress(pool.map(work, indices), desc=desc, total=self.num_lights):
+                pass
+
+    def check(self) -> float:
+        """Decode every image; raise on the first problem. Returns the largest stored
+        sample on the stored full scale (255 -> 1.0 for 8-bit)."""
+        peaks = np.zeros(self.num_lights)
+
+        def work(i: int) -> None:
+            arr = self._decode_checked(i)
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                raise BtfError(f"{self.images[i].name}: non-finite samples")
+            peaks[i] = float(arr.max()) / _FULL_SCALE.get(self.bit_depth, 1.0) \
+                if arr.dtype.kind != "f" else float(arr.max())
+
+        self._run(work, desc="checking images")
+        return float(peaks.max()) if self.num_lights else 0.0
+
+
+def open_image_stack(
+    *,
+    path: Path,
+    format: str,
+    images: Sequence[ImageRef],
+    light_vectors,
+    lights_source: str,
+    color_space: str | None = None,
+    assume_linear: bool = False,
+    divisors: np.ndarray | None = None,
+    mask: torch.Tensor | None = None,
+    metadata: dict | None = None,
+    below_horizon: str = "clamp",
+    list_lines: Sequence[str] | None = None,
+    workers: int = 0,
+) -> ImageStackSource:
+    """Validate an image list and its lights and return the lazy source.
+
+    Parameters
+    ----------
+    images : list of ImageRef
+        One image per light, in light order.
+    light_vectors : (L, 3) array_like
+        Raw light vectors; normalised with the below-horizon policy.
+    lights_source : str
+        The file the lights came from (named in errors).
+    list_lines : list of str, optional
+        Per image, ``"file:line"`` where it was listed (named in errors).
+    """
+    vectors = np.asarray(light_vectors, dtype=np.float64).reshape(-1, 3)
+    if len(images) != vectors.shape[0]:
+        raise BtfError(f"{lights_source}: {vectors.shape[0]} light vectors for "
+                       f"{len(images)} images; expected one light per image")
+    if not images:
+        raise BtfError(f"{lights_source}: no images listed; expected at least one")
+    dirs = normalize_lights(vectors, below_horizon=below_horizon, source=lights_source)
+    first: ImageInfo | None = None
+    for i, ref in enumerate(images):
+        where = f"{list_lines[i]}: " if list_lines is not None else ""
+        if not ref.exists():
+            raise BtfError(f"{where}image listed but missing: {ref.name}")
+        info = probe(ref)
+        if first is None:
+            first = info
+            first_name = ref.name
+        elif info != first:
+            raise BtfError(
+                f"{ref.name}: {info.width}x{info.height}, {info.channels} channel(s), "
+                f"{info.bit_depth}-bit; expected {first.width}x{first.height}, "
+                f"{first.channels} channel(s), {first.bit_depth}-bit like {first_name} "
+                f"(mixed resolutions or formats)")
+    assert first is not None
+    space = resolve_color_space(first.bit_depth, color_space, assume_linear=assume_linear,
+                                source=lights_source)
+    if divisors is not None:
+        divisors = np.asarray(divisors, dtype=np.float32).reshape(len(images), -1)
+        if divisors.shape[1] == 1:
+            divisors = np.repeat(divisors, first.channels, axis=1)
+        if divisors.shape[1] != first.channels:
+            raise BtfError(f"{lights_source}: {divisors.shape[1]} intensity values per light "
+                           f"for {first.channels}-channel images")
+        if not (np.isfinite(divisors).all() and (divisors > 0).all()):
+            i = int(np.nonzero(~(np.isfinite(divisors) & (divisors > 0)).all(1))[0][0])
+            raise BtfError(f"{lights_source}: light {i} intensity {divisors[i].tolist()}; "
+                           f"expected finite positive values")
+    if mask is not None and tuple(mask.shape) != (first.height, first.width):
+        raise BtfError(f"{path}: mask is {tuple(mask.shape)}, expected "
+                       f"({first.height}, {first.width})")
+    meta = {"images": [r.name for r in images], "lights_file": lights_source,
+            **(metadata or {})}
+    return ImageStackSource(
+        path=str(path), format=format, light_dirs=dirs, height=first.height,
+        width=first.width, channels=first.channels, color_space=space,
+        bit_depth=first.bit_depth, metadata=meta, mask=mask, images=list(images),
+        divisors=divisors, workers=workers)

@@ -1,0 +1,1 @@
+"""Sweeps, benchmarks and reports. Nothing in btfcompress imports this package."""

@@ -1,0 +1,1 @@
+"""Training of learned bases. The decoders they produce live in btfcompress."""
