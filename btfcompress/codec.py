@@ -615,7 +615,7 @@ def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int 
                 _release(source, y0, y1)
                 diff = (_stored_scale(out, source.color_space, source.bit_depth)
                         - _stored_scale(ref, source.color_space, source.bit_depth))
-                sse += float(diff.to(torch.float64).square().sum())
+                sse += float(diff.square_().sum(dtype=torch.float64))
                 count += diff.numel()
                 del out, ref, diff
             counts = list(model.counts) if isinstance(model, BasisModel) else None

@@ -26,7 +26,6 @@ import math
 
 import numpy as np
 import torch
-from skimage.metrics import structural_similarity
 
 from .btf import BTF
 from .color import linear_to_srgb
@@ -79,6 +78,8 @@ def ssim(reference: torch.Tensor, test: torch.Tensor) -> float | None:
     >>> ssim(x, x)
     1.0
     """
+    from skimage.metrics import structural_similarity
+
     _check(reference, test)
     if reference.ndim != 4:
         raise BtfError(f"ssim: expected (L, H, W, C) stacks, got {tuple(reference.shape)}")

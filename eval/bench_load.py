@@ -45,13 +45,18 @@ def run(args) -> dict:
             return read(path)
 
     plain_times, our_times = [], []
-    for _ in range(args.repeats):  # interleaved, so drift hits both alike
+    for k in range(args.repeats):  # interleaved, so load drift hits both alike
+        last = k == args.repeats - 1
         t = time.perf_counter()
         base = plain()
         plain_times.append(time.perf_counter() - t)
+        if not last:
+            del base  # each run starts with its result freed, for both sides
         t = time.perf_counter()
         btf = ours()
         our_times.append(time.perf_counter() - t)
+        if not last:
+            del btf
     back = torch.round(linear_to_srgb(btf.values.double()) * 255).to(torch.uint8).numpy()
     max_code_diff = int(np.abs(back.astype(np.int16) - base.astype(np.int16)).max())
     return {

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from btfcompress.atomic import atomic_file
-from btfcompress.bases.neural import NeuralDecoder, rbf_width
+from btfcompress.bases.neural import NeuralDecoder, rbf_width, storage_dtype
 from btfcompress.errors import BtfError
 from btfcompress.progress import progress
 
@@ -130,9 +130,10 @@ def _batch(seed: int, step: int, num_texels: int, batch: int) -> torch.Tensor:
 
 
 def _round_to(decoder: NeuralDecoder, dtype: torch.dtype) -> None:
+    """Round every decoder tensor to its storage dtype (see ``storage_dtype``)."""
     with torch.no_grad():
-        for t in list(decoder.parameters()) + list(decoder.buffers()):
-            t.copy_(t.to(dtype).to(torch.float32))
+        for name, t in decoder.state_dict(keep_vars=True).items():
+            t.copy_(t.to(storage_dtype(name, dtype)).to(torch.float32))
 
 
 def train_neural(dirs: torch.Tensor, values: torch.Tensor, *, num_latents: int,
@@ -216,7 +217,7 @@ def _train(dirs: torch.Tensor, values: torch.Tensor, k: int, weights_dtype: torc
     r_end = cfg.residual_steps
     j_end = r_end + cfg.joint_steps
     total = cfg.total_steps
-    target_all = values
+    target_all = values.permute(0, 2, 1).contiguous()  # (T, L, C): the MLP's layout
     running, count = 0.0, 0
     bar = progress(range(step, total), desc="training neural", total=total - step,
                    quiet=cfg.quiet)
@@ -243,7 +244,7 @@ def _train(dirs: torch.Tensor, values: torch.Tensor, k: int, weights_dtype: torc
             z = _fake_quant(z, lo, hi)
         else:
             z = z.detach()
-        pred = decoder(z, dirs)
+        pred = decoder.forward_lights_last(z, dirs)
         loss = (pred - target_all[idx]).square().mean()
         opt.zero_grad(set_to_none=True)
         opt_latents.zero_grad(set_to_none=True)

@@ -23,8 +23,9 @@ default (``transfer="srgb"``): :meth:`NeuralModel.learn` and
 :meth:`NeuralModel.decode` returns linear values; the loss is thus the
 squared error on the stored 8-bit scale, where PSNR is measured.
 
-The decoder's tensors are stored as float16 (``weights_dtype``); training ends
-with the weights rounded to that dtype, so what is measured is what decodes.
+The MLP's weights are stored as float16 (``weights_dtype``), the eigenvector
+tables and RBF centres as float32 (:data:`FLOAT32_TENSORS`); training ends with
+the weights rounded to their storage dtype, so what is measured is what decodes.
 The training loop lives in :mod:`training.neural`; this module holds only what
 a file needs to decode.
 """
@@ -42,10 +43,18 @@ from ..errors import BtfError
 from ..lightmodel import DATA_DRIVEN, LightModel, register_model
 from .legendre_fourier import LegendreFourier
 
-__all__ = ["NeuralDecoder", "NeuralModel", "build_neural_model", "rbf_width"]
+__all__ = ["NeuralDecoder", "NeuralModel", "build_neural_model", "rbf_width", "storage_dtype"]
 
 TRANSFERS = ("srgb", "linear")
 WEIGHT_DTYPES = {"float16": torch.float16, "float32": torch.float32}
+#: Decoder tensors always stored as float32: the eigenvector tables multiply latents of
+#: magnitude ~10, where float16 would cost one 8-bit level (about 11 kB of 23 kB at k = 9).
+FLOAT32_TENSORS = ("lin_coeffs", "centres", "latent_scale")
+
+
+def storage_dtype(name: str, weights_dtype: torch.dtype) -> torch.dtype:
+    """The dtype the decoder tensor ``name`` is stored in."""
+    return torch.float32 if name in FLOAT32_TENSORS else weights_dtype
 
 
 def rbf_width(centres: torch.Tensor) -> float:
@@ -115,12 +124,16 @@ class NeuralDecoder(nn.Module):
         return table.reshape(-1, self.channels, self.num_latents + 1)
 
     def forward(self, latents: torch.Tensor, dirs: torch.Tensor, *,
-                tables: torch.Tensor | None = None, dir_features: torch.Tensor | None = None
-                ) -> torch.Tensor:
+                tables: torch.Tensor | None = None) -> torch.Tensor:
         """Values ``(B, C, N)`` for every pair of ``latents`` ``(B, k)`` and ``dirs`` ``(N, 3)``.
 
         ``tables`` (from :meth:`linear_tables`) may be passed to skip recomputing them.
         """
+        return self.forward_lights_last(latents, dirs, tables=tables).permute(0, 2, 1)
+
+    def forward_lights_last(self, latents: torch.Tensor, dirs: torch.Tensor, *,
+                            tables: torch.Tensor | None = None) -> torch.Tensor:
+        """Like :meth:`forward` but ``(B, N, C)`` (the layout the MLP computes in)."""
         z = latents.to(torch.float32)
         d = dirs.to(torch.float32)
         d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
@@ -130,7 +143,7 @@ class NeuralDecoder(nn.Module):
         h = (self.in_latent(z / self.latent_scale)[:, None, :] + self.in_dir(d)[None, :, :]
              + self.in_lin(lin))
         h = nn.functional.elu(self.mid(nn.functional.elu(h)))
-        return (lin + self.out(nn.functional.elu(h))).permute(0, 2, 1)
+        return lin + self.out(nn.functional.elu(h))
 
     def decode(self, latents: torch.Tensor, dirs: torch.Tensor, *, chunk: int = 4096
                ) -> torch.Tensor:
@@ -313,7 +326,7 @@ class NeuralModel(LightModel):
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         decoder = self._need_decoder()
         store = WEIGHT_DTYPES[self.weights_dtype]
-        tensors = {f"decoder.{name}": t.detach().to(store).clone()
+        tensors = {f"decoder.{name}": t.detach().to(storage_dtype(name, store)).clone()
                    for name, t in decoder.state_dict().items()}
         config = {"kind": self.kind, "channels": self.channels, "num_coeffs": self.k,
                   "transfer": self.transfer, "weights_dtype": self.weights_dtype,

@@ -368,7 +368,7 @@ class PCAModel(LightModel):
     def _match(self, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """For each of ``dirs``: the index of the equal measured light, and whether there is one."""
         unit = _unit(dirs.to(torch.float64))
-        dist = torch.cdist(unit, self.light_dirs)
+        dist = torch.cdist(unit, self.light_dirs, compute_mode="donot_use_mm_for_euclid_dist")
         best, idx = dist.min(dim=1)
         return idx, best <= MATCH_TOL
 

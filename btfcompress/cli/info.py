@@ -11,18 +11,27 @@ from . import common_options
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "info", help="describe a light stack or a .btfc file (headers only)",
+        "info",
+        help="describe a light stack or a .btfc file (headers only)",
         description="Light count, size, bit depth and elevation range of a capture, read from "
-                    "headers. --check decodes every image and fails on the first problem.")
+        "headers. --check decodes every image and fails on the first problem.",
+    )
     p.add_argument("path", metavar="PATH", help="a capture folder/file or a .btfc file")
-    p.add_argument("--check", action="store_true",
-                   help="decode every image; exit non-zero on the first problem")
-    p.add_argument("--linear", dest="assume_linear", action="store_true",
-                   help="8-bit images are already linear (no sRGB decoding)")
-    p.add_argument("--format", dest="format", default=None,
-                   help="skip detection and read as this format")
-    p.add_argument("--view", default=None,
-                   help="UBO2003: the view to describe, e.g. tv000_pv000")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="decode every image; exit non-zero on the first problem",
+    )
+    p.add_argument(
+        "--linear",
+        dest="assume_linear",
+        action="store_true",
+        help="8-bit images are already linear (no sRGB decoding)",
+    )
+    p.add_argument(
+        "--format", dest="format", default=None, help="skip detection and read as this format"
+    )
+    p.add_argument("--view", default=None, help="UBO2003: the view to describe, e.g. tv000_pv000")
     common_options(p)
     p.set_defaults(func=run)
 
@@ -31,8 +40,10 @@ def run(args) -> dict:
     path = Path(args.path)
     if path.suffix.lower() == ".btfc":
         if importlib.util.find_spec("btfcompress.container") is None:
-            raise BtfError(f"{path}: describing .btfc files needs btfcompress.container, "
-                           f"which this installation lacks")
+            raise BtfError(
+                f"{path}: describing .btfc files needs btfcompress.container, "
+                f"which this installation lacks"
+            )
         from ..container import describe
 
         return describe(path)

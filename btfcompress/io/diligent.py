@@ -46,8 +46,14 @@ def is_diligent(path: Path) -> bool:
     return _folder(path) is not None
 
 
-def open_diligent(path: str | Path, *, assume_linear: bool = True, below_horizon: str = "clamp",
-                  normalize_intensities: bool = True, workers: int = 0) -> ImageStackSource:
+def open_diligent(
+    path: str | Path,
+    *,
+    assume_linear: bool = True,
+    below_horizon: str = "clamp",
+    normalize_intensities: bool = True,
+    workers: int = 1,
+) -> ImageStackSource:
     """Open a DiLiGenT object folder lazily (values divided by the light intensities)."""
     path = Path(path)
     folder = _folder(path)
@@ -58,24 +64,36 @@ def open_diligent(path: str | Path, *, assume_linear: bool = True, below_horizon
     dirs_file = folder / "light_directions.txt"
     dirs, _ = parse_rows(read_text(dirs_file), str(dirs_file), columns=3)
     if dirs.shape[0] != len(names):
-        raise BtfError(f"{dirs_file}: {dirs.shape[0]} light directions for {len(names)} "
-                       f"images in {names_file.name}; expected one per image")
+        raise BtfError(
+            f"{dirs_file}: {dirs.shape[0]} light directions for {len(names)} "
+            f"images in {names_file.name}; expected one per image"
+        )
     divisors = None
     int_file = folder / "light_intensities.txt"
     if normalize_intensities and int_file.is_file():
         divisors, _ = parse_rows(read_text(int_file), str(int_file), columns=3)
         if divisors.shape[0] != len(names):
-            raise BtfError(f"{int_file}: {divisors.shape[0]} intensity rows for {len(names)} "
-                           f"images in {names_file.name}; expected one per image")
+            raise BtfError(
+                f"{int_file}: {divisors.shape[0]} intensity rows for {len(names)} "
+                f"images in {names_file.name}; expected one per image"
+            )
     mask = None
     if (folder / "mask.png").is_file():
         m = decode(ImageRef(folder / "mask.png"))
         mask = torch.from_numpy(np.ascontiguousarray(m.max(axis=2) > 0))
     # DiLiGenT's PNGs are linear raw data; assume_linear=False would treat 16-bit as linear too.
     src = open_image_stack(
-        path=path, format=FORMAT, images=[ImageRef(folder / n) for n in names],
-        light_vectors=dirs, lights_source=str(dirs_file), assume_linear=assume_linear,
-        divisors=divisors, mask=mask, below_horizon=below_horizon,
-        list_lines=[f"{names_file}:{ln}" for ln in name_lines], workers=workers,
-        metadata={"intensities_divided": divisors is not None})
+        path=path,
+        format=FORMAT,
+        images=[ImageRef(folder / n) for n in names],
+        light_vectors=dirs,
+        lights_source=str(dirs_file),
+        assume_linear=assume_linear,
+        divisors=divisors,
+        mask=mask,
+        below_horizon=below_horizon,
+        list_lines=[f"{names_file}:{ln}" for ln in name_lines],
+        workers=workers,
+        metadata={"intensities_divided": divisors is not None},
+    )
     return src

@@ -52,8 +52,17 @@ FORMAT = "stack"
 EXR_FORMAT = "exr"
 LIGHTS_FILES = ("lights.json", "lights.csv")
 
-__all__ = ["EXR_FORMAT", "FORMAT", "LIGHTS_FILES", "find_lights_file", "is_exr_stack",
-           "is_stack", "open_stack_folder", "parse_lights_csv", "parse_lights_json"]
+__all__ = [
+    "EXR_FORMAT",
+    "FORMAT",
+    "LIGHTS_FILES",
+    "find_lights_file",
+    "is_exr_stack",
+    "is_stack",
+    "open_stack_folder",
+    "parse_lights_csv",
+    "parse_lights_json",
+]
 
 
 def find_lights_file(path: Path) -> Path | None:
@@ -94,8 +103,9 @@ def parse_lights_json(text: str, source: str) -> dict:
         doc = json.loads(text)
     except (json.JSONDecodeError, RecursionError) as exc:
         line = getattr(exc, "lineno", "?")
-        raise BtfError(f"{source}:{line}: not valid JSON ({str(exc).splitlines()[0][:80]})") \
-            from None
+        raise BtfError(
+            f"{source}:{line}: not valid JSON ({str(exc).splitlines()[0][:80]})"
+        ) from None
     if not isinstance(doc, dict) or not isinstance(doc.get("lights"), list):
         raise BtfError(f"{source}: expected an object with a 'lights' list")
     images, vectors, intensities, where = [], [], [], []
@@ -126,25 +136,43 @@ def parse_lights_json(text: str, source: str) -> dict:
     space = doc.get("color_space")
     if space is not None and space not in ("srgb", "linear"):
         raise BtfError(f"{source}: color_space: expected 'srgb' or 'linear', got {space!r}"[:200])
-    return {"images": images, "vectors": vectors, "intensities": intensities,
-            "color_space": space, "mask": mask, "where": where}
+    return {
+        "images": images,
+        "vectors": vectors,
+        "intensities": intensities,
+        "color_space": space,
+        "mask": mask,
+        "where": where,
+    }
 
 
 def parse_lights_csv(text: str, source: str) -> dict:
     """Parse a ``lights.csv`` (same keys as :func:`parse_lights_json`)."""
-    rows = [(i + 1, r) for i, r in enumerate(csv.reader(io.StringIO(text)))
-            if any(c.strip() for c in r)]
+    try:
+        rows = [
+            (i + 1, r)
+            for i, r in enumerate(csv.reader(io.StringIO(text, newline="")))
+            if any(c.strip() for c in r)
+        ]
+    except csv.Error as exc:
+        raise BtfError(f"{source}: not readable CSV ({str(exc).splitlines()[0][:80]})") from None
     if not rows:
         raise BtfError(f"{source}: empty; expected a header row 'image,x,y,z'")
     header_line, header = rows[0]
     cols = {c.strip().lower(): k for k, c in enumerate(header)}
     missing = [c for c in ("image", "x", "y", "z") if c not in cols]
     if missing:
-        raise BtfError(f"{source}:{header_line}: header lacks column(s) {', '.join(missing)}; "
-                       f"expected 'image,x,y,z'")
-    inten_cols = ([cols["intensity"]] if "intensity" in cols
-                  else [cols[c] for c in ("r", "g", "b")] if all(c in cols for c in "rgb")
-                  else [])
+        raise BtfError(
+            f"{source}:{header_line}: header lacks column(s) {', '.join(missing)}; "
+            f"expected 'image,x,y,z'"
+        )
+    inten_cols = (
+        [cols["intensity"]]
+        if "intensity" in cols
+        else [cols[c] for c in ("r", "g", "b")]
+        if all(c in cols for c in "rgb")
+        else []
+    )
     images, vectors, intensities, where = [], [], [], []
     for line, row in rows[1:]:
         at = f"{source}:{line}"
@@ -153,8 +181,9 @@ def parse_lights_csv(text: str, source: str) -> dict:
             vec = tuple(float(c) for c in cells[1:])
             inten = [float(row[k]) for k in inten_cols] or None
         except (IndexError, ValueError):
-            raise BtfError(f"{at}: expected 'image,x,y,z' values, got {','.join(row)[:60]!r}") \
-                from None
+            raise BtfError(
+                f"{at}: expected 'image,x,y,z' values, got {','.join(row)[:60]!r}"
+            ) from None
         if not cells[0]:
             raise BtfError(f"{at}: empty image name")
         check_vector(vec, at)
@@ -164,8 +193,14 @@ def parse_lights_csv(text: str, source: str) -> dict:
         vectors.append(vec)
         intensities.append(inten)
         where.append(at)
-    return {"images": images, "vectors": vectors, "intensities": intensities,
-            "color_space": None, "mask": None, "where": where}
+    return {
+        "images": images,
+        "vectors": vectors,
+        "intensities": intensities,
+        "color_space": None,
+        "mask": None,
+        "where": where,
+    }
 
 
 def _parse(lights: Path) -> dict:
@@ -175,8 +210,9 @@ def _parse(lights: Path) -> dict:
     return parse_lights_csv(text, str(lights))
 
 
-def open_stack_folder(path: str | Path, *, assume_linear: bool = False,
-                      below_horizon: str = "clamp", workers: int = 0) -> ImageStackSource:
+def open_stack_folder(
+    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 1
+) -> ImageStackSource:
     """Open a generic image stack (images + ``lights.json``/``lights.csv``) lazily."""
     path = Path(path)
     lights = find_lights_file(path)
@@ -189,8 +225,10 @@ def open_stack_folder(path: str | Path, *, assume_linear: bool = False,
     divisors = None
     if given:
         if len(given) != len(spec["intensities"]) or len({len(v) for v in given}) != 1:
-            raise BtfError(f"{lights}: intensity given for some lights only, or with "
-                           f"different lengths; expected all or none, same length")
+            raise BtfError(
+                f"{lights}: intensity given for some lights only, or with "
+                f"different lengths; expected all or none, same length"
+            )
         divisors = np.asarray(given, dtype=np.float64)
     mask = None
     if spec["mask"]:
@@ -199,7 +237,16 @@ def open_stack_folder(path: str | Path, *, assume_linear: bool = False,
     images = [ImageRef(lights.parent / n) for n in spec["images"]]
     is_exr = images[0].suffix in EXR_SUFFIXES
     return open_image_stack(
-        path=path, format=EXR_FORMAT if is_exr else FORMAT, images=images,
-        light_vectors=spec["vectors"], lights_source=str(lights),
-        color_space=spec["color_space"], assume_linear=assume_linear, divisors=divisors,
-        mask=mask, below_horizon=below_horizon, list_lines=spec["where"], workers=workers)
+        path=path,
+        format=EXR_FORMAT if is_exr else FORMAT,
+        images=images,
+        light_vectors=spec["vectors"],
+        lights_source=str(lights),
+        color_space=spec["color_space"],
+        assume_linear=assume_linear,
+        divisors=divisors,
+        mask=mask,
+        below_horizon=below_horizon,
+        list_lines=spec["where"],
+        workers=workers,
+    )

@@ -146,8 +146,15 @@ def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
             return _decode_pil(im)
     except BtfError:
         raise
-    except (OSError, UnidentifiedImageError, SyntaxError, ValueError, EOFError, IndexError,
-            struct.error) as exc:
+    except (
+        OSError,
+        UnidentifiedImageError,
+        SyntaxError,
+        ValueError,
+        EOFError,
+        IndexError,
+        struct.error,
+    ) as exc:
         raise BtfError(f"{ref.name}: unreadable or truncated image ({_reason(exc)})") from None
 
 
@@ -240,7 +247,7 @@ def _exr_header_depth(ref: ImageRef, data: bytes | None, channel: str) -> int:
     while pos < len(head) and head[pos] != 0:
         end = head.index(b"\x00", pos)
         name = head[pos:end].decode("latin-1")
-        ptype = struct.unpack("<i", head[end + 1:end + 5])[0]
+        ptype = struct.unpack("<i", head[end + 1 : end + 5])[0]
         if name == channel:
             return 16 if ptype == 1 else 32
         pos = end + 1 + 16

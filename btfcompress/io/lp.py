@@ -31,8 +31,10 @@ def find_lp(path: Path) -> Path | None:
     if path.is_dir():
         lps = sorted(p for p in path.iterdir() if p.suffix.lower() == ".lp" and p.is_file())
         if len(lps) > 1:
-            raise BtfError(f"{path}: holds several .lp files ({', '.join(p.name for p in lps)});"
-                           f" pass the one to read")
+            raise BtfError(
+                f"{path}: holds several .lp files ({', '.join(p.name for p in lps)});"
+                f" pass the one to read"
+            )
         return lps[0] if lps else None
     return None
 
@@ -52,18 +54,27 @@ def _resolve(folder: Path, name: str) -> Path:
     return fallback if fallback.is_file() else candidate
 
 
-def open_lp(path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp",
-            workers: int = 0) -> ImageStackSource:
+def open_lp(
+    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 1
+) -> ImageStackSource:
     """Open an RTI ``.lp`` stack lazily."""
     path = Path(path)
     lp = find_lp(path)
     if lp is None:
-        raise BtfError(f"{path}: no .lp light file found; expected a .lp file or a folder "
-                       f"holding one")
+        raise BtfError(
+            f"{path}: no .lp light file found; expected a .lp file or a folder holding one"
+        )
     lights = parse_lp(read_text(lp), str(lp))
     images = [ImageRef(_resolve(lp.parent, n)) for n in lights.names]
     return open_image_stack(
-        path=path, format=FORMAT, images=images, light_vectors=lights.vectors,
-        lights_source=str(lp), assume_linear=assume_linear, below_horizon=below_horizon,
-        list_lines=[f"{lp}:{ln}" for ln in lights.lines], workers=workers,
-        metadata={"names": lights.names})
+        path=path,
+        format=FORMAT,
+        images=images,
+        light_vectors=lights.vectors,
+        lights_source=str(lp),
+        assume_linear=assume_linear,
+        below_horizon=below_horizon,
+        list_lines=[f"{lp}:{ln}" for ln in lights.lines],
+        workers=workers,
+        metadata={"names": lights.names},
+    )

@@ -13,6 +13,7 @@ A ``.btfd`` is a directory holding
 from __future__ import annotations
 
 import json
+import mmap
 from pathlib import Path
 
 import numpy as np
@@ -36,8 +37,18 @@ class NativeSource(StackSource):
     """A ``.btfd`` directory, values memory-mapped."""
 
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
-        block = np.ascontiguousarray(self._values[:, y0:y1])
-        return torch.from_numpy(block.astype(np.float32, copy=False))
+        # Always a private copy: the memory map is read-only (torch warns on it).
+        block = np.array(self._values[:, y0:y1], dtype=np.float32, order="C", copy=True)
+        return torch.from_numpy(block)
+
+    def release_rows(self, y0: int, y1: int) -> None:
+        """Drop this process's mapping of pages already read (streaming keeps RSS bounded).
+
+        The data stays in the page cache; a later read maps it again.
+        """
+        mm = getattr(self._values, "_mmap", None)
+        if mm is not None and hasattr(mm, "madvise") and hasattr(mmap, "MADV_DONTNEED"):
+            mm.madvise(mmap.MADV_DONTNEED)
 
 
 def open_native(path: str | Path) -> NativeSource:

@@ -13,8 +13,10 @@ linear (``assume_linear=True`` or the format says so); 16-bit are divided by
 
 Memory: :meth:`ImageStackSource.read_rows` decodes each whole image (JPEG and
 PNG cannot be decoded by rows) but keeps only the requested rows; nothing is
-cached. Images are decoded by a small thread pool (Pillow and numpy release
-the GIL).
+cached. Images are decoded one after the other by default; ``workers=N``
+decodes with a pool of N threads (Pillow and numpy release the GIL). On the
+shared 2-core machine under load, 1 worker measured faster than 2 (see
+``python -m eval.bench load``), hence the default.
 """
 
 from __future__ import annotations
@@ -45,8 +47,9 @@ def _srgb_table(levels: int) -> np.ndarray:
     return srgb_to_linear(codes).to(torch.float32).numpy()
 
 
-def resolve_color_space(bit_depth: int, color_space: str | None, *, assume_linear: bool,
-                        source: str) -> str:
+def resolve_color_space(
+    bit_depth: int, color_space: str | None, *, assume_linear: bool, source: str
+) -> str:
     """The stored samples' transfer function.
 
     ``assume_linear`` wins; otherwise an explicit ``color_space``; otherwise
@@ -56,8 +59,9 @@ def resolve_color_space(bit_depth: int, color_space: str | None, *, assume_linea
         return "linear"
     if color_space is not None:
         if color_space not in ("srgb", "linear"):
-            raise BtfError(f"{source}: color_space: expected 'srgb' or 'linear', "
-                           f"got {color_space!r}")
+            raise BtfError(
+                f"{source}: color_space: expected 'srgb' or 'linear', got {color_space!r}"
+            )
         return color_space
     return "srgb" if bit_depth == 8 else "linear"
 
@@ -68,21 +72,20 @@ class ImageStackSource(StackSource):
 
     images: list[ImageRef] = field(default_factory=list)
     divisors: np.ndarray | None = None  # (L, C) float32, applied after normalisation
-    workers: int = 0  # 0: min(2, cpu count)
+    workers: int = 1  # decoding threads; 0: one per CPU
 
     def _pool_size(self) -> int:
-        return self.workers or max(1, min(2, os.cpu_count() or 1))
+        return self.workers if self.workers > 0 else max(1, os.cpu_count() or 1)
 
-    def _to_linear(self, stored: np.ndarray, index: int, y0: int, y1: int,
-                   out: np.ndarray) -> None:
+    def _to_linear(self, stored: np.ndarray, index: int, y0: int, y1: int, out: np.ndarray) -> None:
         """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``."""
         rows = stored[y0:y1]
         if rows.dtype == np.uint8:
             table = self._table if self.color_space == "srgb" else self._linear8
-            np.take(table, rows, out=out)
+            np.take(table, rows, out=out, mode="clip")  # "raise" buffers `out`
         elif rows.dtype == np.uint16:
             if self.color_space == "srgb":
-                np.take(self._table, rows, out=out)
+                np.take(self._table, rows, out=out, mode="clip")
             else:
                 np.multiply(rows, np.float32(1.0 / 65535.0), out=out)
         else:
@@ -96,9 +99,11 @@ class ImageStackSource(StackSource):
         ref = self.images[index]
         arr = decode(ref)
         if arr.shape != (self.height, self.width, self.channels):
-            raise BtfError(f"{ref.name}: decoded size {arr.shape[1]}x{arr.shape[0]}x"
-                           f"{arr.shape[2]}, expected {self.width}x{self.height}x"
-                           f"{self.channels} (truncated or mixed image?)")
+            raise BtfError(
+                f"{ref.name}: decoded size {arr.shape[1]}x{arr.shape[0]}x"
+                f"{arr.shape[2]}, expected {self.width}x{self.height}x"
+                f"{self.channels} (truncated or mixed image?)"
+            )
         return arr
 
     @property
@@ -145,8 +150,11 @@ class ImageStackSource(StackSource):
             arr = self._decode_checked(i)
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                 raise BtfError(f"{self.images[i].name}: non-finite samples")
-            peaks[i] = float(arr.max()) / _FULL_SCALE.get(self.bit_depth, 1.0) \
-                if arr.dtype.kind != "f" else float(arr.max())
+            peaks[i] = (
+                float(arr.max()) / _FULL_SCALE.get(self.bit_depth, 1.0)
+                if arr.dtype.kind != "f"
+                else float(arr.max())
+            )
 
         self._run(work, desc="checking images")
         return float(peaks.max()) if self.num_lights else 0.0
@@ -166,7 +174,7 @@ def open_image_stack(
     metadata: dict | None = None,
     below_horizon: str = "clamp",
     list_lines: Sequence[str] | None = None,
-    workers: int = 0,
+    workers: int = 1,
 ) -> ImageStackSource:
     """Validate an image list and its lights and return the lazy source.
 
@@ -183,8 +191,10 @@ def open_image_stack(
     """
     vectors = np.asarray(light_vectors, dtype=np.float64).reshape(-1, 3)
     if len(images) != vectors.shape[0]:
-        raise BtfError(f"{lights_source}: {vectors.shape[0]} light vectors for "
-                       f"{len(images)} images; expected one light per image")
+        raise BtfError(
+            f"{lights_source}: {vectors.shape[0]} light vectors for "
+            f"{len(images)} images; expected one light per image"
+        )
     if not images:
         raise BtfError(f"{lights_source}: no images listed; expected at least one")
     dirs = normalize_lights(vectors, below_horizon=below_horizon, source=lights_source)
@@ -202,28 +212,44 @@ def open_image_stack(
                 f"{ref.name}: {info.width}x{info.height}, {info.channels} channel(s), "
                 f"{info.bit_depth}-bit; expected {first.width}x{first.height}, "
                 f"{first.channels} channel(s), {first.bit_depth}-bit like {first_name} "
-                f"(mixed resolutions or formats)")
+                f"(mixed resolutions or formats)"
+            )
     assert first is not None
-    space = resolve_color_space(first.bit_depth, color_space, assume_linear=assume_linear,
-                                source=lights_source)
+    space = resolve_color_space(
+        first.bit_depth, color_space, assume_linear=assume_linear, source=lights_source
+    )
     if divisors is not None:
         divisors = np.asarray(divisors, dtype=np.float32).reshape(len(images), -1)
         if divisors.shape[1] == 1:
             divisors = np.repeat(divisors, first.channels, axis=1)
         if divisors.shape[1] != first.channels:
-            raise BtfError(f"{lights_source}: {divisors.shape[1]} intensity values per light "
-                           f"for {first.channels}-channel images")
+            raise BtfError(
+                f"{lights_source}: {divisors.shape[1]} intensity values per light "
+                f"for {first.channels}-channel images"
+            )
         if not (np.isfinite(divisors).all() and (divisors > 0).all()):
             i = int(np.nonzero(~(np.isfinite(divisors) & (divisors > 0)).all(1))[0][0])
-            raise BtfError(f"{lights_source}: light {i} intensity {divisors[i].tolist()}; "
-                           f"expected finite positive values")
+            raise BtfError(
+                f"{lights_source}: light {i} intensity {divisors[i].tolist()}; "
+                f"expected finite positive values"
+            )
     if mask is not None and tuple(mask.shape) != (first.height, first.width):
-        raise BtfError(f"{path}: mask is {tuple(mask.shape)}, expected "
-                       f"({first.height}, {first.width})")
-    meta = {"images": [r.name for r in images], "lights_file": lights_source,
-            **(metadata or {})}
+        raise BtfError(
+            f"{path}: mask is {tuple(mask.shape)}, expected ({first.height}, {first.width})"
+        )
+    meta = {"images": [r.name for r in images], "lights_file": lights_source, **(metadata or {})}
     return ImageStackSource(
-        path=str(path), format=format, light_dirs=dirs, height=first.height,
-        width=first.width, channels=first.channels, color_space=space,
-        bit_depth=first.bit_depth, metadata=meta, mask=mask, images=list(images),
-        divisors=divisors, workers=workers)
+        path=str(path),
+        format=format,
+        light_dirs=dirs,
+        height=first.height,
+        width=first.width,
+        channels=first.channels,
+        color_space=space,
+        bit_depth=first.bit_depth,
+        metadata=meta,
+        mask=mask,
+        images=list(images),
+        divisors=divisors,
+        workers=workers,
+    )

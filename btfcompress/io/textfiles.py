@@ -26,10 +26,7 @@ from ..errors import BtfError
 
 __all__ = ["LightList", "check_vector", "parse_lp", "parse_names", "parse_rows", "read_text"]
 
-_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf|infinity)"
-_LP_ENTRY = re.compile(
-    rf"^(?P<name>.*?)[\s,]+(?P<x>{_NUMBER})[\s,]+(?P<y>{_NUMBER})[\s,]+(?P<z>{_NUMBER})"
-    r"[\s,]*$", re.IGNORECASE)
+_SEPARATORS = " \t,;"
 _SPLIT = re.compile(r"[\s,;]+")
 
 
@@ -60,8 +57,9 @@ def read_text(path) -> str:
 def check_vector(vec, where: str) -> None:
     """Raise unless ``vec`` (3 floats) is finite and of non-zero length."""
     if not all(math.isfinite(v) for v in vec):
-        raise BtfError(f"{where}: light vector {list(vec)} is not finite; expected 3 "
-                       f"finite numbers")
+        raise BtfError(
+            f"{where}: light vector {list(vec)} is not finite; expected 3 finite numbers"
+        )
     if math.fsum(v * v for v in vec) <= 1e-24:
         raise BtfError(f"{where}: light vector {list(vec)} has zero length")
 
@@ -81,24 +79,48 @@ def parse_lp(text: str, source: str) -> LightList:
     try:
         count = int(count_text.rstrip(",; \t"))
     except ValueError:
-        raise BtfError(f"{source}:{count_line}: expected the light count (an integer), "
-                       f"got {count_text[:40]!r}") from None
+        raise BtfError(
+            f"{source}:{count_line}: expected the light count (an integer), got {count_text[:40]!r}"
+        ) from None
     if count < 1:
         raise BtfError(f"{source}:{count_line}: light count {count}; expected at least 1")
     names, vectors, where = [], [], []
     for line_no, body in numbered[1:]:
-        m = _LP_ENTRY.match(body)
-        if m is None or not m.group("name").strip(" \t,;"):
+        split = _split_entry(body)
+        if split is None:
             raise BtfError(f"{source}:{line_no}: expected 'name lx ly lz', got {body[:60]!r}")
-        vec = (float(m.group("x")), float(m.group("y")), float(m.group("z")))
+        name, vec = split
         check_vector(vec, f"{source}:{line_no}")
-        names.append(m.group("name").strip(" \t,;\"'").replace("\\", "/"))
+        names.append(name.replace("\\", "/"))
         vectors.append(vec)
         where.append(line_no)
     if len(names) != count:
-        raise BtfError(f"{source}:{count_line}: light count says {count}, but the file lists "
-                       f"{len(names)} image(s); expected them to match")
+        raise BtfError(
+            f"{source}:{count_line}: light count says {count}, but the file lists "
+            f"{len(names)} image(s); expected them to match"
+        )
     return LightList(names, np.asarray(vectors, dtype=np.float64).reshape(-1, 3), where)
+
+
+def _split_entry(body: str) -> tuple[str, tuple[float, float, float]] | None:
+    """``(name, (x, y, z))`` from ``name<sep>x<sep>y<sep>z``, scanning from the right
+    (linear time; the name may hold spaces)."""
+    values = []
+    rest = body
+    for _ in range(3):
+        rest = rest.rstrip(_SEPARATORS)
+        cut = max(rest.rfind(c) for c in _SEPARATORS)
+        if cut < 0:
+            return None
+        try:
+            values.append(float(rest[cut + 1 :]))
+        except ValueError:
+            return None
+        rest = rest[:cut]
+    name = rest.strip(_SEPARATORS + "\"'")
+    if not name:
+        return None
+    return name, (values[2], values[1], values[0])
 
 
 def parse_rows(text: str, source: str, *, columns: int) -> tuple[np.ndarray, list[int]]:
@@ -116,8 +138,9 @@ def parse_rows(text: str, source: str, *, columns: int) -> tuple[np.ndarray, lis
         try:
             values = [float(p) for p in parts]
         except ValueError:
-            raise BtfError(f"{source}:{i + 1}: expected {columns} numbers, "
-                           f"got {body[:60]!r}") from None
+            raise BtfError(
+                f"{source}:{i + 1}: expected {columns} numbers, got {body[:60]!r}"
+            ) from None
         if len(values) != columns:
             raise BtfError(f"{source}:{i + 1}: expected {columns} numbers, got {len(values)}")
         rows.append(values)

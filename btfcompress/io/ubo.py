@@ -26,8 +26,9 @@ from .images import ImageRef
 from .stack import ImageStackSource, open_image_stack
 
 FORMAT = "ubo2003"
-NAME = re.compile(r"^(\d+)\s+tl(\d+)\s+pl(\d+)\s+tv(\d+)\s+pv(\d+)\.(jpe?g|png|bmp|exr)$",
-                  re.IGNORECASE)
+NAME = re.compile(
+    r"^(\d+)\s+tl(\d+)\s+pl(\d+)\s+tv(\d+)\s+pv(\d+)\.(jpe?g|png|bmp|exr)$", re.IGNORECASE
+)
 
 __all__ = ["FORMAT", "NAME", "is_ubo", "open_ubo", "parse_view"]
 
@@ -35,8 +36,11 @@ __all__ = ["FORMAT", "NAME", "is_ubo", "open_ubo", "parse_view"]
 def _members(path: Path) -> list[tuple[str, ImageRef]]:
     """(base name, ref) of every file whose name follows the convention."""
     if path.is_dir():
-        return [(p.name, ImageRef(p)) for p in sorted(path.iterdir())
-                if p.is_file() and NAME.match(p.name)]
+        return [
+            (p.name, ImageRef(p))
+            for p in sorted(path.iterdir())
+            if p.is_file() and NAME.match(p.name)
+        ]
     if path.is_file() and path.suffix.lower() == ".zip":
         try:
             with zipfile.ZipFile(path) as zf:
@@ -77,8 +81,14 @@ def parse_view(view) -> tuple[int, int]:
         raise BtfError(f"view: expected (tv, pv) in degrees, got {view!r}") from None
 
 
-def open_ubo(path: str | Path, *, view=None, assume_linear: bool = False,
-             below_horizon: str = "clamp", workers: int = 0) -> ImageStackSource:
+def open_ubo(
+    path: str | Path,
+    *,
+    view=None,
+    assume_linear: bool = False,
+    below_horizon: str = "clamp",
+    workers: int = 1,
+) -> ImageStackSource:
     """Open one view of a UBO2003 folder or zip lazily."""
     path = Path(path)
     entries = _members(path)
@@ -92,18 +102,31 @@ def open_ubo(path: str | Path, *, view=None, assume_linear: bool = False,
     chosen = views[0] if view is None else parse_view(view)
     if chosen not in by_view:
         listed = ", ".join(f"tv{t:03d}_pv{p:03d}" for t, p in views[:10])
-        raise BtfError(f"{path}: no view tv{chosen[0]:03d}_pv{chosen[1]:03d}; "
-                       f"it holds {len(views)} view(s): {listed}{' ...' if len(views) > 10 else ''}")
+        raise BtfError(
+            f"{path}: no view tv{chosen[0]:03d}_pv{chosen[1]:03d}; "
+            f"it holds {len(views)} view(s): {listed}{' ...' if len(views) > 10 else ''}"
+        )
     items = sorted(by_view[chosen], key=lambda e: e[0])
     tl = np.radians([e[1] for e in items])
     pl = np.radians([e[2] for e in items])
     vectors = np.stack([np.sin(tl) * np.cos(pl), np.sin(tl) * np.sin(pl), np.cos(tl)], axis=1)
     tv, pv = chosen
     return open_image_stack(
-        path=path, format=FORMAT, images=[e[3] for e in items], light_vectors=vectors,
-        lights_source=f"{path} (file names)", assume_linear=assume_linear,
-        below_horizon=below_horizon, workers=workers,
-        metadata={"view": [tv, pv], "views": [list(v) for v in views],
-                  "view_dir": [math.sin(math.radians(tv)) * math.cos(math.radians(pv)),
-                               math.sin(math.radians(tv)) * math.sin(math.radians(pv)),
-                               math.cos(math.radians(tv))]})
+        path=path,
+        format=FORMAT,
+        images=[e[3] for e in items],
+        light_vectors=vectors,
+        lights_source=f"{path} (file names)",
+        assume_linear=assume_linear,
+        below_horizon=below_horizon,
+        workers=workers,
+        metadata={
+            "view": [tv, pv],
+            "views": [list(v) for v in views],
+            "view_dir": [
+                math.sin(math.radians(tv)) * math.cos(math.radians(pv)),
+                math.sin(math.radians(tv)) * math.sin(math.radians(pv)),
+                math.cos(math.radians(tv)),
+            ],
+        },
+    )

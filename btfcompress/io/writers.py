@@ -35,8 +35,12 @@ __all__ = ["WRITE_FORMATS", "write_exr", "write_png16", "write_stack"]
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:
-    return (struct.pack(">I", len(data)) + kind + data
-            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+    return (
+        struct.pack(">I", len(data))
+        + kind
+        + data
+        + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    )
 
 
 def write_png16(path: Path, samples: np.ndarray) -> None:
@@ -53,8 +57,12 @@ def write_png16(path: Path, samples: np.ndarray) -> None:
     filtered[:, bpp:] = raw[:, bpp:] - raw[:, :-bpp]  # uint8 arithmetic wraps mod 256
     body = np.concatenate([np.ones((h, 1), np.uint8), filtered], axis=1)  # filter type 1
     ihdr = struct.pack(">IIBBBBB", w, h, 16, 2 if c == 3 else 0, 0, 0, 0)
-    png = (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr)
-           + _chunk(b"IDAT", zlib.compress(body.tobytes(), 6)) + _chunk(b"IEND", b""))
+    png = (
+        b"\x89PNG\r\n\x1a\n"
+        + _chunk(b"IHDR", ihdr)
+        + _chunk(b"IDAT", zlib.compress(body.tobytes(), 6))
+        + _chunk(b"IEND", b"")
+    )
     path.write_bytes(png)
 
 
@@ -73,9 +81,15 @@ def write_exr(path: Path, values: np.ndarray, *, half: bool) -> None:
         f.write(str(path))
 
 
-def write_stack(stack: BTF | torch.Tensor | np.ndarray, path: str | Path, *,
-                format: str = "png16", light_dirs=None, mask=None,
-                quiet: bool | None = None) -> Path:
+def write_stack(
+    stack: BTF | torch.Tensor | np.ndarray,
+    path: str | Path,
+    *,
+    format: str = "png16",
+    light_dirs=None,
+    mask=None,
+    quiet: bool | None = None,
+) -> Path:
     """Write a light stack as a folder of images plus ``lights.json``.
 
     Parameters
@@ -129,8 +143,13 @@ def write_stack(stack: BTF | torch.Tensor | np.ndarray, path: str | Path, *,
             else:
                 write_exr(tmp / name, img, half=format == "exr-half")
             entries.append({"image": name, "dir": dirs[i].tolist()})
-        doc = {"format": "btfcompress-stack", "version": 1, "color_space": "linear",
-               "encoding": format, "lights": entries}
+        doc = {
+            "format": "btfcompress-stack",
+            "version": 1,
+            "color_space": "linear",
+            "encoding": format,
+            "lights": entries,
+        }
         if format == "png16":
             doc["clipped_samples"] = clipped
         if mask is not None:

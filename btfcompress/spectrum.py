@@ -1,0 +1,420 @@
+"""Solid-angle-weighted SVD spectra of light stacks, and what the paper reads from them.
+
+The matrix is the paper's: rows = texels (and channels), columns = light
+directions, each column scaled by ``sqrt(solid angle)`` so that its singular
+values approximate those of the continuous operator (uncentred, as in the
+paper: a flat Lambertian sheet then has one dominant mode). A right singular
+vector ``v`` is the eigenmode sampled with the same weights; the eigenfunction's
+values at the lights are ``v / sqrt(w)``.
+
+Two ways to the singular values:
+
+* ``"gram"``: the Gram matrix on the smaller side, in float64, and ``eigh``.
+  Exact to ``~eps * sigma_1^2 / sigma_i`` and fast when one side is at most a
+  few thousand (every real capture: their light count).
+* ``"lanczos"``: block Lanczos on ``A^T A`` with full re-orthogonalisation, the
+  products with ``A`` in float32 (BLAS), the Krylov basis in float64. The fast
+  path for large ensembles (40,000 x 6,840 for the paper's 1,000 grooves): it
+  stops when the top ``k`` Ritz values change by less than ``tol`` between two
+  steps.
+
+Frequency, clusters and fits follow the paper (section 4.1): order ``k`` holds
+``2k + 1`` modes, indices ``k^2 + 1 .. (k + 1)^2`` (1-based), and the slope is
+fitted on ``log sigma_i`` against ``log sqrt(i)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .bases.legendre import legendre_table
+from .btf import BTF
+from .directions import dirs_to_angles, paper_grid, paper_grid_weights, solid_angle_weights
+from .errors import BtfError
+
+__all__ = [
+    "Spectrum",
+    "block_lanczos",
+    "compute_spectrum",
+    "detect_clusters",
+    "energy_fractions",
+    "factor_mode",
+    "gram_svd",
+    "legendre_correlations",
+    "light_weights",
+    "loglog_slope",
+    "paper_grid_shape",
+    "weighted_matrix",
+]
+
+#: The paper grid's (theta, phi) shape, theta-major.
+PAPER_GRID_SHAPE = (38, 180)
+
+
+def paper_grid_shape(dirs: torch.Tensor) -> tuple[int, int] | None:
+    """``(38, 180)`` if ``dirs`` is :func:`~btfcompress.directions.paper_grid`, else None."""
+    if dirs.shape != (6840, 3):
+        return None
+    ok = torch.allclose(torch.as_tensor(dirs, dtype=torch.float64), paper_grid(), atol=1e-9)
+    return PAPER_GRID_SHAPE if ok else None
+
+
+def light_weights(dirs: torch.Tensor) -> torch.Tensor:
+    """Solid angle per light: exact cells on the paper grid, spherical Voronoi otherwise.
+
+    Returns
+    -------
+    weights : (L,) torch.Tensor, float64
+    """
+    if paper_grid_shape(dirs) is not None:
+        return paper_grid_weights()
+    return solid_angle_weights(dirs)
+
+
+def weighted_matrix(btf: BTF, *, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The ``(texels * channels, L)`` float32 matrix with columns scaled by ``sqrt(w)``.
+
+    Texels outside ``btf.mask`` are dropped.
+
+    >>> from btfcompress.directions import fibonacci_hemisphere
+    >>> b = BTF(torch.ones(5, 2, 3, 1), fibonacci_hemisphere(5))
+    >>> tuple(weighted_matrix(b, weights=torch.ones(5, dtype=torch.float64)).shape)
+    (6, 5)
+    """
+    w = light_weights(btf.light_dirs) if weights is None else torch.as_tensor(weights)
+    if w.shape != (btf.num_lights,):
+        raise BtfError(f"weights: expected shape ({btf.num_lights},), got {tuple(w.shape)}")
+    rows = btf.texels_by_lights()  # (H, W, C, L)
+    if btf.mask is not None:
+        rows = rows[btf.mask.to(torch.bool)]
+    mat = rows.reshape(-1, btf.num_lights).to(torch.float32)
+    return mat * w.sqrt().to(torch.float32)[None, :]
+
+
+def gram_svd(matrix: torch.Tensor, *, top: int | None = None,
+             chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
+    """Singular values and right singular vectors from the column Gram matrix (float64).
+
+    Parameters
+    ----------
+    matrix : (R, L) torch.Tensor
+    top : int, optional
+
+    Returns
+    -------
+    sigma : (k,) torch.Tensor, float64, largest first
+    right : (L, k) torch.Tensor, float64
+
+    >>> s, _ = gram_svd(torch.tensor([[3.0, 0.0], [0.0, 4.0]]))
+    >>> s.tolist()
+    [4.0, 3.0]
+    """
+    cols = matrix.shape[1]
+    gram = torch.zeros(cols, cols, dtype=torch.float64)
+    for start in range(0, matrix.shape[0], chunk):
+        block = matrix[start:start + chunk].to(torch.float64)
+        gram += block.T @ block
+    evals, evecs = torch.linalg.eigh(gram)
+    evals, evecs = evals.flip(0), evecs.flip(1)
+    k = cols if top is None else min(top, cols)
+    return evals[:k].clamp(min=0).sqrt(), _fix_signs(evecs[:, :k])
+
+
+def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 64, tol: float = 2e-5,
+                  max_dim: int | None = None, seed: int = 0
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top singular values and right vectors by block Lanczos on ``A^T A``.
+
+    Products with ``A`` run in float32; the Krylov basis (full
+    re-orthogonalisation, twice) and the Ritz step in float64. Stops when the
+    top ``top`` Ritz values move by less than ``tol`` (relative) in one step,
+    or at ``max_dim`` (default ``min(L, 6 * top + block)``).
+
+    Parameters
+    ----------
+    matrix : (R, L) torch.Tensor
+    top : int
+
+    Returns
+    -------
+    sigma : (top,) torch.Tensor, float64, largest first
+    right : (L, top) torch.Tensor, float64
+
+    >>> a = torch.randn(300, 80, dtype=torch.float64)
+    >>> s, _ = block_lanczos(a, 5, block=8)
+    >>> bool(torch.allclose(s, torch.linalg.svdvals(a)[:5], rtol=1e-6))
+    True
+    """
+    rows, cols = matrix.shape
+    top = min(top, cols)
+    a32 = matrix.to(torch.float32)
+    max_dim = min(cols, 6 * top + block) if max_dim is None else min(max_dim, cols)
+
+    def gram_times(x: torch.Tensor) -> torch.Tensor:
+        return (a32.T @ (a32 @ x.to(torch.float32))).to(torch.float64)
+
+    gen = torch.Generator().manual_seed(int(seed))
+    q, _ = torch.linalg.qr(torch.randn(cols, block, generator=gen, dtype=torch.float64))
+    basis = [q]
+    diag: list[torch.Tensor] = []
+    off: list[torch.Tensor] = []
+    previous = None
+    while True:
+        w = gram_times(basis[-1])
+        a_j = basis[-1].T @ w
+        diag.append(0.5 * (a_j + a_j.T))
+        full = torch.cat(basis, dim=1)
+        for _ in range(2):
+            w = w - full @ (full.T @ w)
+        dim = full.shape[1]
+        if dim >= top + block:
+            current = _ritz(diag, off)[:top]
+            if previous is not None:
+                change = ((current - previous).abs() / current.abs().clamp(min=1e-300)).max()
+                if float(change) < tol:
+                    break
+            previous = current
+        if dim + block > max_dim:
+            break
+        q, b_j = torch.linalg.qr(w)
+        off.append(b_j)
+        basis.append(q)
+    tri = _block_tridiagonal(diag, off)
+    evals, evecs = torch.linalg.eigh(tri)
+    evals, evecs = evals.flip(0)[:top], evecs.flip(1)[:, :top]
+    right = torch.cat(basis, dim=1) @ evecs
+    return evals.clamp(min=0).sqrt(), _fix_signs(right)
+
+
+def _block_tridiagonal(diag: list[torch.Tensor], off: list[torch.Tensor]) -> torch.Tensor:
+    b = diag[0].shape[0]
+    n = len(diag) * b
+    tri = torch.zeros(n, n, dtype=torch.float64)
+    for j, d in enumerate(diag):
+        tri[j * b:(j + 1) * b, j * b:(j + 1) * b] = d
+        if j < len(diag) - 1:
+            tri[(j + 1) * b:(j + 2) * b, j * b:(j + 1) * b] = off[j]
+            tri[j * b:(j + 1) * b, (j + 1) * b:(j + 2) * b] = off[j].T
+    return tri
+
+
+def _ritz(diag: list[torch.Tensor], off: list[torch.Tensor]) -> torch.Tensor:
+    return torch.linalg.eigvalsh(_block_tridiagonal(diag, off[:len(diag) - 1])).flip(0)
+
+
+def _fix_signs(vectors: torch.Tensor) -> torch.Tensor:
+    """Each column's largest-magnitude entry made positive (reproducible modes)."""
+    idx = vectors.abs().argmax(dim=0)
+    sign = torch.sign(vectors[idx, torch.arange(vectors.shape[1])])
+    sign[sign == 0] = 1.0
+    return vectors * sign[None, :]
+
+
+@dataclass
+class Spectrum:
+    """Singular values and eigenmodes of one weighted light matrix.
+
+    Attributes
+    ----------
+    singular_values : (k,) torch.Tensor, float64, largest first
+    modes : (L, k) torch.Tensor, float64
+        Eigenfunctions at the lights (right singular vectors divided by ``sqrt(w)``).
+    light_dirs : (L, 3) torch.Tensor
+    method : str
+    shape : tuple
+        ``(rows, L)`` of the matrix.
+    """
+
+    singular_values: torch.Tensor
+    modes: torch.Tensor
+    light_dirs: torch.Tensor
+    method: str
+    shape: tuple[int, int]
+
+
+def compute_spectrum(btf: BTF, *, top: int | None = 256, method: str = "auto",
+                     weights: torch.Tensor | None = None) -> Spectrum:
+    """The weighted spectrum of ``btf`` (see the module docstring).
+
+    Parameters
+    ----------
+    top : int or None
+        How many singular values (None: all, only with ``"gram"``).
+    method : {"auto", "gram", "lanczos"}
+        ``"auto"``: ``"gram"`` when the smaller side is at most 3,000, else ``"lanczos"``.
+
+    >>> from btfcompress.directions import fibonacci_hemisphere
+    >>> d = fibonacci_hemisphere(50)
+    >>> flat = BTF((d[:, 2].float()[:, None, None, None]).expand(50, 4, 4, 1).contiguous(), d)
+    >>> s = compute_spectrum(flat, top=3)
+    >>> round(energy_fractions(s.singular_values)[0].item(), 6)
+    1.0
+    """
+    w = light_weights(btf.light_dirs) if weights is None else torch.as_tensor(weights)
+    mat = weighted_matrix(btf, weights=w)
+    if method == "auto":
+        method = "gram" if min(mat.shape) <= 3000 else "lanczos"
+    if method == "gram":
+        if mat.shape[1] > mat.shape[0] and mat.shape[0] <= 3000:
+            # the texel side is smaller: eigen-decompose A A^T, map to right vectors
+            sigma, left = gram_svd(mat.T, top=top)
+            right = (mat.T.to(torch.float64) @ left) / sigma.clamp(min=1e-300)[None, :]
+        else:
+            sigma, right = gram_svd(mat, top=top)
+    elif method == "lanczos":
+        sigma, right = block_lanczos(mat, 256 if top is None else top)
+    else:
+        raise BtfError(f"method: expected 'auto', 'gram' or 'lanczos', got {method!r}")
+    modes = right / w.sqrt()[:, None]
+    return Spectrum(sigma, modes, btf.light_dirs, method, tuple(mat.shape))
+
+
+def energy_fractions(sigma: torch.Tensor) -> torch.Tensor:
+    """``sigma_i^2 / sum sigma^2``.
+
+    >>> energy_fractions(torch.tensor([3.0, 4.0])).tolist()
+    [0.36000001430511475, 0.6399999856948975]
+    """
+    e = sigma * sigma
+    return e / e.sum()
+
+
+def loglog_slope(sigma, *, first: int = 2, last: int = 256) -> float:
+    """Least-squares slope of ``log sigma_i`` against ``log sqrt(i)``, ``first <= i <= last``.
+
+    Indices are 1-based and clipped to the available range; zero values are left out.
+
+    >>> i = np.arange(1, 300)
+    >>> round(loglog_slope(np.sqrt(i) ** -1.5), 6)
+    -1.5
+    """
+    s = np.asarray(torch.as_tensor(sigma, dtype=torch.float64))
+    idx = np.arange(1, s.shape[0] + 1)
+    keep = (idx >= first) & (idx <= min(last, s.shape[0])) & (s > 0)
+    if keep.sum() < 2:
+        raise BtfError(f"slope: need at least 2 nonzero singular values in {first}..{last}")
+    return float(np.polyfit(np.log(np.sqrt(idx[keep])), np.log(s[keep]), 1)[0])
+
+
+def detect_clusters(sigma, *, max_order: int = 10) -> dict:
+    """Do the singular values group in orders of ``2k + 1``?
+
+    For each order ``k >= 1`` (modes ``k^2 + 1 .. (k + 1)^2``, 1-based), the log-gap at
+    the order's lower boundary (between mode ``k^2`` and ``k^2 + 1``) is compared with
+    the largest log-gap inside the order. An order is *separated* when its boundary
+    gap is larger than every gap inside it and inside the previous order.
+
+    Returns
+    -------
+    report : dict
+        ``orders``: a list of ``{"order", "size", "boundary_gap", "max_inner_gap",
+        "separated"}``; ``separated_orders``: how many are separated;
+        ``best_group_sizes``: the sizes of the groups that a split at the
+        ``max_order`` largest gaps gives (for comparison with ``1, 3, 5, ...``).
+    """
+    s = np.asarray(torch.as_tensor(sigma, dtype=torch.float64))
+    s = s[s > 0]
+    gaps = np.log(s[:-1]) - np.log(s[1:])  # gaps[i]: between mode i+1 and i+2 (1-based)
+    orders = []
+    for k in range(1, max_order + 1):
+        lo, hi = k * k, (k + 1) * (k + 1)  # 1-based: order k is modes lo+1..hi
+        if hi >= s.shape[0]:
+            break
+        boundary = gaps[lo - 1]
+        inner = gaps[lo:hi - 1]
+        prev_inner = gaps[(k - 1) ** 2:lo - 1]
+        max_inner = float(max(inner.max(initial=0.0), prev_inner.max(initial=0.0)))
+        orders.append({"order": k, "size": 2 * k + 1, "boundary_gap": float(boundary),
+                       "max_inner_gap": max_inner, "separated": bool(boundary > max_inner)})
+    n_split = min(max_order, gaps.shape[0])
+    cuts = np.sort(np.argsort(gaps[: (max_order + 1) ** 2])[::-1][:n_split]) + 1
+    sizes = np.diff(np.concatenate([[0], cuts])).tolist()
+    return {"orders": orders, "separated_orders": int(sum(o["separated"] for o in orders)),
+            "tested_orders": len(orders), "best_group_sizes": [int(x) for x in sizes]}
+
+
+def order_of_mode(index: int) -> int:
+    """Order ``k`` of the 0-based mode ``index``: ``k^2 <= index < (k + 1)^2``.
+
+    >>> [order_of_mode(i) for i in range(5)]
+    [0, 1, 1, 1, 2]
+    """
+    return math.isqrt(index)
+
+
+def factor_mode(mode_grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Factor an eigenmode on a ``(theta, phi)`` grid as ``U(theta) V(phi)`` (rank-1 SVD).
+
+    Parameters
+    ----------
+    mode_grid : (T, P) torch.Tensor
+
+    Returns
+    -------
+    theta_factor : (T,) torch.Tensor
+        Scaled by the leading singular value; sign such that its largest-magnitude
+        entry is positive.
+    phi_factor : (P,) torch.Tensor
+        Unit length.
+    separability : float
+        Fraction of the mode's energy in the rank-1 term.
+
+    >>> g = torch.outer(torch.arange(3.0), torch.ones(4)).double()
+    >>> u, v, sep = factor_mode(g)
+    >>> round(sep, 6)
+    1.0
+    """
+    u, s, vh = torch.linalg.svd(mode_grid.to(torch.float64), full_matrices=False)
+    theta_f, phi_f = u[:, 0] * s[0], vh[0]
+    sign = torch.sign(theta_f[theta_f.abs().argmax()])
+    sign = sign if sign != 0 else 1.0
+    return theta_f * sign, phi_f * sign, float(s[0] ** 2 / (s * s).sum())
+
+
+def azimuthal_frequency(phi_factor: torch.Tensor) -> int:
+    """The dominant Fourier frequency ``|n|`` of a factor on a uniform ``phi`` grid."""
+    spec = torch.fft.rfft(phi_factor.to(torch.float64)).abs()
+    return int(spec.argmax())
+
+
+def legendre_correlations(spectrum: Spectrum, *, modes: int = 9) -> list[dict]:
+    """Factor the first ``modes`` eigenmodes and compare each ``U_m`` with ``P_{2m+1}``.
+
+    Needs the paper grid (a regular ``(theta, phi)`` layout). ``n`` is the
+    dominant azimuthal frequency of ``V``, ``k`` the order from the mode index,
+    ``m = k - |n|``; the correlation is a ``sin theta``-weighted Pearson
+    correlation over the grid's ``theta`` (sign-free: its absolute value).
+
+    Returns
+    -------
+    rows : list of dict
+        ``index, order, n, m, separability, correlation`` per mode.
+    """
+    shape = paper_grid_shape(spectrum.light_dirs)
+    if shape is None:
+        raise BtfError("legendre_correlations: needs lights on the paper's 38 x 180 grid")
+    theta, _ = dirs_to_angles(spectrum.light_dirs)
+    theta = theta.reshape(shape)[:, 0]
+    weight = torch.sin(theta)
+    table = legendre_table(torch.cos(theta), 2 * modes + 1)
+    out = []
+    for i in range(min(modes, spectrum.modes.shape[1])):
+        u, v, sep = factor_mode(spectrum.modes[:, i].reshape(shape))
+        k = order_of_mode(i)
+        n = azimuthal_frequency(v)
+        m = max(k - n, 0)
+        corr = _weighted_corr(u, table[:, 2 * m + 1], weight)
+        out.append({"index": i, "order": k, "n": n, "m": m, "separability": sep,
+                    "correlation": abs(corr)})
+    return out
+
+
+def _weighted_corr(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> float:
+    w = w / w.sum()
+    a = a - (w * a).sum()
+    b = b - (w * b).sum()
+    return float((w * a * b).sum() / torch.sqrt((w * a * a).sum() * (w * b * b).sum()))

@@ -1,0 +1,65 @@
+"""Projection of a loaded stack vs one ``torch.matmul`` of the same shape.
+
+A 400 x 400 x 3 stack with 151 lights onto legendre-fourier order 6 (49
+functions): :func:`btfcompress.codec.project` (one float32 product with the
+float64-built fit operator, on the stack as it lies in memory) against
+``torch.matmul`` of float32 ``(480000, 151) @ (151, 49)``. ``speedup`` is
+matmul time / projection time (best of ``--repeats``); ``max_abs_err`` is
+against the float64 least-squares coefficients.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--size", type=int, default=400)
+    parser.add_argument("--lights", type=int, default=151)
+    parser.add_argument("--order", type=int, default=6)
+    parser.add_argument("--repeats", type=int, default=7)
+
+
+def _best(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def run(args) -> dict:
+    from btfcompress import directions, get_basis
+    from btfcompress.codec import project
+    from btfcompress.lightmodel import BasisModel
+
+    gen = torch.Generator().manual_seed(0)
+    size, num_lights = args.size, args.lights
+    dirs = directions.fibonacci_hemisphere(num_lights)
+    basis = get_basis("legendre-fourier", order=args.order)
+    k = basis.num_coeffs
+    values = torch.rand(num_lights, size, size, 3, generator=gen)
+    model = BasisModel(basis, [k] * 3)
+    model.operator(dirs, k)  # built once, outside the timing (as in the codec)
+    texels = torch.rand(size * size * 3, num_lights, generator=gen)
+    weights = torch.rand(num_lights, k, generator=gen)
+
+    t_project = _best(lambda: project(model, dirs, values), args.repeats)
+    t_matmul = _best(lambda: torch.matmul(texels, weights), args.repeats)
+
+    planes = project(model, dirs, values)  # (3K, H, W), channel-major
+    matrix = model.operator(dirs, k).matrix  # (K, L) float64
+    ref = torch.matmul(matrix, values.to(torch.float64).reshape(num_lights, -1))
+    ref = ref.view(k, size * size, 3).permute(2, 0, 1).reshape(3 * k, size, size)
+    max_abs_err = float((planes.to(torch.float64) - ref).abs().max())
+    return {
+        "shape": {"texels": size * size, "channels": 3, "lights": num_lights, "coeffs": k},
+        "project_seconds": t_project, "matmul_seconds": t_matmul,
+        "speedup": t_matmul / t_project, "target_speedup": 0.5,
+        "max_abs_err": max_abs_err, "max_abs_coeff": float(ref.abs().max()),
+        "repeats": args.repeats,
+    }

@@ -1,0 +1,230 @@
+"""The "neural" light model and its training loop, on tiny simulated stacks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from btfcompress import directions
+from btfcompress.bases.neural import NeuralDecoder, NeuralModel, rbf_width
+from btfcompress.errors import BtfError
+from btfcompress.lightmodel import DATA_DRIVEN, available_models, model_from_state
+from training.config import CONFIGS, NeuralTrainConfig, get_config
+from training.neural import train_neural, u8_grid
+from training.pca_init import joint_pca
+
+TINY = {"config": "tiny", "quiet": True}
+
+
+def _stack(num_texels: int = 96, num_lights: int = 30, seed: int = 0):
+    """Lambertian-plus-specular texels (linear values in [0, 1]) at Fibonacci lights."""
+    gen = torch.Generator().manual_seed(seed)
+    dirs = directions.fibonacci_hemisphere(num_lights).to(torch.float32)
+    normals = torch.nn.functional.normalize(
+        torch.randn(num_texels, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0]) +
+        torch.tensor([0.0, 0.0, 1.0]), dim=1)
+    albedo = 0.2 + 0.6 * torch.rand(num_texels, 3, 1, generator=gen)
+    cos = (normals @ dirs.T).clamp(min=0.0)[:, None, :]
+    half = torch.nn.functional.normalize(dirs + torch.tensor([0.0, 0.0, 1.0]), dim=1)
+    spec = (normals @ half.T).clamp(min=0.0)[:, None, :] ** 20
+    return dirs, (albedo * cos + 0.2 * spec).clamp(0.0, 1.0)
+
+
+def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
+    return -10 * math.log10(float((a.double() - b.double()).square().mean()))
+
+
+def test_registered():
+    assert "neural" in available_models()
+    model = DATA_DRIVEN["neural"](channels=3, num_coeffs=4, **TINY)
+    assert isinstance(model, NeuralModel) and model.data_driven and model.num_latents == 4
+
+
+def test_joint_pca_matches_svd():
+    v = torch.randn(40, 2, 5, dtype=torch.float64)
+    mean, vecs, z = joint_pca(v, 3)
+    x = v.reshape(40, -1) - v.reshape(40, -1).mean(0)
+    _, s, vh = torch.linalg.svd(x, full_matrices=False)
+    assert torch.allclose(z.square().sum(0).sqrt(), s[:3], rtol=1e-10)
+    assert torch.allclose((vecs * vh[:3].T).sum(0).abs(), torch.ones(3, dtype=torch.float64))
+    assert bool((vecs[vecs.abs().argmax(0), torch.arange(3)] > 0).all())
+
+
+def test_untrained_decoder_is_pca_at_training_lights():
+    """Zero-initialised residual + fitted tables: the decoder reproduces PCA."""
+    dirs, values = _stack()
+    result = train_neural(dirs, linear_to_domain(values), num_latents=5, config="tiny",
+                          residual_steps=0, joint_steps=0, quantized_steps=0, quiet=True,
+                          rbf_ridge=1e-12)
+    mean, vecs, z = joint_pca(linear_to_domain(values), 5)
+    pca = (mean + z @ vecs.T).reshape(values.shape)
+    dec = result.decoder.decode(z.float(), dirs)
+    assert (dec - pca).abs().max() < 1e-5  # tables stored float32
+
+
+def linear_to_domain(values: torch.Tensor) -> torch.Tensor:
+    from btfcompress.color import linear_to_srgb
+
+    return linear_to_srgb(values)
+
+
+def test_training_improves_on_pca_and_is_seeded():
+    dirs, values = _stack()
+    a = NeuralModel(channels=3, num_coeffs=4, **TINY, residual_steps=30, joint_steps=30,
+                    quantized_steps=20)
+    a.learn(dirs, values)
+    b = NeuralModel(channels=3, num_coeffs=4, **TINY, residual_steps=30, joint_steps=30,
+                    quantized_steps=20)
+    b.learn(dirs, values)
+    la, lb = a.encode(dirs, values), b.encode(dirs, values)
+    assert torch.equal(la, lb)
+    assert torch.equal(a.decode(la, dirs), b.decode(lb, dirs))
+    assert a.report["psnr_db"] > a.report["pca_psnr_db"]
+    c = NeuralModel(channels=3, num_coeffs=4, **TINY, seed=1)
+    c.learn(dirs, values)
+    assert not torch.equal(c.decode(c.encode(dirs, values), dirs), a.decode(la, dirs))
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    dirs, values = _stack()
+    v = linear_to_domain(values)
+    full = train_neural(dirs, v, num_latents=4, **TINY)
+    total = get_config("tiny").total_steps
+    # An interrupted run: train the first 8 steps (checkpoint at 4 and 8) ...
+    cfg = get_config("tiny", checkpoint_dir=str(tmp_path), quiet=True)
+    part = train_neural(dirs, v, num_latents=4, config=cfg.with_options(
+        quantized_steps=0, joint_steps=2))
+    assert part.report["resumed_from_step"] is None
+    # ... that run's checkpoint is of another configuration, so it is refused:
+    with pytest.raises(BtfError, match="checkpoint"):
+        train_neural(dirs, v, num_latents=4, config=cfg)
+    # A real interruption: stop after the checkpoint at step 8 by raising in the loop.
+    ck = tmp_path / "b"
+    cfg_b = cfg.with_options(checkpoint_dir=str(ck))
+    import training.neural as tn
+
+    original = tn._batch
+    calls = {"n": 0}
+
+    def interrupt(seed, step, n, batch):
+        if step == 9:
+            raise KeyboardInterrupt
+        return original(seed, step, n, batch)
+
+    tn._batch = interrupt
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train_neural(dirs, v, num_latents=4, config=cfg_b)
+    finally:
+        tn._batch = original
+    assert (ck / "checkpoint.pt").exists() and (ck / "log.jsonl").exists()
+    resumed = train_neural(dirs, v, num_latents=4, config=cfg_b)
+    assert resumed.report["resumed_from_step"] == 8 < total
+    assert torch.equal(resumed.latents, full.latents)
+    for (name, p), q in zip(full.decoder.state_dict().items(),
+                            resumed.decoder.state_dict().values()):
+        assert torch.equal(p, q), name
+    del calls
+
+
+def test_state_round_trip_and_new_directions():
+    dirs, values = _stack()
+    model = NeuralModel(channels=3, num_coeffs=4, **TINY)
+    model.learn(dirs, values)
+    latents = model.encode(dirs, values)
+    config, tensors = model.state()
+    for name, t in tensors.items():
+        f32 = name.split(".")[-1] in ("lin_coeffs", "centres", "latent_scale")
+        assert t.dtype == (torch.float32 if f32 else torch.float16), name
+    rebuilt = model_from_state(config, tensors)
+    new_dirs = directions.fibonacci_hemisphere(17).to(torch.float32)
+    for d in (dirs, new_dirs):
+        assert torch.equal(model.decode(latents, d), rebuilt.decode(latents, d))
+    out = rebuilt.decode(latents, new_dirs)
+    assert out.shape == (values.shape[0], 3, 17) and bool(torch.isfinite(out).all())
+    # Relit at new lights, the texels stay close to the true light function:
+    _, truth = _stack(num_lights=17)
+    _, truth_dirs_check = truth, None
+    assert _psnr(out.clamp(0, 1), _truth_at(new_dirs)) > 20.0
+
+
+def _truth_at(dirs: torch.Tensor) -> torch.Tensor:
+    """The simulated texels of :func:`_stack` at other light directions."""
+    gen = torch.Generator().manual_seed(0)
+    normals = torch.nn.functional.normalize(
+        torch.randn(96, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0]) +
+        torch.tensor([0.0, 0.0, 1.0]), dim=1)
+    albedo = 0.2 + 0.6 * torch.rand(96, 3, 1, generator=gen)
+    cos = (normals @ dirs.T).clamp(min=0.0)[:, None, :]
+    half = torch.nn.functional.normalize(dirs + torch.tensor([0.0, 0.0, 1.0]), dim=1)
+    spec = (normals @ half.T).clamp(min=0.0)[:, None, :] ** 20
+    return (albedo * cos + 0.2 * spec).clamp(0.0, 1.0)
+
+
+def test_latents_on_u8_grid_spanning_codes_0_to_255():
+    dirs, values = _stack()
+    model = NeuralModel(channels=3, num_coeffs=4, **TINY)
+    model.learn(dirs, values)
+    latents = model.encode(dirs, values)
+    step = (model.latent_hi - model.latent_lo) / 255
+    codes = (latents - model.latent_lo) / step
+    assert torch.allclose(codes, codes.round(), atol=1e-3)
+    assert torch.allclose(codes.min(0).values, torch.zeros(4), atol=1e-3)
+    assert torch.allclose(codes.max(0).values, torch.full((4,), 255.0), atol=1e-3)
+    # The codec's own per-plane min/max u8 quantiser is then lossless on them:
+    lo, hi = latents.min(0).values, latents.max(0).values
+    assert torch.allclose(u8_grid(latents, lo, hi), latents, atol=1e-5)
+
+
+def test_encode_unseen_texels():
+    dirs, values = _stack()
+    model = NeuralModel(channels=3, num_coeffs=4, **TINY)
+    model.learn(dirs, values)
+    _, other = _stack(seed=3)
+    latents = model.encode(dirs, other)
+    decoded = model.decode(latents, dirs)
+    assert _psnr(model.to_domain(decoded), model.to_domain(other)) > 25.0
+    # Seen texels, in another block order, get their learned latents back:
+    perm = torch.randperm(values.shape[0])
+    assert torch.equal(model.encode(dirs, values[perm]), model.encode(dirs, values)[perm])
+
+
+def test_decoder_byte_count():
+    model = NeuralModel(channels=3, num_coeffs=9, hidden=64)
+    decoder = NeuralDecoder(channels=3, num_latents=9, centres=torch.zeros(72, 3), hidden=64)
+    model.decoder = decoder
+    features = 18 + 72  # legendre-fourier order 2 with even terms, one RBF per light
+    params = (features * 3 * 10 + (9 * 64 + 64) + 3 * 64 + 3 * 64 + (64 * 64 + 64)
+              + (64 * 3 + 3))
+    tables, buffers = features * 3 * 10, 72 * 3 + 9
+    assert sum(p.numel() for p in decoder.parameters()) == params
+    assert model.decoder_bytes() == 2 * (params - tables) + 4 * (tables + buffers)
+
+
+def test_errors():
+    dirs, values = _stack()
+    model = NeuralModel(channels=3, num_coeffs=4, **TINY)
+    with pytest.raises(BtfError, match="learn"):
+        model.encode(dirs, values)
+    with pytest.raises(BtfError, match="values"):
+        model.learn(dirs, values[:, :2])
+    with pytest.raises(BtfError, match="transfer"):
+        NeuralModel(channels=3, num_coeffs=4, transfer="gamma")
+    with pytest.raises(BtfError, match="unknown"):
+        NeuralModel(channels=3, num_coeffs=4, **TINY, epochs=3).learn(dirs, values)
+    with pytest.raises(BtfError, match="config"):
+        get_config("nope")
+
+
+def test_configs_frozen():
+    cfg = CONFIGS["default"]
+    assert isinstance(cfg, NeuralTrainConfig)
+    with pytest.raises(AttributeError):
+        cfg.seed = 3  # type: ignore[misc]
+
+
+def test_rbf_width_positive():
+    d = directions.fibonacci_hemisphere(30)
+    assert 0.0 < rbf_width(d) < 1.0
