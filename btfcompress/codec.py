@@ -67,9 +67,21 @@ from .io.source import StackSource
 from .lightmodel import DATA_DRIVEN, BasisModel, LightModel, model_from_state
 from .progress import progress
 
-__all__ = ["QUANT_MODES", "CompressedStack", "PlaneQuantizer", "SpatialPCA",
-           "build_light_model", "color_forward", "color_inverse", "decode", "encode", "open_compressed", "project",
-           "quantization_bound", "reconstruct_planes"]
+__all__ = [
+    "QUANT_MODES",
+    "CompressedStack",
+    "PlaneQuantizer",
+    "SpatialPCA",
+    "build_light_model",
+    "color_forward",
+    "color_inverse",
+    "decode",
+    "encode",
+    "open_compressed",
+    "project",
+    "quantization_bound",
+    "reconstruct_planes",
+]
 
 QUANT_MODES = ("f32", "f16", "u16", "u8")
 _LEVELS = {"u8": 255, "u16": 65535}
@@ -86,9 +98,16 @@ def _import_bases() -> None:
     from . import bases  # noqa: F401  (registers every basis and light model)
 
 
-def build_light_model(basis: str, *, channels: int, order: int | None = None,
-                      coeffs: int | None = None, chroma_coeffs: int | None = None,
-                      ridge: float = 0.0, options: dict[str, Any] | None = None) -> LightModel:
+def build_light_model(
+    basis: str,
+    *,
+    channels: int,
+    order: int | None = None,
+    coeffs: int | None = None,
+    chroma_coeffs: int | None = None,
+    ridge: float = 0.0,
+    options: dict[str, Any] | None = None,
+) -> LightModel:
     """The light model for basis ``basis`` with ``channels`` channels.
 
     Parameters
@@ -120,10 +139,13 @@ def build_light_model(basis: str, *, channels: int, order: int | None = None,
     if (order is None) == (coeffs is None):
         raise BtfError("encode: give exactly one of --order or --coeffs")
     for name, value in (("order", order), ("coeffs", coeffs), ("chroma-coeffs", chroma_coeffs)):
-        if value is not None and (not isinstance(value, int) or value < (0 if name == "order"
-                                                                         else 1)):
-            raise BtfError(f"encode: --{name} must be an integer >= "
-                           f"{0 if name == 'order' else 1}, got {value!r}")
+        if value is not None and (
+            not isinstance(value, int) or value < (0 if name == "order" else 1)
+        ):
+            raise BtfError(
+                f"encode: --{name} must be an integer >= "
+                f"{0 if name == 'order' else 1}, got {value!r}"
+            )
     if basis in DATA_DRIVEN:
         if coeffs is None:
             raise BtfError(f"basis {basis!r} is data-driven: give --coeffs K, not --order")
@@ -154,16 +176,18 @@ def build_light_model(basis: str, *, channels: int, order: int | None = None,
         if fn is None:
             fn = get_basis(basis)
             if fn.num_coeffs < coeffs:
-                raise BtfError(f"basis {basis!r} has {fn.num_coeffs} functions; "
-                               f"--coeffs {coeffs} is too many")
+                raise BtfError(
+                    f"basis {basis!r} has {fn.num_coeffs} functions; --coeffs {coeffs} is too many"
+                )
         count = coeffs
     counts = [count] * channels
     if chroma_coeffs is not None:
         if channels != 3:
             raise BtfError(f"--chroma-coeffs needs 3 channels, the input has {channels}")
         if chroma_coeffs > fn.num_coeffs:
-            raise BtfError(f"--chroma-coeffs {chroma_coeffs}: {basis} order has only "
-                           f"{fn.num_coeffs} functions")
+            raise BtfError(
+                f"--chroma-coeffs {chroma_coeffs}: {basis} order has only {fn.num_coeffs} functions"
+            )
         counts = [count, chroma_coeffs, chroma_coeffs]
     return BasisModel(fn, counts, ridge=ridge)
 
@@ -224,7 +248,7 @@ def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torc
             out = torch.matmul(matrix, flat).view(count, h * w, c)
             for ch, k in enumerate(model.counts):
                 if k == count:
-                    planes[model.offsets[ch]:model.offsets[ch] + k] = out[:, :, ch]
+                    planes[model.offsets[ch] : model.offsets[ch] + k] = out[:, :, ch]
         if not bool(torch.isfinite(planes).all()):
             check_finite(values, "input values")
             raise BtfError("input values: the projection overflowed float32")
@@ -235,15 +259,18 @@ def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torc
     return latents.to(torch.float32).T.reshape(model.num_latents, h, w).contiguous()
 
 
-def reconstruct_planes(model: LightModel, planes: torch.Tensor, dirs: torch.Tensor,
-                       color: str) -> torch.Tensor:
+def reconstruct_planes(
+    model: LightModel, planes: torch.Tensor, dirs: torch.Tensor, color: str
+) -> torch.Tensor:
     """Linear values ``(N, H, W, C)`` float32 at ``dirs`` ``(N, 3)`` from planes ``(P, H, W)``."""
     p, h, w = planes.shape
     flat = planes.reshape(p, h * w).to(torch.float32)
     if isinstance(model, BasisModel):
         design = model.basis.evaluate(dirs.to(torch.float64)).to(torch.float32)
-        parts = [torch.matmul(design[:, :k], flat[o:o + k])
-                 for o, k in zip(model.offsets, model.counts)]
+        parts = [
+            torch.matmul(design[:, :k], flat[o : o + k])
+            for o, k in zip(model.offsets, model.counts)
+        ]
         out = torch.stack(parts, dim=-1)  # (N, T, C)
     else:
         out = model.decode(flat.T, dirs).to(torch.float32).permute(2, 0, 1)
@@ -259,8 +286,9 @@ def _to_patches(planes: torch.Tensor, block: int) -> torch.Tensor:
     p, h, w = planes.shape
     hb, wb = -(-h // block), -(-w // block)
     if (hb * block, wb * block) != (h, w):
-        planes = torch.nn.functional.pad(planes[None], (0, wb * block - w, 0, hb * block - h),
-                                         mode="replicate")[0]
+        planes = torch.nn.functional.pad(
+            planes[None], (0, wb * block - w, 0, hb * block - h), mode="replicate"
+        )[0]
     x = planes.reshape(p, hb, block, wb, block).permute(1, 3, 0, 2, 4)
     return x.reshape(hb * wb, p * block * block)
 
@@ -294,8 +322,14 @@ class SpatialPCA:
         return int(self.components.shape[0])
 
     @classmethod
-    def learn(cls, patches: torch.Tensor, *, block: int, rank: int | None = None,
-              energy: float | None = None) -> SpatialPCA:
+    def learn(
+        cls,
+        patches: torch.Tensor,
+        *,
+        block: int,
+        rank: int | None = None,
+        energy: float | None = None,
+    ) -> SpatialPCA:
         """Fit on sample patches ``(N, D)``; ``rank`` given, or the smallest keeping ``energy``.
 
         >>> x = torch.randn(500, 2) @ torch.tensor([[3.0, 0, 0, 0], [0, 1.0, 0, 0]])
@@ -311,19 +345,24 @@ class SpatialPCA:
         cum = (torch.cumsum(var, 0) / total) if total > 0 else torch.ones_like(var)
         if rank is None:
             if energy is None or not 0 < energy <= 1:
-                raise BtfError(f"spatial PCA: expected a rank or an energy in (0, 1], "
-                               f"got {energy!r}")
-            rank = int(torch.searchsorted(cum, torch.tensor(energy, dtype=torch.float64)
-                                          - 1e-12)) + 1
+                raise BtfError(
+                    f"spatial PCA: expected a rank or an energy in (0, 1], got {energy!r}"
+                )
+            rank = (
+                int(torch.searchsorted(cum, torch.tensor(energy, dtype=torch.float64) - 1e-12)) + 1
+            )
         if rank < 1 or rank > x.shape[1]:
-            raise BtfError(f"--spatial-rank {rank}: expected 1..{x.shape[1]} "
-                           f"(planes x block^2)")
+            raise BtfError(f"--spatial-rank {rank}: expected 1..{x.shape[1]} (planes x block^2)")
         rank = min(rank, vt.shape[0])
         comps = vt[:rank]
         sign = torch.sign(comps.gather(1, comps.abs().argmax(1, keepdim=True)))
         comps = comps * torch.where(sign == 0, 1.0, sign)
-        return cls(block=block, mean=mean.to(torch.float32), components=comps.to(torch.float32),
-                   energy=float(cum[rank - 1]))
+        return cls(
+            block=block,
+            mean=mean.to(torch.float32),
+            components=comps.to(torch.float32),
+            energy=float(cum[rank - 1]),
+        )
 
     def forward(self, planes: torch.Tensor) -> torch.Tensor:
         """Planes ``(P, H, W)`` -> score planes ``(R, H/b, W/b)`` (rounded up)."""
@@ -331,8 +370,9 @@ class SpatialPCA:
         scores = (_to_patches(planes, self.block) - self.mean) @ self.components.T
         return scores.T.reshape(self.rank, -(-h // self.block), -(-w // self.block))
 
-    def inverse(self, scores: torch.Tensor, *, planes: int, height: int, width: int
-                ) -> torch.Tensor:
+    def inverse(
+        self, scores: torch.Tensor, *, planes: int, height: int, width: int
+    ) -> torch.Tensor:
         """Score planes ``(R, hb, wb)`` -> planes ``(planes, height, width)``."""
         patches = scores.reshape(self.rank, -1).T @ self.components + self.mean
         return _from_patches(patches, planes, height, width, self.block)
@@ -350,7 +390,8 @@ class PlaneQuantizer:
     >>> x = torch.tensor([[0.0, 0.5, 1.0], [-2.0, 0.0, 2.0]])
     >>> qz = PlaneQuantizer.from_range("u8", x.amin(1).double(), x.amax(1).double())
     >>> q = qz.quantize(x)
-    >>> q.dtype, (qz.dequantize(q) - x).abs().max().item() <= qz.scale.max().item() / 2
+    >>> err = (qz.dequantize(q) - x).abs().amax(1).double()
+    >>> q.dtype, bool((err <= qz.half_steps(x.amin(1), x.amax(1))).all())
     (dtype('uint8'), True)
     """
 
@@ -368,8 +409,7 @@ class PlaneQuantizer:
             scale = torch.where(span > 0, span / _LEVELS[mode], torch.ones_like(span))
             return cls(mode, scale, low.clone())
         if mode == "f16" and bool((torch.maximum(low.abs(), high.abs()) > 65504).any()):
-            raise BtfError("--quant f16: latents exceed the float16 range (65504); "
-                           "use f32 or u16")
+            raise BtfError("--quant f16: latents exceed the float16 range (65504); use f32 or u16")
         return cls(mode, torch.ones_like(low), torch.zeros_like(low))
 
     def _shape(self, t: torch.Tensor, ndim: int) -> torch.Tensor:
@@ -379,8 +419,9 @@ class PlaneQuantizer:
         """Float planes ``(Q, ...)`` -> a numpy array of the stored dtype."""
         if self.mode in _LEVELS:
             x = planes.to(torch.float64)
-            q = torch.round((x - self._shape(self.offset, x.ndim)) / self._shape(self.scale,
-                                                                                  x.ndim))
+            q = torch.round(
+                (x - self._shape(self.offset, x.ndim)) / self._shape(self.scale, x.ndim)
+            )
             q = q.clamp(0, _LEVELS[self.mode]).to(torch.int32).numpy()
             return q.astype(_NP_DTYPES[self.mode])
         return planes.to(torch.float32).numpy().astype(_NP_DTYPES[self.mode])
@@ -390,16 +431,23 @@ class PlaneQuantizer:
         x = torch.from_numpy(np.asarray(stored).astype(np.float32))
         if self.mode in _LEVELS:
             x64 = x.to(torch.float64)
-            x = (x64 * self._shape(self.scale, x.ndim) + self._shape(self.offset, x.ndim))
+            x = x64 * self._shape(self.scale, x.ndim) + self._shape(self.offset, x.ndim)
             x = x.to(torch.float32)
         return x
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-        """Bound ``(Q,)`` float64 on ``|dequantize(quantize(x)) - x|`` per plane."""
+        """Bound ``(Q,)`` float64 on ``|dequantize(quantize(x)) - x|`` per plane.
+
+        u8/u16: ``scale / 2``; f16: ``2^-11 max|x|``; f32: 0 (the float32
+        latents are stored as they are). The float32 rounding of the
+        dequantised value (``2^-24 max|x|``) is included.
+        """
+        magnitude = torch.maximum(low.abs(), high.abs()).to(torch.float64)
+        rounding = magnitude * 2.0**-24
         if self.mode in _LEVELS:
-            return self.scale / 2
+            return self.scale / 2 + rounding
         if self.mode == "f16":
-            return torch.maximum(low.abs(), high.abs()).to(torch.float64) * 2.0**-11
+            return magnitude * 2.0**-11 + rounding
         return torch.zeros_like(self.scale)
 
 
@@ -417,10 +465,18 @@ def as_source(data: BTF | StackSource) -> StackSource:
     """A :class:`StackSource` for a loaded BTF (or ``data`` itself)."""
     if isinstance(data, StackSource):
         return data
-    src = _MemorySource(path=str(data.metadata.get("source", "<memory>")), format="memory",
-                        light_dirs=data.light_dirs, height=data.height, width=data.width,
-                        channels=data.channels, color_space=data.color_space,
-                        bit_depth=data.bit_depth, metadata=dict(data.metadata), mask=data.mask)
+    src = _MemorySource(
+        path=str(data.metadata.get("source", "<memory>")),
+        format="memory",
+        light_dirs=data.light_dirs,
+        height=data.height,
+        width=data.width,
+        channels=data.channels,
+        color_space=data.color_space,
+        bit_depth=data.bit_depth,
+        metadata=dict(data.metadata),
+        mask=data.mask,
+    )
     src._btf = data
     return src
 
@@ -437,8 +493,7 @@ def _stored_scale(values: torch.Tensor, color_space: str, bit_depth: int) -> tor
     return to_stored_scale(values, color_space=color_space, bit_depth=bit_depth)
 
 
-def _sample_texels(source: StackSource, count: int, color: str, *, seed: int = 0
-                   ) -> torch.Tensor:
+def _sample_texels(source: StackSource, count: int, color: str, *, seed: int = 0) -> torch.Tensor:
     """About ``count`` texels ``(T, C, L)`` from evenly spaced rows, decorrelated."""
     total = source.height * source.width
     gen = torch.Generator().manual_seed(seed)
@@ -492,13 +547,26 @@ class _Spill:
         self.file.close()
 
 
-def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int | None = None,
-           coeffs: int | None = None, chroma_coeffs: int | None = None, quant: str = "u8",
-           color: str = "rgb", ridge: float = 0.0, spatial_rank: int | None = None,
-           spatial_energy: float | None = None, spatial_block: int = 4,
-           tile_rows: int | None = None, learn_texels: int = 65536,
-           spatial_samples: int = 20000, model_options: dict[str, Any] | None = None,
-           quiet: bool | None = None) -> dict[str, Any]:
+def encode(
+    data: BTF | StackSource,
+    path: str | Path,
+    *,
+    basis: str,
+    order: int | None = None,
+    coeffs: int | None = None,
+    chroma_coeffs: int | None = None,
+    quant: str = "u8",
+    color: str = "rgb",
+    ridge: float = 0.0,
+    spatial_rank: int | None = None,
+    spatial_energy: float | None = None,
+    spatial_block: int = 4,
+    tile_rows: int | None = None,
+    learn_texels: int = 65536,
+    spatial_samples: int = 20000,
+    model_options: dict[str, Any] | None = None,
+    quiet: bool | None = None,
+) -> dict[str, Any]:
     """Compress a light stack to a ``.btfc`` file, streaming it in row blocks.
 
     Parameters
@@ -543,8 +611,15 @@ def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int 
         raise BtfError(f"--spatial-block: expected an integer >= 1, got {spatial_block!r}")
     _check_output(path)
     dirs = source.light_dirs.to(torch.float64)
-    model = build_light_model(basis, channels=source.channels, order=order, coeffs=coeffs,
-                              chroma_coeffs=chroma_coeffs, ridge=ridge, options=model_options)
+    model = build_light_model(
+        basis,
+        channels=source.channels,
+        order=order,
+        coeffs=coeffs,
+        chroma_coeffs=chroma_coeffs,
+        ridge=ridge,
+        options=model_options,
+    )
     if isinstance(model, BasisModel):
         for count in sorted(set(model.counts)):
             model.operator(dirs, count)  # refuses ill-posed fits before any work
@@ -564,8 +639,9 @@ def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int 
         gen = torch.Generator().manual_seed(0)
         total_patches = -(-source.height // block) * -(-source.width // block)
         tiles = []
-        for y0, y1, values in progress(source.iter_row_blocks(rows), desc="project",
-                                       total=num_tiles, quiet=quiet):
+        for y0, y1, values in progress(
+            source.iter_row_blocks(rows), desc="project", total=num_tiles, quiet=quiet
+        ):
             planes = project(model, dirs, color_forward(values, color))
             del values
             _release(source, y0, y1)
@@ -576,15 +652,17 @@ def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int 
             high = torch.maximum(high, flat.amax(1).to(torch.float64))
             if spatial:
                 patches = _to_patches(planes, block)
-                take = min(patches.shape[0],
-                           math.ceil(spatial_samples * patches.shape[0] / total_patches))
+                take = min(
+                    patches.shape[0], math.ceil(spatial_samples * patches.shape[0] / total_patches)
+                )
                 idx = torch.randperm(patches.shape[0], generator=gen)[:take]
                 patch_sample.append(patches[idx].clone())
         pca = None
         stored = latents
         if spatial:
-            pca = SpatialPCA.learn(torch.cat(patch_sample), block=block, rank=spatial_rank,
-                                   energy=spatial_energy)
+            pca = SpatialPCA.learn(
+                torch.cat(patch_sample), block=block, rank=spatial_rank, energy=spatial_energy
+            )
             scores = _Spill(spill_dir)
             low = torch.full((pca.rank,), math.inf, dtype=torch.float64)
             high = torch.full((pca.rank,), -math.inf, dtype=torch.float64)
@@ -613,33 +691,55 @@ def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int 
                 out = reconstruct_planes(model, rec, dirs, color)
                 ref = source.read_rows(y0, y1)
                 _release(source, y0, y1)
-                diff = (_stored_scale(out, source.color_space, source.bit_depth)
-                        - _stored_scale(ref, source.color_space, source.bit_depth))
+                diff = _stored_scale(out, source.color_space, source.bit_depth) - _stored_scale(
+                    ref, source.color_space, source.bit_depth
+                )
                 sse += float(diff.square_().sum(dtype=torch.float64))
                 count += diff.numel()
                 del out, ref, diff
             counts = list(model.counts) if isinstance(model, BasisModel) else None
-            writer.meta.update({
-                "source": {"height": source.height, "width": source.width,
-                           "channels": source.channels, "num_lights": source.num_lights,
-                           "light_dirs": dirs.tolist(), "color_space": source.color_space,
-                           "bit_depth": source.bit_depth, "raw_bytes": source.raw_bytes(),
-                           "format": source.format, "name": Path(source.path).name},
-                "color": color,
-                "model": {"config": config, "tensors": sorted(tensors)},
-                "num_latents": p,
-                "quant": {"dtype": quant, "scale": quantizer.scale.tolist(),
-                          "offset": quantizer.offset.tolist(), "low": low.tolist(),
-                          "high": high.tolist()},
-                "spatial": ({"kind": "pca", "block": block, "rank": pca.rank,
-                             "energy": pca.energy} if pca is not None
-                            else {"kind": "none", "block": 1, "rank": None}),
-                "tile_rows": rows,
-                "tiles": tiles,
-                "coefficients": {"per_channel": counts, "texel_groups": None},
-                "encoder": {"btfcompress": __version__, "basis": basis, "order": order,
-                            "coeffs": coeffs, "chroma_coeffs": chroma_coeffs, "ridge": ridge},
-            })
+            writer.meta.update(
+                {
+                    "source": {
+                        "height": source.height,
+                        "width": source.width,
+                        "channels": source.channels,
+                        "num_lights": source.num_lights,
+                        "light_dirs": dirs.tolist(),
+                        "color_space": source.color_space,
+                        "bit_depth": source.bit_depth,
+                        "raw_bytes": source.raw_bytes(),
+                        "format": source.format,
+                        "name": Path(source.path).name,
+                    },
+                    "color": color,
+                    "model": {"config": config, "tensors": sorted(tensors)},
+                    "num_latents": p,
+                    "quant": {
+                        "dtype": quant,
+                        "scale": quantizer.scale.tolist(),
+                        "offset": quantizer.offset.tolist(),
+                        "low": low.tolist(),
+                        "high": high.tolist(),
+                    },
+                    "spatial": (
+                        {"kind": "pca", "block": block, "rank": pca.rank, "energy": pca.energy}
+                        if pca is not None
+                        else {"kind": "none", "block": 1, "rank": None}
+                    ),
+                    "tile_rows": rows,
+                    "tiles": tiles,
+                    "coefficients": {"per_channel": counts, "texel_groups": None},
+                    "encoder": {
+                        "btfcompress": __version__,
+                        "basis": basis,
+                        "order": order,
+                        "coeffs": coeffs,
+                        "chroma_coeffs": chroma_coeffs,
+                        "ridge": ridge,
+                    },
+                }
+            )
     finally:
         latents.close()
         if scores is not None:
@@ -647,13 +747,22 @@ def encode(data: BTF | StackSource, path: str | Path, *, basis: str, order: int 
     size = path.stat().st_size
     mse = sse / max(count, 1)
     return {
-        "basis": basis, "num_coeffs": p, "counts": counts, "bytes": size,
-        "raw_bytes": source.raw_bytes(), "ratio": source.raw_bytes() / size,
-        "psnr_db": _psnr(mse), "rmse": math.sqrt(mse), "lights": "fitted",
-        "encode_seconds": time.perf_counter() - start, "quant": quant, "color": color,
+        "basis": basis,
+        "num_coeffs": p,
+        "counts": counts,
+        "bytes": size,
+        "raw_bytes": source.raw_bytes(),
+        "ratio": source.raw_bytes() / size,
+        "psnr_db": _psnr(mse),
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": time.perf_counter() - start,
+        "quant": quant,
+        "color": color,
         "spatial_rank": None if pca is None else pca.rank,
         "spatial_energy": None if pca is None else pca.energy,
-        "tiles": len(tiles), "path": str(path),
+        "tiles": len(tiles),
+        "path": str(path),
     }
 
 
@@ -700,9 +809,11 @@ class CompressedStack:
             self.color = meta["color"]
             self.num_latents = int(meta["num_latents"])
             quant = meta["quant"]
-            self.quantizer = PlaneQuantizer(quant["dtype"],
-                                            torch.tensor(quant["scale"], dtype=torch.float64),
-                                            torch.tensor(quant["offset"], dtype=torch.float64))
+            self.quantizer = PlaneQuantizer(
+                quant["dtype"],
+                torch.tensor(quant["scale"], dtype=torch.float64),
+                torch.tensor(quant["offset"], dtype=torch.float64),
+            )
             self.quant_low = torch.tensor(quant["low"], dtype=torch.float64)
             self.quant_high = torch.tensor(quant["high"], dtype=torch.float64)
             self.tiles = [tuple(int(v) for v in t) for t in meta["tiles"]]
@@ -710,13 +821,17 @@ class CompressedStack:
             texel_groups = meta["coefficients"]["texel_groups"]
             model_meta = meta["model"]
         except (KeyError, TypeError, ValueError) as exc:
-            raise BtfError(f"{self.path}: incomplete .btfc header ({exc!r} missing or bad)"
-                           ) from None
+            raise BtfError(
+                f"{self.path}: incomplete .btfc header ({exc!r} missing or bad)"
+            ) from None
         if texel_groups is not None:
-            raise BtfError(f"{self.path}: per-texel-group coefficient counts need a newer "
-                           f"btfcompress")
-        tensors = {name: torch.from_numpy(self.reader.read(f"model/{name}"))
-                   for name in model_meta.get("tensors", [])}
+            raise BtfError(
+                f"{self.path}: per-texel-group coefficient counts need a newer btfcompress"
+            )
+        tensors = {
+            name: torch.from_numpy(self.reader.read(f"model/{name}"))
+            for name in model_meta.get("tensors", [])
+        }
         self.model = model_from_state(model_meta["config"], tensors)
         self.spatial = None
         if spatial.get("kind") == "pca":
@@ -724,14 +839,16 @@ class CompressedStack:
                 block=int(spatial["block"]),
                 mean=torch.from_numpy(self.reader.read("spatial/mean")),
                 components=torch.from_numpy(self.reader.read("spatial/components")),
-                energy=float(spatial["energy"]))
+                energy=float(spatial["energy"]),
+            )
 
     def _tile_planes(self, i: int) -> torch.Tensor:
         y0, y1 = self.tiles[i]
         planes = self.quantizer.dequantize(self.reader.read(f"tile/{i:06d}"))
         if self.spatial is not None:
-            planes = self.spatial.inverse(planes, planes=self.num_latents, height=y1 - y0,
-                                          width=self.width)
+            planes = self.spatial.inverse(
+                planes, planes=self.num_latents, height=y1 - y0, width=self.width
+            )
         return planes
 
     def planes(self, y0: int = 0, y1: int | None = None) -> torch.Tensor:
@@ -746,11 +863,15 @@ class CompressedStack:
         for i, (t0, t1) in enumerate(self.tiles):
             if t1 <= y0 or t0 >= y1:
                 continue
-            parts.append(self._tile_planes(i)[:, max(y0, t0) - t0:min(y1, t1) - t0])
+            parts.append(self._tile_planes(i)[:, max(y0, t0) - t0 : min(y1, t1) - t0])
         return torch.cat(parts, dim=1)
 
-    def decode(self, light_dirs: torch.Tensor | None = None, *,
-               region: tuple[int, int, int, int] | None = None) -> BTF:
+    def decode(
+        self,
+        light_dirs: torch.Tensor | None = None,
+        *,
+        region: tuple[int, int, int, int] | None = None,
+    ) -> BTF:
         """Decoded linear values as a :class:`BTF`.
 
         Parameters
@@ -771,16 +892,22 @@ class CompressedStack:
             raise BtfError(f"light directions: expected shape (N, 3), got {tuple(dirs.shape)}")
         y0, y1, x0, x1 = region if region is not None else (0, self.height, 0, self.width)
         if not (0 <= y0 < y1 <= self.height and 0 <= x0 < x1 <= self.width):
-            raise BtfError(f"region {region}: expected 0 <= y0 < y1 <= {self.height} and "
-                           f"0 <= x0 < x1 <= {self.width}")
+            raise BtfError(
+                f"region {region}: expected 0 <= y0 < y1 <= {self.height} and "
+                f"0 <= x0 < x1 <= {self.width}"
+            )
         planes = self.planes(y0, y1)[:, :, x0:x1]
         values = reconstruct_planes(self.model, planes, dirs.to(torch.float64), self.color)
-        return BTF(values=values.contiguous(), light_dirs=dirs.to(torch.float64),
-                   color_space=self.color_space, bit_depth=self.bit_depth,
-                   metadata={"source": str(self.path), "format": "btfc"})
+        return BTF(
+            values=values.contiguous(),
+            light_dirs=dirs.to(torch.float64),
+            color_space=self.color_space,
+            bit_depth=self.bit_depth,
+            metadata={"source": str(self.path), "format": "btfc"},
+        )
 
     def iter_row_blocks(self, light_dirs: torch.Tensor | None = None):
-        """Yield ``(y0, y1, values (N, rows, W, C))`` per stored tile: a decode in bounded memory."""
+        """Yield ``(y0, y1, values (N, rows, W, C))`` per stored tile (bounded memory)."""
         for y0, y1 in self.tiles:
             yield y0, y1, self.decode(light_dirs, region=(y0, y1, 0, self.width)).values
 
@@ -790,8 +917,12 @@ def open_compressed(path: str | Path) -> CompressedStack:
     return CompressedStack(path)
 
 
-def decode(path: str | Path, light_dirs: torch.Tensor | None = None, *,
-           region: tuple[int, int, int, int] | None = None) -> BTF:
+def decode(
+    path: str | Path,
+    light_dirs: torch.Tensor | None = None,
+    *,
+    region: tuple[int, int, int, int] | None = None,
+) -> BTF:
     """Decode a ``.btfc``: see :meth:`CompressedStack.decode`."""
     return CompressedStack(path).decode(light_dirs, region=region)
 
@@ -801,8 +932,9 @@ def _color_matrix(color: str) -> torch.Tensor:
     return color_inverse(torch.eye(3, dtype=torch.float64), color).T
 
 
-def quantization_bound(stack: CompressedStack, light_dirs: torch.Tensor | None = None
-                       ) -> torch.Tensor:
+def quantization_bound(
+    stack: CompressedStack, light_dirs: torch.Tensor | None = None
+) -> torch.Tensor:
     """Bound ``(N, C)`` on ``|decode - decode without quantisation|``, linear scale.
 
     See the module docstring for the derivation. Analytic light models only.
@@ -817,8 +949,9 @@ def quantization_bound(stack: CompressedStack, light_dirs: torch.Tensor | None =
         per = (err @ comps).reshape(stack.num_latents, -1)
         err = per.max(dim=1).values
     design = model.basis.evaluate(dirs.to(torch.float64)).abs()
-    per_channel = torch.stack([design[:, :k] @ err[o:o + k]
-                               for o, k in zip(model.offsets, model.counts)], dim=1)
+    per_channel = torch.stack(
+        [design[:, :k] @ err[o : o + k] for o, k in zip(model.offsets, model.counts)], dim=1
+    )
     if stack.color != "rgb":
         per_channel = per_channel @ _color_matrix(stack.color).abs().T
     return per_channel

@@ -109,17 +109,26 @@ class ContainerWriter:
         data = self._compressor.compress(raw) if compress else raw
         offset = self._file.tell()
         self._file.write(data)
-        self.tensors[name] = {"dtype": array.dtype.str, "shape": list(array.shape),
-                              "offset": offset, "nbytes": len(data),
-                              "codec": "zstd" if compress else "raw", "blake2b": _digest(data)}
+        self.tensors[name] = {
+            "dtype": array.dtype.str,
+            "shape": list(array.shape),
+            "offset": offset,
+            "nbytes": len(data),
+            "codec": "zstd" if compress else "raw",
+            "blake2b": _digest(data),
+        }
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc_type is not None:
             self._file.close()
             return bool(self._atomic.__exit__(exc_type, exc, tb))
         try:
-            header = {"format": FORMAT, "version": VERSION, "tensors": self.tensors,
-                      "meta": self.meta}
+            header = {
+                "format": FORMAT,
+                "version": VERSION,
+                "tensors": self.tensors,
+                "meta": self.meta,
+            }
             blob = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
             offset = self._file.tell()
             self._file.write(blob)
@@ -152,8 +161,9 @@ class ContainerReader:
                 f.seek(size - TRAILER.size)
                 offset, length, crc, tag = TRAILER.unpack(f.read(TRAILER.size))
                 if tag != TRAILER_MAGIC or offset + length + TRAILER.size != size:
-                    raise BtfError(f"{self.path}: truncated or corrupt .btfc file "
-                                   f"(no valid trailer)")
+                    raise BtfError(
+                        f"{self.path}: truncated or corrupt .btfc file (no valid trailer)"
+                    )
                 f.seek(offset)
                 blob = f.read(length)
         except IsADirectoryError:
@@ -172,8 +182,10 @@ class ContainerReader:
         if not isinstance(version, int) or version < 1:
             raise BtfError(f"{self.path}: invalid .btfc version {version!r}")
         if version > VERSION:
-            raise BtfError(f"{self.path}: .btfc version {version} is newer than this "
-                           f"btfcompress reads ({VERSION}); upgrade btfcompress")
+            raise BtfError(
+                f"{self.path}: .btfc version {version} is newer than this "
+                f"btfcompress reads ({VERSION}); upgrade btfcompress"
+            )
         self.version = version
         self.size = size
         self.tensors: dict[str, dict[str, Any]] = header.get("tensors", {})
@@ -200,13 +212,17 @@ class ContainerReader:
         dtype, shape = np.dtype(entry["dtype"]), tuple(entry["shape"])
         expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
         try:
-            raw = (self._decompressor.decompress(data, max_output_size=expected)
-                   if entry["codec"] == "zstd" else data)
+            raw = (
+                self._decompressor.decompress(data, max_output_size=expected)
+                if entry["codec"] == "zstd"
+                else data
+            )
         except zstandard.ZstdError as exc:
             raise BtfError(f"{self.path}: tensor {name!r} is corrupt ({exc})") from None
         if len(raw) != expected:
-            raise BtfError(f"{self.path}: tensor {name!r} has {len(raw)} bytes, "
-                           f"expected {expected}")
+            raise BtfError(
+                f"{self.path}: tensor {name!r} has {len(raw)} bytes, expected {expected}"
+            )
         return np.frombuffer(bytearray(raw), dtype=dtype).reshape(shape)
 
     def tensor_bytes(self, prefix: str = "") -> int:
@@ -231,18 +247,32 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
     raw = src.get("raw_bytes")
     model = m.get("model", {}).get("config", {})
     return {
-        "path": str(r.path), "format": FORMAT, "version": r.version, "bytes": r.size,
-        "height": src.get("height"), "width": src.get("width"),
-        "channels": src.get("channels"), "num_lights": src.get("num_lights"),
-        "raw_bytes": raw, "ratio": (raw / r.size) if raw else None,
-        "model": model, "num_latents": m.get("num_latents"), "color": m.get("color"),
-        "quant": m.get("quant", {}).get("dtype"), "spatial": m.get("spatial", {}).get("kind"),
+        "path": str(r.path),
+        "format": FORMAT,
+        "version": r.version,
+        "bytes": r.size,
+        "height": src.get("height"),
+        "width": src.get("width"),
+        "channels": src.get("channels"),
+        "num_lights": src.get("num_lights"),
+        "raw_bytes": raw,
+        "ratio": (raw / r.size) if raw else None,
+        "model": model,
+        "num_latents": m.get("num_latents"),
+        "color": m.get("color"),
+        "quant": m.get("quant", {}).get("dtype"),
+        "spatial": m.get("spatial", {}).get("kind"),
         "spatial_rank": m.get("spatial", {}).get("rank"),
         "coefficients": m.get("coefficients"),
         "tiles": {"count": len(tiles), "rows": m.get("tile_rows")},
-        "bytes_by_part": {"model": r.tensor_bytes("model/"), "tiles": r.tensor_bytes("tile/"),
-                          "spatial": r.tensor_bytes("spatial/"),
-                          "other": r.size - r.tensor_bytes("model/") - r.tensor_bytes("tile/")
-                          - r.tensor_bytes("spatial/")},
+        "bytes_by_part": {
+            "model": r.tensor_bytes("model/"),
+            "tiles": r.tensor_bytes("tile/"),
+            "spatial": r.tensor_bytes("spatial/"),
+            "other": r.size
+            - r.tensor_bytes("model/")
+            - r.tensor_bytes("tile/")
+            - r.tensor_bytes("spatial/"),
+        },
         "num_tensors": len(r.tensors),
     }

@@ -44,8 +44,10 @@ def to_stored_scale(values: torch.Tensor, *, color_space: str, bit_depth: int) -
 
 def _check(reference: torch.Tensor, test: torch.Tensor) -> None:
     if reference.shape != test.shape:
-        raise BtfError(f"metrics: shapes differ, reference {tuple(reference.shape)} "
-                       f"vs test {tuple(test.shape)}")
+        raise BtfError(
+            f"metrics: shapes differ, reference {tuple(reference.shape)} "
+            f"vs test {tuple(test.shape)}"
+        )
 
 
 def mse(reference: torch.Tensor, test: torch.Tensor) -> float:
@@ -89,8 +91,10 @@ def ssim(reference: torch.Tensor, test: torch.Tensor) -> float | None:
     win = min(7, side if side % 2 else side - 1)
     ref = reference.detach().to(torch.float64).numpy()
     tst = test.detach().to(torch.float64).numpy()
-    scores = [structural_similarity(r, t, data_range=1.0, channel_axis=-1, win_size=win)
-              for r, t in zip(ref, tst)]
+    scores = [
+        structural_similarity(r, t, data_range=1.0, channel_axis=-1, win_size=win)
+        for r, t in zip(ref, tst)
+    ]
     return float(np.mean(scores))
 
 

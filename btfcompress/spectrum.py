@@ -124,7 +124,7 @@ def gram_svd(matrix: torch.Tensor, *, top: int | None = None,
     return evals[:k].clamp(min=0).sqrt(), _fix_signs(evecs[:, :k])
 
 
-def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 64, tol: float = 2e-5,
+def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 32, tol: float = 5e-5,
                   max_dim: int | None = None, seed: int = 0
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """Top singular values and right vectors by block Lanczos on ``A^T A``.
@@ -132,7 +132,7 @@ def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 64, tol: float
     Products with ``A`` run in float32; the Krylov basis (full
     re-orthogonalisation, twice) and the Ritz step in float64. Stops when the
     top ``top`` Ritz values move by less than ``tol`` (relative) in one step,
-    or at ``max_dim`` (default ``min(L, 6 * top + block)``).
+    or at ``max_dim`` (default ``min(L, 3 * top + block)``).
 
     Parameters
     ----------
@@ -152,7 +152,7 @@ def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 64, tol: float
     rows, cols = matrix.shape
     top = min(top, cols)
     a32 = matrix.to(torch.float32)
-    max_dim = min(cols, 6 * top + block) if max_dim is None else min(max_dim, cols)
+    max_dim = min(cols, 3 * top + block) if max_dim is None else min(max_dim, cols)
 
     def gram_times(x: torch.Tensor) -> torch.Tensor:
         return (a32.T @ (a32 @ x.to(torch.float32))).to(torch.float64)

@@ -65,7 +65,7 @@ def relative_error(x: np.ndarray, mean: np.ndarray, comps: np.ndarray) -> float:
     num = den = 0.0
     comps = comps.astype(np.float64)
     for start in range(0, x.shape[0], 32768):
-        c = x[start:start + 32768].astype(np.float64) - mean
+        c = x[start : start + 32768].astype(np.float64) - mean
         r = c - (c @ comps.T) @ comps
         num += float(np.square(r).sum())
         den += float(np.square(c).sum())
@@ -96,19 +96,20 @@ def run(args) -> dict:
     x = x_t.numpy()
     k = args.components
 
-    t_ours, (mean, comps, var, _) = best_time(lambda: pca_fit(x_t, k, method="gram"),
-                                              args.repeats)
+    t_ours, (mean, comps, var, _) = best_time(lambda: pca_fit(x_t, k, method="gram"), args.repeats)
     t_full, sk_full = best_time(lambda: PCA(k, svd_solver="full").fit(x), max(1, args.repeats - 1))
     t_rand, sk_rand = best_time(
-        lambda: PCA(k, svd_solver="randomized", random_state=0).fit(x), args.repeats)
+        lambda: PCA(k, svd_solver="randomized", random_state=0).fit(x), args.repeats
+    )
 
     err_ours = relative_error(x, mean.numpy(), comps.numpy())
     err_full = relative_error(x, sk_full.mean_.astype(np.float64), sk_full.components_)
     err_rand = relative_error(x, sk_rand.mean_.astype(np.float64), sk_rand.components_)
     faster = "randomized" if t_rand <= t_full else "full"
     t_sk, err_sk = (t_rand, err_rand) if faster == "randomized" else (t_full, err_full)
-    var_rel = float(np.max(np.abs(var.numpy() - sk_full.explained_variance_)
-                           / sk_full.explained_variance_))
+    var_rel = float(
+        np.max(np.abs(var.numpy() - sk_full.explained_variance_) / sk_full.explained_variance_)
+    )
     return {
         "speedup": t_sk / t_ours,
         "rel_err_diff": err_ours - err_sk,

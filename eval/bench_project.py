@@ -58,8 +58,11 @@ def run(args) -> dict:
     max_abs_err = float((planes.to(torch.float64) - ref).abs().max())
     return {
         "shape": {"texels": size * size, "channels": 3, "lights": num_lights, "coeffs": k},
-        "project_seconds": t_project, "matmul_seconds": t_matmul,
-        "speedup": t_matmul / t_project, "target_speedup": 0.5,
-        "max_abs_err": max_abs_err, "max_abs_coeff": float(ref.abs().max()),
+        "project_seconds": t_project,
+        "matmul_seconds": t_matmul,
+        "speedup": t_matmul / t_project,
+        "target_speedup": 0.5,
+        "max_abs_err": max_abs_err,
+        "max_abs_coeff": float(ref.abs().max()),
         "repeats": args.repeats,
     }

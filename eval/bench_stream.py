@@ -63,22 +63,36 @@ def write_synthetic(path: Path, *, num_lights: int, side: int, channels: int = 3
     x = torch.linspace(0, 1, side)[None, :]
     gx = 2.0 * torch.cos(40 * x) * torch.cos(31 * y)
     gy = -1.5 * torch.sin(40 * x) * torch.sin(31 * y)
-    normals = torch.stack([-gx.expand(side, side), -gy.expand(side, side),
-                           torch.ones(side, side)], -1)
+    normals = torch.stack(
+        [-gx.expand(side, side), -gy.expand(side, side), torch.ones(side, side)], -1
+    )
     normals = normals / normals.norm(dim=-1, keepdim=True)
-    albedo = torch.stack([0.7 + 0.2 * x.expand(side, side), 0.5 + 0.2 * y.expand(side, side),
-                          torch.full((side, side), 0.4)], -1)[..., :channels]
+    albedo = torch.stack(
+        [
+            0.7 + 0.2 * x.expand(side, side),
+            0.5 + 0.2 * y.expand(side, side),
+            torch.full((side, side), 0.4),
+        ],
+        -1,
+    )[..., :channels]
     path.mkdir()
     shape = (num_lights, side, side, channels)
     with open(path / "values.npy", "wb") as f:
         np.lib.format.write_array_header_1_0(
-            f, {"descr": "<f4", "fortran_order": False, "shape": shape})
+            f, {"descr": "<f4", "fortran_order": False, "shape": shape}
+        )
         for d in dirs.to(torch.float32):
             shade = (normals @ d).clamp(min=0)
             f.write((shade[..., None] * albedo).contiguous().numpy().tobytes())
-    header = {"format": "btfd", "version": 1, "shape": list(shape),
-              "light_dirs": dirs.tolist(), "color_space": "linear", "bit_depth": 32,
-              "metadata": {"synthetic": "bench_stream"}}
+    header = {
+        "format": "btfd",
+        "version": 1,
+        "shape": list(shape),
+        "light_dirs": dirs.tolist(),
+        "color_space": "linear",
+        "bit_depth": 32,
+        "metadata": {"synthetic": "bench_stream"},
+    }
     (path / "header.json").write_text(json.dumps(header))
 
 
@@ -102,18 +116,30 @@ def run(args) -> dict:
         read_seconds = time.perf_counter() - t
         reset = _reset_peak()
         t = time.perf_counter()
-        report = encode(source, Path(tmp) / "big.btfc", basis="legendre-fourier",
-                        order=args.order, quant=args.quant, quiet=True)
+        report = encode(
+            source,
+            Path(tmp) / "big.btfc",
+            basis="legendre-fourier",
+            order=args.order,
+            quant=args.quant,
+            quiet=True,
+        )
         encode_seconds = time.perf_counter() - t
         peak = _status("VmHWM")
     return {
-        "input_gb": source.raw_bytes() / 1e9, "shape": [args.lights, side, side, channels],
+        "input_gb": source.raw_bytes() / 1e9,
+        "shape": [args.lights, side, side, channels],
         "peak_rss_gb": peak,
-        "peak_rss_scope": "encode only (VmHWM reset before it)" if reset
+        "peak_rss_scope": "encode only (VmHWM reset before it)"
+        if reset
         else "whole process (VmHWM could not be reset)",
         "target_peak_rss_gb": 1.5,
-        "read_seconds": read_seconds, "encode_seconds": encode_seconds,
-        "speedup": read_seconds / encode_seconds, "write_seconds": write_seconds,
-        "psnr_db": report["psnr_db"], "ratio": report["ratio"], "bytes": report["bytes"],
+        "read_seconds": read_seconds,
+        "encode_seconds": encode_seconds,
+        "speedup": read_seconds / encode_seconds,
+        "write_seconds": write_seconds,
+        "psnr_db": report["psnr_db"],
+        "ratio": report["ratio"],
+        "bytes": report["bytes"],
         "tiles": report["tiles"],
     }

@@ -59,13 +59,19 @@ def run_neural(btf, fit_idx: list[int], eval_idx: list[int], options: dict) -> d
     ref = _stored(btf, values[:, :, eval_idx])
     config, tensors = model.state()
     decoder_bytes = sum(t.numel() * t.element_size() for t in tensors.values())
-    return {"psnr_db": psnr(_stored(btf, decoded), ref), "train_seconds": train_s,
-            "train_report_psnr_db": model.report.get("psnr_db"),
-            "pca_init_psnr_db": model.report.get("pca_psnr_db"),
-            "latent_bytes": height * width * 9, "decoder_bytes": decoder_bytes,
-            "config_json_bytes": len(json.dumps(config)),
-            "bytes": height * width * 9 + decoder_bytes, "weights_dtype": config["weights_dtype"],
-            "lights_fitted": len(fit_idx), "lights_evaluated": len(eval_idx)}
+    return {
+        "psnr_db": psnr(_stored(btf, decoded), ref),
+        "train_seconds": train_s,
+        "train_report_psnr_db": model.report.get("psnr_db"),
+        "pca_init_psnr_db": model.report.get("pca_psnr_db"),
+        "latent_bytes": height * width * 9,
+        "decoder_bytes": decoder_bytes,
+        "config_json_bytes": len(json.dumps(config)),
+        "bytes": height * width * 9 + decoder_bytes,
+        "weights_dtype": config["weights_dtype"],
+        "lights_fitted": len(fit_idx),
+        "lights_evaluated": len(eval_idx),
+    }
 
 
 def pca_u8(btf, k: int = 9) -> float:
@@ -90,22 +96,35 @@ def peer_psnr(btf, model_dir: Path) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=DATA / "realrti" / "item3")
-    parser.add_argument("--peer", type=Path,
-                        default=DATA / "realrti_item3_neuralrti_peer" / "model_files")
-    parser.add_argument("--parts", default="fitted,heldout,pca,peer",
-                        help="comma-separated subset of fitted,heldout,pca,peer")
+    parser.add_argument(
+        "--peer", type=Path, default=DATA / "realrti_item3_neuralrti_peer" / "model_files"
+    )
+    parser.add_argument(
+        "--parts",
+        default="fitted,heldout,pca,peer",
+        help="comma-separated subset of fitted,heldout,pca,peer",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--checkpoint-dir", type=Path, default=None,
-                        help="resumable training checkpoints (a subfolder per part)")
+    parser.add_argument(
+        "--checkpoint-dir",
+        type=Path,
+        default=None,
+        help="resumable training checkpoints (a subfolder per part)",
+    )
     parser.add_argument("--json", action="store_true")
 
 
 def run(args: argparse.Namespace) -> dict:
     btf = io.read(args.data)
     parts = set(args.parts.split(","))
-    out: dict = {"data": str(args.data), "loader": "btfcompress.io.read",
-                 "lights": btf.num_lights, "height": btf.height, "width": btf.width,
-                 "threads": torch.get_num_threads()}
+    out: dict = {
+        "data": str(args.data),
+        "loader": "btfcompress.io.read",
+        "lights": btf.num_lights,
+        "height": btf.height,
+        "width": btf.width,
+        "threads": torch.get_num_threads(),
+    }
     all_idx = list(range(btf.num_lights))
     fit_idx, held_idx = heldout_indices(btf.num_lights)
     for name, (fi, ei) in {"fitted": (all_idx, all_idx), "heldout": (fit_idx, held_idx)}.items():

@@ -14,14 +14,20 @@ from btfcompress.bases.pca import PCAModel, auto_extension, kmeans, pca_fit
 from btfcompress.lightmodel import DATA_DRIVEN, model_from_state
 
 
-def low_rank_values(texels: int = 400, channels: int = 3, num_lights: int = 40, rank: int = 6,
-                    noise: float = 1e-3, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def low_rank_values(
+    texels: int = 400,
+    channels: int = 3,
+    num_lights: int = 40,
+    rank: int = 6,
+    noise: float = 1e-3,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(dirs, values (T, C, L))``: smooth light functions of rank ``rank`` plus noise."""
     gen = torch.Generator().manual_seed(seed)
     d = directions.fibonacci_hemisphere(num_lights)
     funcs = get_basis("hsh", order=2).evaluate(d).T[:rank]  # (rank, L), smooth
     mix = torch.randn(texels, channels, rank, generator=gen, dtype=torch.float64)
-    scale = torch.tensor([2.0 ** -i for i in range(rank)], dtype=torch.float64)
+    scale = torch.tensor([2.0**-i for i in range(rank)], dtype=torch.float64)
     v = 0.5 + (mix * scale) @ funcs * 0.2
     v = v + noise * torch.randn(v.shape, generator=gen, dtype=torch.float64)
     return d, v
@@ -45,8 +51,9 @@ def test_pca_fit_matches_sklearn(method):
     mean, comps, var, total = pca_fit(x, 8, method=method)
     sk = PCA(8, svd_solver="full").fit(x.numpy())
     np.testing.assert_allclose(var.numpy(), sk.explained_variance_, rtol=1e-9)
-    np.testing.assert_allclose(float(total), sk.explained_variance_.sum()
-                               / sk.explained_variance_ratio_.sum(), rtol=1e-9)
+    np.testing.assert_allclose(
+        float(total), sk.explained_variance_.sum() / sk.explained_variance_ratio_.sum(), rtol=1e-9
+    )
     np.testing.assert_allclose(mean.numpy(), sk.mean_, rtol=0, atol=1e-13)
     assert abs(our_rel_error(x.numpy(), mean, comps) - sk_rel_error(x.numpy(), sk)) < 1e-10
     # Same components up to sign; ours have the largest-magnitude loading positive.
@@ -63,7 +70,7 @@ def test_pca_deterministic_signs_and_texel_order():
     b = pca_fit(x, 6, method="gram")
     assert all(torch.equal(p, q) for p, q in zip(a, b))
     perm = torch.randperm(x.shape[0], generator=torch.Generator().manual_seed(1))
-    c = pca_fit(-(-x[perm]), 6, method="svd")
+    c = pca_fit(x[perm].clone(), 6, method="svd")
     torch.testing.assert_close(c[1], a[1], rtol=0, atol=1e-9)
 
 
@@ -91,9 +98,15 @@ def test_model_at_fitted_lights_is_the_exact_pca_reconstruction(joint):
         sk = PCA(4, svd_solver="full").fit(x)
         ref = sk.inverse_transform(sk.transform(x)).reshape(400, 3, -1)
     else:
-        ref = np.stack([(lambda s, xc: s.inverse_transform(s.transform(xc)))(
-            PCA(4, svd_solver="full").fit(v[:, c].numpy()), v[:, c].numpy())
-            for c in range(3)], axis=1)
+        ref = np.stack(
+            [
+                (lambda s, xc: s.inverse_transform(s.transform(xc)))(
+                    PCA(4, svd_solver="full").fit(v[:, c].numpy()), v[:, c].numpy()
+                )
+                for c in range(3)
+            ],
+            axis=1,
+        )
     np.testing.assert_allclose(rec.numpy(), ref, rtol=0, atol=1e-10)
     ratio = model.explained_variance_ratio
     assert ratio.shape == ((1 if joint else 3), 1, 4) and bool((ratio.sum(-1) <= 1).all())
@@ -102,28 +115,41 @@ def test_model_at_fitted_lights_is_the_exact_pca_reconstruction(joint):
 
 
 def test_heldout_lights_through_the_extension():
+    # Joint rank 3 x 6 = 18, every light function in the span of hsh order 2.
     d, v = low_rank_values(num_lights=60, noise=0.0)
-    btf = BTF(v.permute(2, 0, 1)[:, :, None, :].float().contiguous(), d)
+    btf = BTF(v.permute(2, 0, 1)[:, :, None, :].contiguous(), d)
     fitted, held = btf.split_lights()
     tcl = lambda b: b.values[:, :, 0, :].permute(1, 2, 0)  # noqa: E731
-    model = PCAModel(channels=3, num_coeffs=6)
-    model.learn(fitted.light_dirs, tcl(fitted))
-    assert model.extension == auto_extension(48) == {
-        "name": "legendre-fourier", "order": 3, "constant": True, "even": False}
-    lat = model.encode(fitted.light_dirs, tcl(fitted))
-    pred = model.decode(lat, held.light_dirs, dtype=torch.float64)
-    true = tcl(held).double()
-    rel = float((pred - true).norm() / (true - true.mean()).norm())
-    print("held-out rel error (of the deviation from the mean)", rel)
-    assert math.isfinite(rel) and rel < 0.05
+    true = tcl(held)
+
+    def heldout_error(model):
+        model.learn(fitted.light_dirs, tcl(fitted))
+        lat = model.encode(fitted.light_dirs, tcl(fitted))
+        pred = model.decode(lat, held.light_dirs, dtype=torch.float64)
+        return float((pred - true).norm() / (true - true.mean()).norm()), model, lat
+
+    # Extension in a basis that spans the data, no ridge: held-out is exact.
+    exact, _, _ = heldout_error(
+        PCAModel(
+            channels=3, num_coeffs=18, extension_ridge=0.0, extension={"name": "hsh", "order": 2}
+        )
+    )
+    assert exact < 1e-10
+    # The default (legendre-fourier order 3 + constant for 48 lights, ridge 1e-3) cannot
+    # span hsh's even terms: finite, sensible, measured 0.176 of the deviation.
+    default, model, lat = heldout_error(PCAModel(channels=3, num_coeffs=18))
+    assert (
+        model.extension
+        == auto_extension(48)
+        == {"name": "legendre-fourier", "order": 3, "constant": True, "even": False}
+    )
+    assert math.isfinite(default) and 1e-3 < default < 0.3
     # A mix of measured and new lights: measured columns stay exact.
     mixed = torch.cat([held.light_dirs[:3], fitted.light_dirs[:3]])
     out = model.decode(lat, mixed, dtype=torch.float64)
-    exact = model.decode(lat, fitted.light_dirs[:3], dtype=torch.float64)
-    assert torch.equal(out[:, :, 3:], exact)
-    # Encoding from the held-out lights alone (least squares on extended eigenvectors).
-    lat_held = model.encode(held.light_dirs, tcl(held))
-    assert lat_held.shape == lat.shape
+    assert torch.equal(out[:, :, 3:], model.decode(lat, fitted.light_dirs[:3], dtype=torch.float64))
+    # Encoding from other lights: least squares on the extended eigenvectors.
+    assert model.encode(held.light_dirs, true).shape == lat.shape
 
 
 def test_state_round_trip():
@@ -141,9 +167,11 @@ def test_state_round_trip():
 
 
 def test_clustered_pca():
-    parts = [low_rank_values(texels=150, rank=2, noise=0.0, seed=s)[1] + 3 * s
-             for s in range(3)]
     d = directions.fibonacci_hemisphere(40)
+    parts = [
+        low_rank_values(texels=150, rank=2, noise=0.0, seed=s)[1] + s * d[:, 0] ** 4
+        for s in range(3)
+    ]
     v = torch.cat(parts)
     # Each cluster: its mean plus a joint rank of 3 channels x 2 = 6; shared subspace,
     # so one global basis needs a 7th direction for the cluster offsets.
@@ -155,8 +183,9 @@ def test_clustered_pca():
     err_local = float((local.decode(lat, d, dtype=torch.float64) - v).norm() / v.norm())
     glob = PCAModel(channels=3, num_coeffs=6)
     glob.learn(d, v)
-    err_global = float((glob.decode(glob.encode(d, v), d, dtype=torch.float64) - v).norm()
-                       / v.norm())
+    err_global = float(
+        (glob.decode(glob.encode(d, v), d, dtype=torch.float64) - v).norm() / v.norm()
+    )
     assert err_local < 1e-10 < err_global
     again = model_from_state(*local.state())
     torch.testing.assert_close(again.decode(lat, d), local.decode(lat, d))

@@ -19,8 +19,13 @@ from btfcompress.bases.legendre import assoc_legendre_table
 from btfcompress.bases.ptm import PTMLRGBModel, build_ptm_lrgb
 from btfcompress.lightmodel import DATA_DRIVEN, BasisModel, model_from_state
 
-PEERS = [("ptm", {}), ("sh", {"order": 3}), ("hsh", {"order": 3}), ("sh", {"order": 0}),
-         ("hsh", {"order": 6})]
+PEERS = [
+    ("ptm", {}),
+    ("sh", {"order": 3}),
+    ("hsh", {"order": 3}),
+    ("sh", {"order": 0}),
+    ("hsh", {"order": 6}),
+]
 IDS = [f"{n}-{o.get('order', '')}" for n, o in PEERS]
 
 
@@ -47,6 +52,7 @@ def full_sphere_quadrature(n: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 # -- associated Legendre --------------------------------------------------------
+
 
 def test_assoc_legendre_matches_scipy_to_degree_60():
     x = torch.linspace(-1, 1, 301, dtype=torch.float64)
@@ -85,12 +91,15 @@ def test_assoc_legendre_float32_normalized_high_degree():
 
 # -- analytic values -----------------------------------------------------------
 
+
 def test_ptm_values_and_order():
     b = get_basis("ptm")
     assert b.labels == ["1", "u", "v", "uu", "uv", "vv"] and b.num_coeffs == 6
+    assert b == get_basis("ptm", order=2)
     d = torch.tensor([[0.0, 0.0, 2.0], [3.0, 4.0, 0.0]], dtype=torch.float64)  # not unit
-    expected = torch.tensor([[1, 0, 0, 0, 0, 0], [1, 0.6, 0.8, 0.36, 0.48, 0.64]],
-                            dtype=torch.float64)
+    expected = torch.tensor(
+        [[1, 0, 0, 0, 0, 0], [1, 0.6, 0.8, 0.36, 0.48, 0.64]], dtype=torch.float64
+    )
     torch.testing.assert_close(b.evaluate(d), expected, rtol=0, atol=1e-15)
 
 
@@ -100,10 +109,20 @@ def test_sh_analytic_low_order():
     x, y, z = d.unbind(1)
     c0, c1 = 0.5 / math.sqrt(math.pi), math.sqrt(3 / (4 * math.pi))
     c2 = 0.5 * math.sqrt(15 / math.pi)
-    expected = torch.stack([
-        torch.full_like(x, c0), c1 * y, c1 * z, c1 * x,
-        c2 * x * y, c2 * y * z, 0.25 * math.sqrt(5 / math.pi) * (3 * z * z - 1),
-        c2 * x * z, 0.5 * c2 * (x * x - y * y)], dim=1)
+    expected = torch.stack(
+        [
+            torch.full_like(x, c0),
+            c1 * y,
+            c1 * z,
+            c1 * x,
+            c2 * x * y,
+            c2 * y * z,
+            0.25 * math.sqrt(5 / math.pi) * (3 * z * z - 1),
+            c2 * x * z,
+            0.5 * c2 * (x * x - y * y),
+        ],
+        dim=1,
+    )
     torch.testing.assert_close(b.evaluate(d), expected, rtol=0, atol=1e-14)
     assert b.labels[:4] == [(0, 0), (1, -1), (1, 0), (1, 1)]
 
@@ -116,8 +135,15 @@ def test_hsh_analytic_low_order():
     s = torch.sqrt(1 - u * u)
     k0, k1 = 1 / math.sqrt(2 * math.pi), math.sqrt(3 / (2 * math.pi))
     k11 = math.sqrt(3 / (4 * math.pi))  # sqrt(3 * 0! / (2 pi 2!))
-    expected = torch.stack([torch.full_like(u, k0), math.sqrt(2) * k11 * s * torch.sin(phi),
-                            k1 * u, math.sqrt(2) * k11 * s * torch.cos(phi)], dim=1)
+    expected = torch.stack(
+        [
+            torch.full_like(u, k0),
+            math.sqrt(2) * k11 * s * torch.sin(phi),
+            k1 * u,
+            math.sqrt(2) * k11 * s * torch.cos(phi),
+        ],
+        dim=1,
+    )
     torch.testing.assert_close(b.evaluate(d), expected, rtol=0, atol=1e-14)
 
 
@@ -145,23 +171,29 @@ def test_hsh_matches_scipy_lpmv_formula():
     for l in range(order + 1):
         for m in range(-l, l + 1):
             am = abs(m)
-            k = math.sqrt((2 * l + 1) * math.factorial(l - am)
-                          / (2 * math.pi * math.factorial(l + am)))
-            az = (math.sqrt(2) * np.cos(m * phi) if m > 0 else
-                  math.sqrt(2) * np.sin(am * phi) if m < 0 else np.ones_like(phi))
+            k = math.sqrt(
+                (2 * l + 1) * math.factorial(l - am) / (2 * math.pi * math.factorial(l + am))
+            )
+            az = (
+                math.sqrt(2) * np.cos(m * phi)
+                if m > 0
+                else math.sqrt(2) * np.sin(am * phi)
+                if m < 0
+                else np.ones_like(phi)
+            )
             cols.append(k * lpmv_no_cs(am, l, u) * az)
     np.testing.assert_allclose(ours, np.stack(cols, axis=1), rtol=0, atol=1e-11)
 
 
 # -- orthonormality ------------------------------------------------------------
 
+
 @pytest.mark.parametrize("order", [0, 3, 8])
 def test_hsh_orthonormal_on_hemisphere(order):
     d, w = directions.gauss_hemisphere(order + 4)
     a = get_basis("hsh", order=order).evaluate(d)
     gram = a.T @ (w[:, None] * a)
-    torch.testing.assert_close(gram, torch.eye(a.shape[1], dtype=torch.float64),
-                               rtol=0, atol=1e-12)
+    torch.testing.assert_close(gram, torch.eye(a.shape[1], dtype=torch.float64), rtol=0, atol=1e-12)
 
 
 def test_sh_orthonormal_on_sphere_not_on_hemisphere():
@@ -178,6 +210,7 @@ def test_sh_orthonormal_on_sphere_not_on_hemisphere():
 
 
 # -- extremes, dtype, gradients, config ----------------------------------------
+
 
 @pytest.mark.parametrize(("name", "opts"), PEERS, ids=IDS)
 def test_extremes(name, opts):
@@ -234,12 +267,14 @@ def test_bad_options():
         with pytest.raises(BtfError, match="order"):
             get_basis(name, order=-1)
     with pytest.raises(BtfError, match="ptm"):
-        get_basis("ptm", order=2)
+        get_basis("ptm", order=-1)
+    assert get_basis("ptm", order=3).labels[6:] == ["uuu", "uuv", "uvv", "vvv"]
     with pytest.raises(BtfError, match="dirs"):
         get_basis("hsh").evaluate(torch.zeros(3, 2))
 
 
 # -- LRGB PTM ------------------------------------------------------------------
+
 
 def test_ptm_lrgb_exact_for_separable_data_and_state():
     d = directions.fibonacci_hemisphere(40)
@@ -266,13 +301,16 @@ def test_ptm_lrgb_exact_for_separable_data_and_state():
 
 # -- held-out lights -----------------------------------------------------------
 
+
 def simulated_btf(num_lights: int = 60, texels: int = 24) -> BTF:
     """Smooth texel functions ``albedo * (1 + n.d)^2 / 4`` of the light direction, RGB."""
     gen = torch.Generator().manual_seed(5)
     d = directions.fibonacci_hemisphere(num_lights)
     normals = torch.nn.functional.normalize(
         torch.randn(texels, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.3, 0.3, 1])
-        + torch.tensor([0, 0, 1.0]), dim=1)
+        + torch.tensor([0, 0, 1.0]),
+        dim=1,
+    )
     albedo = 0.2 + 0.6 * torch.rand(texels, 3, generator=gen, dtype=torch.float64)
     shading = (1 + normals @ d.T).square() / 4  # (T, L)
     v = albedo[:, :, None] * shading[:, None, :]  # (T, C, L)
@@ -283,13 +321,17 @@ def rel_error(pred: torch.Tensor, true: torch.Tensor) -> float:
     return float((pred.double() - true.double()).norm() / true.double().norm())
 
 
-@pytest.mark.parametrize(("model", "limit"), [
-    (BasisModel(get_basis("ptm"), [6, 6, 6]), 0.1),
-    (BasisModel(get_basis("sh", order=2), [9, 9, 9]), 0.1),
-    (BasisModel(get_basis("hsh", order=2), [9, 4, 4]), 0.1),
-    (BasisModel(get_basis("legendre-fourier", order=2, constant=True), [10] * 3), 0.2),
-    (PTMLRGBModel(channels=3), 0.1),
-], ids=["ptm", "sh2", "hsh2", "lf2c", "ptm-lrgb"])
+@pytest.mark.parametrize(
+    ("model", "limit"),
+    [
+        (BasisModel(get_basis("ptm"), [6, 6, 6]), 0.1),
+        (BasisModel(get_basis("sh", order=2), [9, 9, 9]), 0.1),
+        (BasisModel(get_basis("hsh", order=2), [9, 4, 4]), 0.1),
+        (BasisModel(get_basis("legendre-fourier", order=2, constant=True), [10] * 3), 0.2),
+        (PTMLRGBModel(channels=3), 0.1),
+    ],
+    ids=["ptm", "sh2", "hsh2", "lf2c", "ptm-lrgb"],
+)
 def test_heldout_lights(model, limit):
     fitted, held = simulated_btf().split_lights(every=5, offset=2)
     assert held.metadata["light_indices"][:2] == [2, 7]

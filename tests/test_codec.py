@@ -15,12 +15,19 @@ from btfcompress.fit import fit as lsq_fit
 from btfcompress.io import open_stack, write_native
 from btfcompress.lightmodel import DATA_DRIVEN, BasisModel, LightModel
 
-
 # ----------------------------------------------------------------- stages on their own
 
 
-def lf_stack(*, height: int = 12, width: int = 10, lights: int = 40, order: int = 2,
-             channels: int = 3, seed: int = 0, noise: float = 0.0) -> tuple[BTF, torch.Tensor]:
+def lf_stack(
+    *,
+    height: int = 12,
+    width: int = 10,
+    lights: int = 40,
+    order: int = 2,
+    channels: int = 3,
+    seed: int = 0,
+    noise: float = 0.0,
+) -> tuple[BTF, torch.Tensor]:
     """A stack generated exactly by legendre-fourier ``order`` coefficients, smooth in space.
 
     Returns the BTF and the true coefficients ``(H, W, C, K)`` float64.
@@ -41,15 +48,16 @@ def lf_stack(*, height: int = 12, width: int = 10, lights: int = 40, order: int 
     return btf, coeffs
 
 
-
 @pytest.mark.parametrize("mode", COLOR_MODES)
 def test_color_stage_round_trip_and_linear(mode):
     x = torch.rand(50, 3, dtype=torch.float64)
     y = codec.color_forward(x, mode)
     torch.testing.assert_close(codec.color_inverse(y, mode), x)
     # linear (no offset): black maps to zero, scaling commutes
-    torch.testing.assert_close(codec.color_forward(torch.zeros(1, 3, dtype=torch.float64), mode),
-                               torch.zeros(1, 3, dtype=torch.float64))
+    torch.testing.assert_close(
+        codec.color_forward(torch.zeros(1, 3, dtype=torch.float64), mode),
+        torch.zeros(1, 3, dtype=torch.float64),
+    )
     torch.testing.assert_close(codec.color_forward(2 * x, mode), 2 * y)
 
 
@@ -62,8 +70,9 @@ def test_project_matches_float64_fit_per_channel():
     basis = get_basis("legendre-fourier", order=3)
     for c, (o, k) in enumerate(zip(model.offsets, model.counts)):
         ref = lsq_fit(basis if k == 16 else _first(basis, k), btf.light_dirs, texels[:, :, c])
-        torch.testing.assert_close(planes[o:o + k].permute(1, 2, 0).to(torch.float64), ref,
-                                   atol=2e-6, rtol=1e-5)
+        torch.testing.assert_close(
+            planes[o : o + k].permute(1, 2, 0).to(torch.float64), ref, atol=2e-6, rtol=1e-5
+        )
 
 
 def _first(basis, k):
@@ -107,9 +116,12 @@ def test_generic_path_equals_fast_path():
     slow = codec.project(_Wrapped(model), btf.light_dirs, btf.values)
     torch.testing.assert_close(slow, fast, atol=1e-5, rtol=1e-5)
     dirs = btf.light_dirs[:7]
-    torch.testing.assert_close(codec.reconstruct_planes(_Wrapped(model), fast, dirs, "ycocg"),
-                               codec.reconstruct_planes(model, fast, dirs, "ycocg"),
-                               atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        codec.reconstruct_planes(_Wrapped(model), fast, dirs, "ycocg"),
+        codec.reconstruct_planes(model, fast, dirs, "ycocg"),
+        atol=1e-5,
+        rtol=1e-5,
+    )
 
 
 def test_nested_coeffs_choose_smallest_order():
@@ -144,8 +156,9 @@ def test_spatial_pca_full_rank_is_exact_and_deterministic():
     torch.testing.assert_close(pca.components, again.components, atol=1e-5, rtol=0)
     scores = pca.forward(planes)
     assert scores.shape == (20, 6, 8)
-    torch.testing.assert_close(pca.inverse(scores, planes=5, height=12, width=16), planes,
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        pca.inverse(scores, planes=5, height=12, width=16), planes, atol=1e-4, rtol=0
+    )
     eye = pca.components @ pca.components.T
     torch.testing.assert_close(eye, torch.eye(20), atol=1e-5, rtol=0)
     low = codec.SpatialPCA.learn(patches, block=2, energy=0.5)
@@ -159,8 +172,10 @@ def test_quantizer_round_trip_within_bound(mode):
     low, high = x.amin(1).double(), x.amax(1).double()
     qz = codec.PlaneQuantizer.from_range(mode, low, high)
     stored = qz.quantize(x)
-    assert stored.dtype == {"f32": np.float32, "f16": np.float16, "u16": np.uint16,
-                            "u8": np.uint8}[mode]
+    assert (
+        stored.dtype
+        == {"f32": np.float32, "f16": np.float16, "u16": np.uint16, "u8": np.uint8}[mode]
+    )
     err = (qz.dequantize(stored).double() - x.double()).abs().amax(1)
     bound = qz.half_steps(low, high)
     assert bool((err <= bound * (1 + 1e-6) + 1e-7 * x.abs().amax(1).double()).all())
@@ -182,16 +197,24 @@ def test_f16_overflow_is_refused():
 
 def _decode_unquantised(btf, model, color, dirs=None):
     planes = codec.project(model, btf.light_dirs, codec.color_forward(btf.values, color))
-    return codec.reconstruct_planes(model, planes, btf.light_dirs if dirs is None else dirs,
-                                    color)
+    return codec.reconstruct_planes(model, planes, btf.light_dirs if dirs is None else dirs, color)
 
 
 @pytest.mark.parametrize("quant", codec.QUANT_MODES)
 def test_encode_decode_every_quant_within_bound(tmp_path, quant):
     btf, _ = lf_stack(order=3, noise=0.01)
     out = tmp_path / f"x_{quant}.btfc"
-    report = codec.encode(btf, out, basis="legendre-fourier", order=3, quant=quant,
-                          color="ycbcr", chroma_coeffs=9, tile_rows=5, quiet=True)
+    report = codec.encode(
+        btf,
+        out,
+        basis="legendre-fourier",
+        order=3,
+        quant=quant,
+        color="ycbcr",
+        chroma_coeffs=9,
+        tile_rows=5,
+        quiet=True,
+    )
     assert report["bytes"] == out.stat().st_size
     assert report["ratio"] == pytest.approx(btf.raw_bytes() / out.stat().st_size)
     assert report["tiles"] == 3 and report["num_coeffs"] == 16 + 9 + 9
@@ -206,21 +229,39 @@ def test_encode_decode_every_quant_within_bound(tmp_path, quant):
     if quant == "u8":
         assert float(bound.max()) > 1e-3  # a real (non-vacuous) bound
     # encode's psnr_db is the metric of the decoded stack
-    assert report["psnr_db"] == pytest.approx(metrics.compare(btf, decoded.values)["psnr_db"],
-                                              rel=1e-6)
+    assert report["psnr_db"] == pytest.approx(
+        metrics.compare(btf, decoded.values)["psnr_db"], rel=1e-6
+    )
 
 
 def test_spatial_pca_stage_within_bound(tmp_path):
     btf, _ = lf_stack(order=2, height=24, width=24)
     out = tmp_path / "s.btfc"
-    full = codec.encode(btf, out, basis="legendre-fourier", order=2, quant="u8",
-                        spatial_rank=27 * 4, spatial_block=2, tile_rows=6, quiet=True)
+    full = codec.encode(
+        btf,
+        out,
+        basis="legendre-fourier",
+        order=2,
+        quant="u8",
+        spatial_rank=27 * 4,
+        spatial_block=2,
+        tile_rows=6,
+        quiet=True,
+    )
     assert full["spatial_rank"] == 108 and full["spatial_energy"] == pytest.approx(1.0)
     stack = codec.open_compressed(out)
     err = (stack.decode().values - btf.values).abs().amax(dim=(1, 2))
     assert bool((err <= codec.quantization_bound(stack).to(torch.float32) + 2e-5).all())
-    low = codec.encode(btf, tmp_path / "t.btfc", basis="legendre-fourier", order=2,
-                       quant="u8", spatial_energy=0.99, spatial_block=2, quiet=True)
+    low = codec.encode(
+        btf,
+        tmp_path / "t.btfc",
+        basis="legendre-fourier",
+        order=2,
+        quant="u8",
+        spatial_energy=0.99,
+        spatial_block=2,
+        quiet=True,
+    )
     assert low["spatial_rank"] < 108 and low["bytes"] < full["bytes"]
 
 
@@ -228,8 +269,17 @@ def test_spatial_pca_stage_within_bound(tmp_path):
 def test_region_decode_equals_crop(tmp_path, spatial):
     btf, _ = lf_stack(order=2, height=23, width=9, noise=0.01)
     out = tmp_path / "r.btfc"
-    codec.encode(btf, out, basis="legendre-fourier", order=2, quant="u8", tile_rows=4,
-                 spatial_rank=spatial, spatial_block=2, quiet=True)
+    codec.encode(
+        btf,
+        out,
+        basis="legendre-fourier",
+        order=2,
+        quant="u8",
+        tile_rows=4,
+        spatial_rank=spatial,
+        spatial_block=2,
+        quiet=True,
+    )
     stack = codec.open_compressed(out)
     full = stack.decode().values
     for region in [(5, 14, 2, 7), (0, 23, 0, 9), (22, 23, 8, 9), (3, 4, 0, 9)]:
@@ -251,7 +301,7 @@ def test_relight_at_fitted_light_equals_reconstruction(tmp_path):
     stack = codec.open_compressed(out)
     full = stack.decode().values
     for i in (0, 17, 39):
-        one = stack.decode(btf.light_dirs[i:i + 1]).values
+        one = stack.decode(btf.light_dirs[i : i + 1]).values
         torch.testing.assert_close(one[0], full[i], atol=1e-6, rtol=0)
     new = stack.decode(torch.tensor([[0.1, 0.2, 0.9], [0.0, 0.0, 1.0]]))
     assert new.values.shape == (2, 12, 10, 3) and new.num_lights == 2
@@ -261,13 +311,16 @@ def test_streaming_source_equals_in_memory(tmp_path):
     btf, _ = lf_stack(order=2, height=20, width=8, noise=0.01)
     write_native(btf, tmp_path / "s.btfd")
     source = open_stack(tmp_path / "s.btfd")
-    a = codec.encode(source, tmp_path / "a.btfc", basis="legendre-fourier", order=2,
-                     tile_rows=3, quiet=True)
-    b = codec.encode(btf, tmp_path / "b.btfc", basis="legendre-fourier", order=2, tile_rows=3,
-                     quiet=True)
+    a = codec.encode(
+        source, tmp_path / "a.btfc", basis="legendre-fourier", order=2, tile_rows=3, quiet=True
+    )
+    b = codec.encode(
+        btf, tmp_path / "b.btfc", basis="legendre-fourier", order=2, tile_rows=3, quiet=True
+    )
     assert a["psnr_db"] == pytest.approx(b["psnr_db"])
-    torch.testing.assert_close(codec.decode(tmp_path / "a.btfc").values,
-                               codec.decode(tmp_path / "b.btfc").values)
+    torch.testing.assert_close(
+        codec.decode(tmp_path / "a.btfc").values, codec.decode(tmp_path / "b.btfc").values
+    )
 
 
 def test_encode_errors_leave_nothing(tmp_path):
@@ -278,13 +331,13 @@ def test_encode_errors_leave_nothing(tmp_path):
     bad = btf.values.clone()
     bad[3, 4, 5, 1] = float("nan")
     with pytest.raises(BtfError, match="non-finite"):
-        codec.encode(BTF(bad, btf.light_dirs), out, basis="legendre-fourier", order=2,
-                     quiet=True)
+        codec.encode(BTF(bad, btf.light_dirs), out, basis="legendre-fourier", order=2, quiet=True)
     with pytest.raises(BtfError, match="unknown basis"):
         codec.encode(btf, out, basis="nope", order=2, quiet=True)
     with pytest.raises(BtfError, match="does not exist"):
-        codec.encode(btf, tmp_path / "missing" / "e.btfc", basis="legendre-fourier", order=2,
-                     quiet=True)
+        codec.encode(
+            btf, tmp_path / "missing" / "e.btfc", basis="legendre-fourier", order=2, quiet=True
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -295,16 +348,18 @@ def test_data_driven_models_through_the_codec(tmp_path, name):
     btf, _ = lf_stack(order=2, noise=0.01)
     out = tmp_path / "d.btfc"
     try:
-        report = codec.encode(btf, out, basis=name, coeffs=9 if name == "ptm-lrgb" else 6,
-                              quant="u8", quiet=True)
+        report = codec.encode(
+            btf, out, basis=name, coeffs=9 if name == "ptm-lrgb" else 6, quant="u8", quiet=True
+        )
     except BtfError as exc:
         pytest.skip(f"{name}: {exc}")
     stack = codec.open_compressed(out)
     assert not isinstance(stack.model, BasisModel) or name == "ptm-lrgb"
     decoded = stack.decode()
     assert decoded.values.shape == btf.values.shape
-    assert report["psnr_db"] == pytest.approx(metrics.compare(btf, decoded.values)["psnr_db"],
-                                              rel=1e-6)
+    assert report["psnr_db"] == pytest.approx(
+        metrics.compare(btf, decoded.values)["psnr_db"], rel=1e-6
+    )
 
 
 def test_real_capture(shared_data, tmp_path):
@@ -316,8 +371,9 @@ def test_real_capture(shared_data, tmp_path):
     except BtfError as exc:
         pytest.skip(f"no reader for loewenkopf_rti yet: {exc}")
     source = open_stack(path)
-    report = codec.encode(source, tmp_path / "lk.btfc", basis="legendre-fourier", order=2,
-                          quant="u8", quiet=True)
+    report = codec.encode(
+        source, tmp_path / "lk.btfc", basis="legendre-fourier", order=2, quant="u8", quiet=True
+    )
     # DESIGN.md section 7: plain least squares, order 2, fitted lights, 26.51 dB (float)
     assert 25.5 < report["psnr_db"] < 26.7
     assert report["ratio"] > 8

@@ -9,15 +9,23 @@ import zlib
 import numpy as np
 import pytest
 
-from btfcompress.container import (MAGIC, TRAILER, VERSION, ContainerReader, ContainerWriter,
-                                   describe)
+from btfcompress.container import (
+    MAGIC,
+    TRAILER,
+    VERSION,
+    ContainerReader,
+    ContainerWriter,
+    describe,
+)
 from btfcompress.errors import BtfError
 
 
 def _write(path, **meta):
-    arrays = {"a": np.arange(1000, dtype=np.uint8).reshape(10, 100),
-              "b": np.linspace(-1, 1, 35, dtype=np.float32).reshape(5, 7),
-              "c": np.array([1.5, -2.25], dtype=np.float64)}
+    arrays = {
+        "a": np.arange(1000, dtype=np.uint8).reshape(10, 100),
+        "b": np.linspace(-1, 1, 35, dtype=np.float32).reshape(5, 7),
+        "c": np.array([1.5, -2.25], dtype=np.float64),
+    }
     with ContainerWriter(path) as w:
         for name, arr in arrays.items():
             w.add(name, arr, compress=name != "c")
@@ -40,7 +48,7 @@ def test_round_trip_every_dtype(tmp_path):
 
 
 def _header_span(data: bytes):
-    offset, length, _, _ = TRAILER.unpack(data[-TRAILER.size:])
+    offset, length, _, _ = TRAILER.unpack(data[-TRAILER.size :])
     return offset, length
 
 
@@ -82,11 +90,12 @@ def test_newer_version_is_refused(tmp_path):
     _write(p)
     data = p.read_bytes()
     offset, length = _header_span(data)
-    header = json.loads(data[offset:offset + length])
+    header = json.loads(data[offset : offset + length])
     header["version"] = VERSION + 1
     blob = json.dumps(header).encode()
-    p.write_bytes(data[:offset] + blob
-                  + struct.pack("<QQI4s", offset, len(blob), zlib.crc32(blob), b"BTFE"))
+    p.write_bytes(
+        data[:offset] + blob + struct.pack("<QQI4s", offset, len(blob), zlib.crc32(blob), b"BTFE")
+    )
     with pytest.raises(BtfError, match="newer"):
         ContainerReader(p)
 

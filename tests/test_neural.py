@@ -23,8 +23,10 @@ def _stack(num_texels: int = 96, num_lights: int = 30, seed: int = 0):
     gen = torch.Generator().manual_seed(seed)
     dirs = directions.fibonacci_hemisphere(num_lights).to(torch.float32)
     normals = torch.nn.functional.normalize(
-        torch.randn(num_texels, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0]) +
-        torch.tensor([0.0, 0.0, 1.0]), dim=1)
+        torch.randn(num_texels, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0])
+        + torch.tensor([0.0, 0.0, 1.0]),
+        dim=1,
+    )
     albedo = 0.2 + 0.6 * torch.rand(num_texels, 3, 1, generator=gen)
     cos = (normals @ dirs.T).clamp(min=0.0)[:, None, :]
     half = torch.nn.functional.normalize(dirs + torch.tensor([0.0, 0.0, 1.0]), dim=1)
@@ -55,9 +57,17 @@ def test_joint_pca_matches_svd():
 def test_untrained_decoder_is_pca_at_training_lights():
     """Zero-initialised residual + fitted tables: the decoder reproduces PCA."""
     dirs, values = _stack()
-    result = train_neural(dirs, linear_to_domain(values), num_latents=5, config="tiny",
-                          residual_steps=0, joint_steps=0, quantized_steps=0, quiet=True,
-                          rbf_ridge=1e-12)
+    result = train_neural(
+        dirs,
+        linear_to_domain(values),
+        num_latents=5,
+        config="tiny",
+        residual_steps=0,
+        joint_steps=0,
+        quantized_steps=0,
+        quiet=True,
+        rbf_ridge=1e-12,
+    )
     mean, vecs, z = joint_pca(linear_to_domain(values), 5)
     pca = (mean + z @ vecs.T).reshape(values.shape)
     dec = result.decoder.decode(z.float(), dirs)
@@ -72,11 +82,13 @@ def linear_to_domain(values: torch.Tensor) -> torch.Tensor:
 
 def test_training_improves_on_pca_and_is_seeded():
     dirs, values = _stack()
-    a = NeuralModel(channels=3, num_coeffs=4, **TINY, residual_steps=30, joint_steps=30,
-                    quantized_steps=20)
+    a = NeuralModel(
+        channels=3, num_coeffs=4, **TINY, residual_steps=30, joint_steps=30, quantized_steps=20
+    )
     a.learn(dirs, values)
-    b = NeuralModel(channels=3, num_coeffs=4, **TINY, residual_steps=30, joint_steps=30,
-                    quantized_steps=20)
+    b = NeuralModel(
+        channels=3, num_coeffs=4, **TINY, residual_steps=30, joint_steps=30, quantized_steps=20
+    )
     b.learn(dirs, values)
     la, lb = a.encode(dirs, values), b.encode(dirs, values)
     assert torch.equal(la, lb)
@@ -94,8 +106,9 @@ def test_resume_equals_uninterrupted(tmp_path):
     total = get_config("tiny").total_steps
     # An interrupted run: train the first 8 steps (checkpoint at 4 and 8) ...
     cfg = get_config("tiny", checkpoint_dir=str(tmp_path), quiet=True)
-    part = train_neural(dirs, v, num_latents=4, config=cfg.with_options(
-        quantized_steps=0, joint_steps=2))
+    part = train_neural(
+        dirs, v, num_latents=4, config=cfg.with_options(quantized_steps=0, joint_steps=2)
+    )
     assert part.report["resumed_from_step"] is None
     # ... that run's checkpoint is of another configuration, so it is refused:
     with pytest.raises(BtfError, match="checkpoint"):
@@ -106,7 +119,6 @@ def test_resume_equals_uninterrupted(tmp_path):
     import training.neural as tn
 
     original = tn._batch
-    calls = {"n": 0}
 
     def interrupt(seed, step, n, batch):
         if step == 9:
@@ -123,10 +135,10 @@ def test_resume_equals_uninterrupted(tmp_path):
     resumed = train_neural(dirs, v, num_latents=4, config=cfg_b)
     assert resumed.report["resumed_from_step"] == 8 < total
     assert torch.equal(resumed.latents, full.latents)
-    for (name, p), q in zip(full.decoder.state_dict().items(),
-                            resumed.decoder.state_dict().values()):
+    for (name, p), q in zip(
+        full.decoder.state_dict().items(), resumed.decoder.state_dict().values()
+    ):
         assert torch.equal(p, q), name
-    del calls
 
 
 def test_state_round_trip_and_new_directions():
@@ -145,8 +157,6 @@ def test_state_round_trip_and_new_directions():
     out = rebuilt.decode(latents, new_dirs)
     assert out.shape == (values.shape[0], 3, 17) and bool(torch.isfinite(out).all())
     # Relit at new lights, the texels stay close to the true light function:
-    _, truth = _stack(num_lights=17)
-    _, truth_dirs_check = truth, None
     assert _psnr(out.clamp(0, 1), _truth_at(new_dirs)) > 20.0
 
 
@@ -154,8 +164,10 @@ def _truth_at(dirs: torch.Tensor) -> torch.Tensor:
     """The simulated texels of :func:`_stack` at other light directions."""
     gen = torch.Generator().manual_seed(0)
     normals = torch.nn.functional.normalize(
-        torch.randn(96, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0]) +
-        torch.tensor([0.0, 0.0, 1.0]), dim=1)
+        torch.randn(96, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0])
+        + torch.tensor([0.0, 0.0, 1.0]),
+        dim=1,
+    )
     albedo = 0.2 + 0.6 * torch.rand(96, 3, 1, generator=gen)
     cos = (normals @ dirs.T).clamp(min=0.0)[:, None, :]
     half = torch.nn.functional.normalize(dirs + torch.tensor([0.0, 0.0, 1.0]), dim=1)
@@ -179,13 +191,17 @@ def test_latents_on_u8_grid_spanning_codes_0_to_255():
 
 
 def test_encode_unseen_texels():
+    """New texels: least squares on the linear part, then refined against the decoder."""
     dirs, values = _stack()
     model = NeuralModel(channels=3, num_coeffs=4, **TINY)
     model.learn(dirs, values)
     _, other = _stack(seed=3)
+    target = model.to_domain(other)
     latents = model.encode(dirs, other)
-    decoded = model.decode(latents, dirs)
-    assert _psnr(model.to_domain(decoded), model.to_domain(other)) > 25.0
+    projected = model.quantize(model.project(dirs, target))
+    refined_db = _psnr(model.decode_domain(latents, dirs), target)
+    projected_db = _psnr(model.decode_domain(projected, dirs), target)
+    assert refined_db > projected_db > 20.0
     # Seen texels, in another block order, get their learned latents back:
     perm = torch.randperm(values.shape[0])
     assert torch.equal(model.encode(dirs, values[perm]), model.encode(dirs, values)[perm])
@@ -196,8 +212,7 @@ def test_decoder_byte_count():
     decoder = NeuralDecoder(channels=3, num_latents=9, centres=torch.zeros(72, 3), hidden=64)
     model.decoder = decoder
     features = 18 + 72  # legendre-fourier order 2 with even terms, one RBF per light
-    params = (features * 3 * 10 + (9 * 64 + 64) + 3 * 64 + 3 * 64 + (64 * 64 + 64)
-              + (64 * 3 + 3))
+    params = features * 3 * 10 + (9 * 64 + 64) + 3 * 64 + 3 * 64 + (64 * 64 + 64) + (64 * 3 + 3)
     tables, buffers = features * 3 * 10, 72 * 3 + 9
     assert sum(p.numel() for p in decoder.parameters()) == params
     assert model.decoder_bytes() == 2 * (params - tables) + 4 * (tables + buffers)

@@ -56,29 +56,47 @@ class NeuralTrainConfig:
         known = {f.name for f in fields(self)}
         unknown = sorted(set(options) - known)
         if unknown:
-            raise BtfError(f"neural training options: unknown {', '.join(unknown)}; "
-                           f"expected some of: {', '.join(sorted(known))}")
+            raise BtfError(
+                f"neural training options: unknown {', '.join(unknown)}; "
+                f"expected some of: {', '.join(sorted(known))}"
+            )
         return replace(self, **options)
 
     def identity(self) -> dict[str, Any]:
         """The fields that decide the result (what a checkpoint must match)."""
-        skip = {"checkpoint_dir", "checkpoint_every", "log_every", "quiet", "threads",
-                "encode_steps"}
+        skip = {
+            "checkpoint_dir",
+            "checkpoint_every",
+            "log_every",
+            "quiet",
+            "threads",
+            "encode_steps",
+        }
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
 #: Named configurations: ``"default"`` for real captures, ``"tiny"`` for tests.
 CONFIGS: dict[str, NeuralTrainConfig] = {
     "default": NeuralTrainConfig(),
-    "tiny": NeuralTrainConfig(hidden=16, batch_texels=32, residual_steps=6, joint_steps=6,
-                              quantized_steps=4, checkpoint_every=4, log_every=2,
-                              encode_steps=5),
+    "tiny": NeuralTrainConfig(
+        hidden=16,
+        batch_texels=32,
+        residual_steps=6,
+        joint_steps=6,
+        quantized_steps=4,
+        checkpoint_every=4,
+        log_every=2,
+        encode_steps=5,
+        threads=1,
+    ),
 }
 
 
 def get_config(name: str = "default", **options: Any) -> NeuralTrainConfig:
     """The registered configuration ``name`` with ``options`` replaced."""
     if name not in CONFIGS:
-        raise BtfError(f"neural training config: unknown {name!r}; expected one of: "
-                       f"{', '.join(sorted(CONFIGS))}")
+        raise BtfError(
+            f"neural training config: unknown {name!r}; expected one of: "
+            f"{', '.join(sorted(CONFIGS))}"
+        )
     return CONFIGS[name].with_options(**options)

@@ -11,8 +11,9 @@ import torch
 __all__ = ["joint_pca"]
 
 
-def joint_pca(values: torch.Tensor, num_latents: int
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def joint_pca(
+    values: torch.Tensor, num_latents: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Centred PCA of ``values`` ``(T, C, L)`` flattened to ``(T, C * L)`` (channel-major).
 
     Returns

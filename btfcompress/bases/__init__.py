@@ -1,9 +1,11 @@
-"""Basis families behind one interface; see :mod:`btfcompress.bases.base`."""
+"""Basis families behind one interface; see :mod:`btfcompress.bases.base`.
 
-from . import legendre_fourier  # noqa: F401  (registers "legendre-fourier")
-from . import hsh, ptm, sh  # noqa: F401  (register "hsh", "ptm", "sh"; model "ptm-lrgb")
-from . import pca  # noqa: F401  (registers the light model "pca"; see its docstring)
-from . import neural  # noqa: F401  (registers the light model "neural", DATA_DRIVEN["neural"])
+Importing the family modules registers them: bases "legendre-fourier", "ptm",
+"sh", "hsh" (and a "pca" placeholder that explains PCA is a light model);
+light models "ptm-lrgb", "pca" and "neural" (with their DATA_DRIVEN builders).
+"""
+
+from . import hsh, legendre_fourier, neural, pca, ptm, sh  # noqa: F401  (registration)
 from .base import Basis, available_bases, basis_from_config, get_basis, register_basis
 
 __all__ = ["Basis", "available_bases", "basis_from_config", "get_basis", "register_basis"]

@@ -81,11 +81,12 @@ class HemisphericalHarmonics(Basis):
         dirs = check_dirs(dirs, self.name)
         cos, rho, norm, phi = unit_frame(dirs)
         cos = torch.clamp(cos, 0.0, 1.0)
-        one_minus = torch.where(dirs[:, 2] > 0,
-                                rho * rho / (norm * (norm + dirs[:, 2].clamp(min=0.0))),
-                                1.0 - cos)
+        one_minus = torch.where(
+            dirs[:, 2] > 0, rho * rho / (norm * (norm + dirs[:, 2].clamp(min=0.0))), 1.0 - cos
+        )
         sin_u = 2.0 * torch.sqrt(cos * one_minus)
-        table = assoc_legendre_table(2.0 * cos - 1.0, self.order, normalized=True,
-                                     condon_shortley=False, sin=sin_u)
+        table = assoc_legendre_table(
+            2.0 * cos - 1.0, self.order, normalized=True, condon_shortley=False, sin=sin_u
+        )
         az = azimuth_table(phi, self.order) * math.sqrt(2.0 / math.pi)
         return harmonic_columns(table, az, self.order)

@@ -38,9 +38,14 @@ def legendre_table(x: torch.Tensor, degree: int) -> torch.Tensor:
     return torch.stack(cols, dim=-1)
 
 
-def assoc_legendre_table(x: torch.Tensor, degree: int, *, normalized: bool = False,
-                         condon_shortley: bool = True,
-                         sin: torch.Tensor | None = None) -> torch.Tensor:
+def assoc_legendre_table(
+    x: torch.Tensor,
+    degree: int,
+    *,
+    normalized: bool = False,
+    condon_shortley: bool = True,
+    sin: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Associated Legendre functions ``P_l^m(x)``, ``0 <= m <= l <= degree``, by recurrence.
 
     Computed in the *orthonormal* scaling (never the explicit polynomial, no
@@ -111,7 +116,8 @@ def _inverse_norms(degree: int) -> torch.Tensor:
     out = torch.zeros(degree + 1, degree + 1, dtype=torch.float64)
     for l in range(degree + 1):
         for m in range(l + 1):
-            log_norm = 0.5 * (math.log((2 * l + 1) / 2.0) + math.lgamma(l - m + 1)
-                              - math.lgamma(l + m + 1))
+            log_norm = 0.5 * (
+                math.log((2 * l + 1) / 2.0) + math.lgamma(l - m + 1) - math.lgamma(l + m + 1)
+            )
             out[l, m] = math.exp(-log_norm)
     return out

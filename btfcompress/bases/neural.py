@@ -89,10 +89,23 @@ class NeuralDecoder(nn.Module):
         Gaussian RBF width (chord distance).
     """
 
-    def __init__(self, *, channels: int, num_latents: int, centres: torch.Tensor,
-                 order: int = 2, hidden: int = 64, width: float = 1.0):
+    def __init__(
+        self,
+        *,
+        channels: int,
+        num_latents: int,
+        centres: torch.Tensor,
+        order: int = 2,
+        hidden: int = 64,
+        width: float = 1.0,
+    ):
         super().__init__()
-        self.channels, self.num_latents, self.order, self.hidden = channels, num_latents, order, hidden
+        self.channels, self.num_latents, self.order, self.hidden = (
+            channels,
+            num_latents,
+            order,
+            hidden,
+        )
         self.width = float(width)
         self.analytic = LegendreFourier(order, even=True)
         self.register_buffer("centres", centres.to(torch.float32).reshape(-1, 3).clone())
@@ -123,16 +136,18 @@ class NeuralDecoder(nn.Module):
         table = self.features(dirs) @ self.lin_coeffs
         return table.reshape(-1, self.channels, self.num_latents + 1)
 
-    def forward(self, latents: torch.Tensor, dirs: torch.Tensor, *,
-                tables: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, tables: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Values ``(B, C, N)`` for every pair of ``latents`` ``(B, k)`` and ``dirs`` ``(N, 3)``.
 
         ``tables`` (from :meth:`linear_tables`) may be passed to skip recomputing them.
         """
         return self.forward_lights_last(latents, dirs, tables=tables).permute(0, 2, 1)
 
-    def forward_lights_last(self, latents: torch.Tensor, dirs: torch.Tensor, *,
-                            tables: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_lights_last(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, tables: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Like :meth:`forward` but ``(B, N, C)`` (the layout the MLP computes in)."""
         z = latents.to(torch.float32)
         d = dirs.to(torch.float32)
@@ -140,25 +155,35 @@ class NeuralDecoder(nn.Module):
         if tables is None:
             tables = self.linear_tables(dirs)
         lin = torch.einsum("bk,nck->bnc", z, tables[:, :, 1:]) + tables[None, :, :, 0]
-        h = (self.in_latent(z / self.latent_scale)[:, None, :] + self.in_dir(d)[None, :, :]
-             + self.in_lin(lin))
+        h = (
+            self.in_latent(z / self.latent_scale)[:, None, :]
+            + self.in_dir(d)[None, :, :]
+            + self.in_lin(lin)
+        )
         h = nn.functional.elu(self.mid(nn.functional.elu(h)))
         return lin + self.out(nn.functional.elu(h))
 
-    def decode(self, latents: torch.Tensor, dirs: torch.Tensor, *, chunk: int = 4096
-               ) -> torch.Tensor:
+    def decode(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, chunk: int = 4096
+    ) -> torch.Tensor:
         """:meth:`forward` without gradients, ``chunk`` texels at a time."""
         with torch.no_grad():
             tables = self.linear_tables(dirs)
-            parts = [self(latents[i:i + chunk], dirs, tables=tables)
-                     for i in range(0, latents.shape[0], chunk)]
+            parts = [
+                self(latents[i : i + chunk], dirs, tables=tables)
+                for i in range(0, latents.shape[0], chunk)
+            ]
         if not parts:
             return torch.zeros(0, self.channels, dirs.shape[0])
         return torch.cat(parts)
 
     def config(self) -> dict[str, Any]:
-        return {"order": self.order, "hidden": self.hidden, "width": self.width,
-                "num_centres": int(self.centres.shape[0])}
+        return {
+            "order": self.order,
+            "hidden": self.hidden,
+            "width": self.width,
+            "num_centres": int(self.centres.shape[0]),
+        }
 
 
 def _fingerprints(values: torch.Tensor) -> torch.Tensor:
@@ -197,16 +222,26 @@ class NeuralModel(LightModel):
     kind = "neural"
     data_driven = True
 
-    def __init__(self, *, channels: int, num_coeffs: int, transfer: str = "srgb",
-                 weights_dtype: str = "float16", **options: Any):
+    def __init__(
+        self,
+        *,
+        channels: int,
+        num_coeffs: int,
+        transfer: str = "srgb",
+        weights_dtype: str = "float16",
+        **options: Any,
+    ):
         if channels < 1 or num_coeffs < 1:
-            raise BtfError(f"neural: channels and num_coeffs must be >= 1, got "
-                           f"{channels} and {num_coeffs}")
+            raise BtfError(
+                f"neural: channels and num_coeffs must be >= 1, got {channels} and {num_coeffs}"
+            )
         if transfer not in TRANSFERS:
             raise BtfError(f"neural: transfer must be one of {TRANSFERS}, got {transfer!r}")
         if weights_dtype not in WEIGHT_DTYPES:
-            raise BtfError(f"neural: weights_dtype must be one of {tuple(WEIGHT_DTYPES)}, "
-                           f"got {weights_dtype!r}")
+            raise BtfError(
+                f"neural: weights_dtype must be one of {tuple(WEIGHT_DTYPES)}, "
+                f"got {weights_dtype!r}"
+            )
         self._channels, self.k = int(channels), int(num_coeffs)
         self.transfer, self.weights_dtype = transfer, weights_dtype
         self.options = dict(options)
@@ -262,24 +297,30 @@ class NeuralModel(LightModel):
         self._check(values, dirs)
         from training.neural import train_neural  # the loop lives in training/
 
-        result = train_neural(dirs, self.to_domain(values), num_latents=self.k,
-                              weights_dtype=WEIGHT_DTYPES[self.weights_dtype], **self.options)
+        result = train_neural(
+            dirs,
+            self.to_domain(values),
+            num_latents=self.k,
+            weights_dtype=WEIGHT_DTYPES[self.weights_dtype],
+            **self.options,
+        )
         self.decoder = result.decoder
         self.latent_lo, self.latent_hi = result.latent_lo, result.latent_hi
         self.report = result.report
-        self._learned = (dirs.to(torch.float64).clone(), _fingerprints(values),
-                         result.latents)
+        self._learned = (dirs.to(torch.float64).clone(), _fingerprints(values), result.latents)
 
-    def _lookup_learned(self, dirs: torch.Tensor, values: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _lookup_learned(
+        self, dirs: torch.Tensor, values: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(found (T,) bool, latents (T, k))`` of texels seen by :meth:`learn`."""
         found = torch.zeros(values.shape[0], dtype=torch.bool)
         out = torch.zeros(values.shape[0], self.k)
         if self._learned is None:
             return found, out
         learned_dirs, learned_fp, learned_latents = self._learned
-        if learned_dirs.shape != dirs.shape or not torch.equal(learned_dirs,
-                                                               dirs.to(torch.float64)):
+        if learned_dirs.shape != dirs.shape or not torch.equal(
+            learned_dirs, dirs.to(torch.float64)
+        ):
             return found, out
         order = torch.argsort(learned_fp)
         sorted_fp = learned_fp[order]
@@ -302,18 +343,28 @@ class NeuralModel(LightModel):
         decoder = self._need_decoder()
         found, latents = self._lookup_learned(dirs, values)
         if not bool(found.all()):
-            from training.neural import refine_latents
+            from training.neural import refine_latents, resolve_config
 
+            cfg = resolve_config(**self.options)
             rest = ~found
             target = self.to_domain(values[rest])
             init = self.project(dirs, target)
-            steps = int(self.options.get("encode_steps", 100))
-            latents[rest] = refine_latents(decoder, dirs, target, init, steps=steps,
-                                           lo=self.latent_lo, hi=self.latent_hi)
+            latents[rest] = refine_latents(
+                decoder,
+                dirs,
+                target,
+                init,
+                steps=cfg.encode_steps,
+                lo=self.latent_lo,
+                hi=self.latent_hi,
+                threads=cfg.threads,
+                quiet=cfg.quiet,
+            )
         return self.quantize(latents)
 
-    def decode(self, latents: torch.Tensor, dirs: torch.Tensor, *,
-               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def decode(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         if latents.ndim != 2 or latents.shape[1] != self.k:
             raise BtfError(f"latents: expected (T, {self.k}), got {tuple(latents.shape)}")
         out = self._need_decoder().decode(latents, dirs)
@@ -326,32 +377,52 @@ class NeuralModel(LightModel):
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         decoder = self._need_decoder()
         store = WEIGHT_DTYPES[self.weights_dtype]
-        tensors = {f"decoder.{name}": t.detach().to(storage_dtype(name, store)).clone()
-                   for name, t in decoder.state_dict().items()}
-        config = {"kind": self.kind, "channels": self.channels, "num_coeffs": self.k,
-                  "transfer": self.transfer, "weights_dtype": self.weights_dtype,
-                  "decoder": decoder.config(),
-                  "latent_lo": [float(x) for x in self.latent_lo],
-                  "latent_hi": [float(x) for x in self.latent_hi]}
+        tensors = {
+            f"decoder.{name}": t.detach().to(storage_dtype(name, store)).clone()
+            for name, t in decoder.state_dict().items()
+        }
+        config = {
+            "kind": self.kind,
+            "channels": self.channels,
+            "num_coeffs": self.k,
+            "transfer": self.transfer,
+            "weights_dtype": self.weights_dtype,
+            "decoder": decoder.config(),
+            "latent_lo": [float(x) for x in self.latent_lo],
+            "latent_hi": [float(x) for x in self.latent_hi],
+        }
         return config, tensors
 
     @classmethod
     def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> NeuralModel:
         try:
-            model = cls(channels=int(config["channels"]), num_coeffs=int(config["num_coeffs"]),
-                        transfer=config["transfer"], weights_dtype=config["weights_dtype"])
+            model = cls(
+                channels=int(config["channels"]),
+                num_coeffs=int(config["num_coeffs"]),
+                transfer=config["transfer"],
+                weights_dtype=config["weights_dtype"],
+            )
             dc = config["decoder"]
-            weights = {name[len("decoder."):]: t.to(torch.float32)
-                       for name, t in tensors.items() if name.startswith("decoder.")}
-            decoder = NeuralDecoder(channels=model.channels, num_latents=model.k,
-                                    centres=weights["centres"], order=int(dc["order"]),
-                                    hidden=int(dc["hidden"]), width=float(dc["width"]))
+            weights = {
+                name[len("decoder.") :]: t.to(torch.float32)
+                for name, t in tensors.items()
+                if name.startswith("decoder.")
+            }
+            decoder = NeuralDecoder(
+                channels=model.channels,
+                num_latents=model.k,
+                centres=weights["centres"],
+                order=int(dc["order"]),
+                hidden=int(dc["hidden"]),
+                width=float(dc["width"]),
+            )
             decoder.load_state_dict(weights)
             model.latent_lo = torch.tensor(config["latent_lo"], dtype=torch.float32)
             model.latent_hi = torch.tensor(config["latent_hi"], dtype=torch.float32)
         except (KeyError, TypeError, RuntimeError) as exc:
-            raise BtfError(f"neural light model state: missing or malformed entry ({exc})"
-                           ) from None
+            raise BtfError(
+                f"neural light model state: missing or malformed entry ({exc})"
+            ) from None
         model.decoder = decoder.eval()
         return model
 

@@ -71,8 +71,9 @@ CHUNK_ROWS = 32768
 MATCH_TOL = 1e-9
 
 
-def pca_fit(x: torch.Tensor, num_coeffs: int, *, method: str = "auto"
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def pca_fit(
+    x: torch.Tensor, num_coeffs: int, *, method: str = "auto"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Centred PCA of the rows of ``x`` in float64, with deterministic signs.
 
     Parameters
@@ -121,7 +122,7 @@ def pca_fit(x: torch.Tensor, num_coeffs: int, *, method: str = "auto"
         gram = torch.zeros(d, d, dtype=torch.float64)
         total_sum = torch.zeros(d, dtype=torch.float64)
         for start in range(0, t, CHUNK_ROWS):
-            chunk = x[start:start + CHUNK_ROWS].to(torch.float64) - shift
+            chunk = x[start : start + CHUNK_ROWS].to(torch.float64) - shift
             gram += chunk.T @ chunk
             total_sum += chunk.sum(dim=0)
         offset = total_sum / t
@@ -148,8 +149,14 @@ def fix_signs(vectors: torch.Tensor) -> torch.Tensor:
     return vectors * sign
 
 
-def kmeans(features: torch.Tensor, clusters: int, *, iters: int = 20, seed: int = 0,
-           quiet: bool | None = None) -> torch.Tensor:
+def kmeans(
+    features: torch.Tensor,
+    clusters: int,
+    *,
+    iters: int = 20,
+    seed: int = 0,
+    quiet: bool | None = None,
+) -> torch.Tensor:
     """k-means labels of the rows of ``features``: k-means++ seeding, Lloyd iterations.
 
     Parameters
@@ -243,11 +250,25 @@ class PCAModel(LightModel):
     kind = "pca"
     data_driven = True
 
-    def __init__(self, *, channels: int, num_coeffs: int, joint: bool = True, clusters: int = 1,
-                 method: str = "auto", extension: dict[str, Any] | None = None,
-                 extension_ridge: float = 1e-3, kmeans_iters: int = 20, seed: int = 0):
-        for name, value, low in (("channels", channels, 1), ("num_coeffs", num_coeffs, 1),
-                                 ("clusters", clusters, 1), ("kmeans_iters", kmeans_iters, 0)):
+    def __init__(
+        self,
+        *,
+        channels: int,
+        num_coeffs: int,
+        joint: bool = True,
+        clusters: int = 1,
+        method: str = "auto",
+        extension: dict[str, Any] | None = None,
+        extension_ridge: float = 1e-3,
+        kmeans_iters: int = 20,
+        seed: int = 0,
+    ):
+        for name, value, low in (
+            ("channels", channels, 1),
+            ("num_coeffs", num_coeffs, 1),
+            ("clusters", clusters, 1),
+            ("kmeans_iters", kmeans_iters, 0),
+        ):
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BtfError(f"pca: {name} must be an integer >= {low}, got {value!r}")
         if method not in ("auto", "gram", "svd"):
@@ -307,29 +328,33 @@ class PCAModel(LightModel):
             shape = tuple(values.shape) if torch.is_tensor(values) else type(values).__name__
             raise BtfError(f"pca: values: expected (T, {self._channels}, L), got {shape}")
         if values.shape[2] != dirs.shape[0]:
-            raise BtfError(f"pca: values have {values.shape[2]} lights but dirs has "
-                           f"{dirs.shape[0]}")
+            raise BtfError(
+                f"pca: values have {values.shape[2]} lights but dirs has {dirs.shape[0]}"
+            )
         check_finite(values, "values")
 
     # -- learning -------------------------------------------------------------
-    def learn(self, dirs: torch.Tensor, values: torch.Tensor, *, quiet: bool | None = None
-              ) -> None:
+    def learn(self, dirs: torch.Tensor, values: torch.Tensor, *, quiet: bool | None = None) -> None:
         """Learn means and eigenbases from ``values`` ``(T, C, L)`` measured at ``dirs``."""
         dirs = check_dirs(dirs, "pca")
         self._check_values(values, dirs)
         t, _, n = values.shape
         d = self.block_channels * n
         if self.k > d:
-            raise BtfError(f"pca: num_coeffs {self.k} exceeds the vector length {d} "
-                           f"({self.block_channels} channel(s) x {n} lights)")
+            raise BtfError(
+                f"pca: num_coeffs {self.k} exceeds the vector length {d} "
+                f"({self.block_channels} channel(s) x {n} lights)"
+            )
         self.light_dirs = _unit(dirs.to(torch.float64))
         blocks = self._blocks_of(values)
         if self.clusters > 1:
-            glob_mean, glob_comp, _, _ = pca_fit(values.reshape(t, -1), min(self.k, d),
-                                                 method=self.method)
+            glob_mean, glob_comp, _, _ = pca_fit(
+                values.reshape(t, -1), min(self.k, d), method=self.method
+            )
             feats = (values.reshape(t, -1).to(torch.float64) - glob_mean) @ glob_comp.T
-            labels = kmeans(feats, self.clusters, iters=self.kmeans_iters, seed=self.seed,
-                            quiet=quiet)
+            labels = kmeans(
+                feats, self.clusters, iters=self.kmeans_iters, seed=self.seed, quiet=quiet
+            )
         else:
             labels = None
         b, g = self.blocks, self.clusters
@@ -372,8 +397,9 @@ class PCAModel(LightModel):
         best, idx = dist.min(dim=1)
         return idx, best <= MATCH_TOL
 
-    def functions_at(self, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float64
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    def functions_at(
+        self, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float64
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and eigenvectors at ``dirs``: exact at measured lights, extended elsewhere.
 
         Returns
@@ -392,8 +418,7 @@ class PCAModel(LightModel):
             design = self._ext_basis.evaluate(dirs.to(torch.float64)).T  # (Kb, N)
             mean = torch.where(exact, mean, self._ext_mean @ design)
             comps = torch.where(exact, comps, self._ext_comps @ design)
-        return (mean.reshape(b, g, cb * n).to(dtype),
-                comps.reshape(b, g, self.k, cb * n).to(dtype))
+        return (mean.reshape(b, g, cb * n).to(dtype), comps.reshape(b, g, self.k, cb * n).to(dtype))
 
     def encode(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """Latents ``(T, P)``, float64, of ``values`` ``(T, C, N)`` at ``dirs``.
@@ -426,12 +451,14 @@ class PCAModel(LightModel):
         chosen = lat[label, :, torch.arange(t)]  # (T, B, k)
         return torch.cat([chosen.reshape(t, b * k), label[:, None].to(torch.float64)], dim=1)
 
-    def decode(self, latents: torch.Tensor, dirs: torch.Tensor, *,
-               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def decode(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """Values ``(T, C, N)`` at any ``dirs`` ``(N, 3)``, in ``dtype``."""
         if latents.ndim != 2 or latents.shape[1] != self.num_latents:
-            raise BtfError(f"pca: latents: expected (T, {self.num_latents}), "
-                           f"got {tuple(latents.shape)}")
+            raise BtfError(
+                f"pca: latents: expected (T, {self.num_latents}), got {tuple(latents.shape)}"
+            )
         mean, comps = self.functions_at(dirs, dtype=dtype)
         t, n = latents.shape[0], dirs.shape[0]
         b, g, k = self.blocks, self.clusters, self.k
@@ -453,13 +480,25 @@ class PCAModel(LightModel):
     # -- persistence ----------------------------------------------------------
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         self._check_learned()
-        config = {"kind": self.kind, "channels": self._channels, "num_coeffs": self.k,
-                  "joint": self.joint, "clusters": self.clusters, "method": self.method,
-                  "extension": self.extension, "extension_ridge": self.extension_ridge,
-                  "kmeans_iters": self.kmeans_iters, "seed": self.seed}
-        tensors = {"light_dirs": self.light_dirs, "mean": self.mean,
-                   "components": self.components, "explained_variance": self.explained_variance,
-                   "total_variance": self.total_variance}
+        config = {
+            "kind": self.kind,
+            "channels": self._channels,
+            "num_coeffs": self.k,
+            "joint": self.joint,
+            "clusters": self.clusters,
+            "method": self.method,
+            "extension": self.extension,
+            "extension_ridge": self.extension_ridge,
+            "kmeans_iters": self.kmeans_iters,
+            "seed": self.seed,
+        }
+        tensors = {
+            "light_dirs": self.light_dirs,
+            "mean": self.mean,
+            "components": self.components,
+            "explained_variance": self.explained_variance,
+            "total_variance": self.total_variance,
+        }
         return config, tensors
 
     @classmethod
@@ -479,8 +518,10 @@ class PCAModel(LightModel):
         model.components = tensors["components"].to(torch.float64)
         shape = (model.blocks, model.clusters, model.k, d)
         if tuple(model.components.shape) != shape or tuple(model.mean.shape) != shape[:2] + (d,):
-            raise BtfError(f"pca: model state: components {tuple(model.components.shape)} / "
-                           f"mean {tuple(model.mean.shape)} do not match the config {shape}")
+            raise BtfError(
+                f"pca: model state: components {tuple(model.components.shape)} / "
+                f"mean {tuple(model.mean.shape)} do not match the config {shape}"
+            )
         zeros = torch.zeros(shape[:3], dtype=torch.float64)
         model.explained_variance = tensors.get("explained_variance", zeros).to(torch.float64)
         model.total_variance = tensors.get("total_variance", zeros[..., 0]).to(torch.float64)
@@ -512,6 +553,8 @@ class _PCAIsALightModel(Basis):
     data_driven = True
 
     def __init__(self, **options: Any):
-        raise BtfError("basis 'pca' is data-driven: use the light model kind 'pca' "
-                       "(btfcompress.bases.pca.PCAModel, lightmodel.DATA_DRIVEN['pca'], "
-                       "or --basis pca in the CLI), not get_basis")
+        raise BtfError(
+            "basis 'pca' is data-driven: use the light model kind 'pca' "
+            "(btfcompress.bases.pca.PCAModel, lightmodel.DATA_DRIVEN['pca'], "
+            "or --basis pca in the CLI), not get_basis"
+        )

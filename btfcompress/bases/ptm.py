@@ -9,6 +9,9 @@ order (constant first), labels as shown:
 (Malzbender's paper orders them ``a0..a5 = lu^2, lv^2, lu lv, lu, lv, 1``; the
 order here puts the constant first so that nested truncation keeps it.) The
 functions are not orthogonal; fits go through the project's float64 QR.
+``order=n`` (default 2, the PTM) generalises to every monomial ``u^i v^j`` with
+``i + j <= n``, by total degree, then by decreasing power of ``u``:
+``(n + 1)(n + 2) / 2`` terms.
 
 Light model ``"ptm-lrgb"`` (:class:`PTMLRGBModel`): the LRGB convention, one
 luminance PTM per texel plus a per-texel colour ("chroma"):
@@ -36,7 +39,14 @@ from .base import Basis, check_dirs, register_basis
 
 __all__ = ["PTM", "PTMLRGBModel", "build_ptm_lrgb"]
 
-PTM_LABELS = ["1", "u", "v", "uu", "uv", "vv"]
+
+def ptm_terms(order: int) -> list[tuple[int, int]]:
+    """The ``(i, j)`` exponents of ``u^i v^j``, in column order.
+
+    >>> ptm_terms(2)
+    [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
+    """
+    return [(i, k - i) for k in range(order + 1) for i in range(k, -1, -1)]
 
 
 @register_basis
@@ -50,12 +60,18 @@ class PTM(Basis):
 
     name = "ptm"
 
+    def __init__(self, order: int = 2):
+        if not isinstance(order, int) or isinstance(order, bool) or order < 0:
+            raise BtfError(f"ptm: order must be an integer >= 0, got {order!r}")
+        self.order = order
+        self._terms = ptm_terms(order)
+
     @property
     def labels(self) -> list:
-        return list(PTM_LABELS)
+        return ["u" * i + "v" * j or "1" for i, j in self._terms]
 
     def to_config(self) -> dict:
-        return {"name": self.name}
+        return {"name": self.name, "order": self.order}
 
     def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
         """Values at ``dirs``.
@@ -67,12 +83,16 @@ class PTM(Basis):
 
         Returns
         -------
-        values : (N, 6) torch.Tensor
+        values : (N, (order + 1)(order + 2) / 2) torch.Tensor
         """
         dirs = check_dirs(dirs, self.name)
         unit = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
         u, v = unit[:, 0], unit[:, 1]
-        return torch.stack([torch.ones_like(u), u, v, u * u, u * v, v * v], dim=1)
+        pu, pv = [torch.ones_like(u)], [torch.ones_like(v)]
+        for _ in range(self.order):
+            pu.append(pu[-1] * u)
+            pv.append(pv[-1] * v)
+        return torch.stack([pu[i] * pv[j] for i, j in self._terms], dim=1)
 
 
 @register_model
@@ -125,8 +145,7 @@ class PTMLRGBModel(LightModel):
     def encode(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """Latents ``(T, 6 + C)``: luminance PTM coefficients, then chroma; float64."""
         if values.ndim != 3 or values.shape[1] != self._channels:
-            raise BtfError(f"values: expected (T, {self._channels}, L), "
-                           f"got {tuple(values.shape)}")
+            raise BtfError(f"values: expected (T, {self._channels}, L), got {tuple(values.shape)}")
         v = values.to(torch.float64)
         lum = v.mean(dim=1)  # (T, L)
         energy = lum.square().sum(dim=1, keepdim=True)  # (T, 1)
@@ -136,12 +155,12 @@ class PTMLRGBModel(LightModel):
         coeffs = self._operator(dirs).apply(lum)
         return torch.cat([coeffs, chroma], dim=1)
 
-    def decode(self, latents: torch.Tensor, dirs: torch.Tensor, *,
-               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def decode(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """Values ``(T, C, N)`` at ``dirs`` ``(N, 3)``: chroma times the luminance PTM."""
         if latents.ndim != 2 or latents.shape[1] != self.num_latents:
-            raise BtfError(f"latents: expected (T, {self.num_latents}), "
-                           f"got {tuple(latents.shape)}")
+            raise BtfError(f"latents: expected (T, {self.num_latents}), got {tuple(latents.shape)}")
         check_dirs(dirs, self.kind)
         lat = latents.to(dtype)
         lum = lat[:, :6] @ self.basis.evaluate(dirs.to(dtype)).T  # (T, N)
@@ -151,21 +170,23 @@ class PTMLRGBModel(LightModel):
         return {"kind": self.kind, "channels": self._channels, "ridge": self.ridge}, {}
 
     @classmethod
-    def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]
-                   ) -> PTMLRGBModel:
+    def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> PTMLRGBModel:
         return cls(channels=int(config["channels"]), ridge=float(config.get("ridge", 0.0)))
 
 
-def build_ptm_lrgb(*, channels: int, num_coeffs: int | None = None, ridge: float = 0.0,
-                   **options: Any) -> PTMLRGBModel:
+def build_ptm_lrgb(
+    *, channels: int, num_coeffs: int | None = None, ridge: float = 0.0, **options: Any
+) -> PTMLRGBModel:
     """Builder for :data:`btfcompress.lightmodel.DATA_DRIVEN` ``["ptm-lrgb"]``.
 
     ``num_coeffs`` is the latent count per texel, ``6 + channels`` (9 for RGB);
     ``None`` means that.
     """
     if num_coeffs is not None and int(num_coeffs) != 6 + channels:
-        raise BtfError(f"ptm-lrgb: --coeffs must be {6 + channels} (6 luminance PTM "
-                       f"coefficients + {channels} chroma values), got {num_coeffs}")
+        raise BtfError(
+            f"ptm-lrgb: --coeffs must be {6 + channels} (6 luminance PTM "
+            f"coefficients + {channels} chroma values), got {num_coeffs}"
+        )
     if options:
         raise BtfError(f"ptm-lrgb: unknown option(s) {', '.join(sorted(options))}")
     return PTMLRGBModel(channels=channels, ridge=ridge)

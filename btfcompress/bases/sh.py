@@ -125,7 +125,8 @@ class SphericalHarmonics(Basis):
         """
         dirs = check_dirs(dirs, self.name)
         cos, rho, norm, phi = unit_frame(dirs)
-        table = assoc_legendre_table(cos, self.order, normalized=True, condon_shortley=False,
-                                     sin=rho / norm)
+        table = assoc_legendre_table(
+            cos, self.order, normalized=True, condon_shortley=False, sin=rho / norm
+        )
         az = azimuth_table(phi, self.order) / math.sqrt(math.pi)
         return harmonic_columns(table, az, self.order)

@@ -15,19 +15,27 @@ FORMATS = {"png": "png16", "exr": "exr-float"}
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "decode", help="decode a .btfc file to an image stack",
+        "decode",
+        help="decode a .btfc file to an image stack",
         description="Write the decoded images plus lights.json (readable by every btfcompress "
-                    "command). Default lights: the fitted ones; --lights / --light relight.")
+        "command). Default lights: the fitted ones; --lights / --light relight.",
+    )
     p.add_argument("file", metavar="FILE.btfc")
     p.add_argument("-o", "--output", required=True, metavar="DIR")
     lights = p.add_mutually_exclusive_group()
-    lights.add_argument("--lights", metavar="FILE",
-                        help="light directions: an RTI .lp file or rows of 'x y z'")
+    lights.add_argument(
+        "--lights", metavar="FILE", help="light directions: an RTI .lp file or rows of 'x y z'"
+    )
     lights.add_argument("--light", metavar="X,Y,Z", help="one light direction")
-    p.add_argument("--format", default="png", choices=sorted(FORMATS),
-                   help="png: 16-bit linear PNG; exr: float32 OpenEXR")
-    p.add_argument("--region", metavar="Y0,Y1,X0,X1", default=None,
-                   help="decode only this texel region")
+    p.add_argument(
+        "--format",
+        default="png",
+        choices=sorted(FORMATS),
+        help="png: 16-bit linear PNG; exr: float32 OpenEXR",
+    )
+    p.add_argument(
+        "--region", metavar="Y0,Y1,X0,X1", default=None, help="decode only this texel region"
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -75,6 +83,12 @@ def run(args) -> dict:
         region = tuple(int(v) for v in _ints(args.region, 4, "--region"))
     btf = stack.decode(dirs, region=region)
     out = write_stack(btf, args.output, format=FORMATS[args.format], quiet=args.quiet or None)
-    return {"path": str(out), "num_lights": btf.num_lights, "height": btf.height,
-            "width": btf.width, "channels": btf.channels, "format": FORMATS[args.format],
-            "relit": dirs is not None}
+    return {
+        "path": str(out),
+        "num_lights": btf.num_lights,
+        "height": btf.height,
+        "width": btf.width,
+        "channels": btf.channels,
+        "format": FORMATS[args.format],
+        "relit": dirs is not None,
+    }

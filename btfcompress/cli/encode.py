@@ -7,35 +7,69 @@ from . import common_options
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "encode", help="compress a light stack to a .btfc file",
+        "encode",
+        help="compress a light stack to a .btfc file",
         description="Project every texel's light function onto a basis (or a learned model), "
-                    "quantise the coefficient planes and store them, zstd-compressed, in a "
-                    ".btfc file that decodes with nothing else. Streams the input in row "
-                    "blocks, so stacks larger than memory work.")
+        "quantise the coefficient planes and store them, zstd-compressed, in a "
+        ".btfc file that decodes with nothing else. Streams the input in row "
+        "blocks, so stacks larger than memory work.",
+    )
     p.add_argument("input", metavar="INPUT", help="a light stack (any readable format)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.btfc")
-    p.add_argument("--basis", required=True,
-                   help="legendre-fourier, hsh, sh, ptm, pca, neural, ...")
+    p.add_argument(
+        "--basis", required=True, help="legendre-fourier, hsh, sh, ptm, pca, neural, ..."
+    )
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--order", type=int, help="the basis order (all its functions)")
-    size.add_argument("--coeffs", type=int,
-                      help="latents per texel and channel (first K functions of a nested basis)")
-    p.add_argument("--chroma-coeffs", type=int, default=None,
-                   help="coefficients for the two chroma channels (with --color ycbcr|ycocg)")
-    p.add_argument("--quant", default="u8", choices=["f32", "f16", "u16", "u8"],
-                   help="storage of the coefficient planes (default u8)")
-    p.add_argument("--color", default="rgb", choices=["rgb", "ycbcr", "ycocg"],
-                   help="colour decorrelation before projection (default rgb)")
+    size.add_argument(
+        "--coeffs",
+        type=int,
+        help="latents per texel and channel (first K functions of a nested basis)",
+    )
+    p.add_argument(
+        "--chroma-coeffs",
+        type=int,
+        default=None,
+        help="coefficients for the two chroma channels (with --color ycbcr|ycocg)",
+    )
+    p.add_argument(
+        "--quant",
+        default="u8",
+        choices=["f32", "f16", "u16", "u8"],
+        help="storage of the coefficient planes (default u8)",
+    )
+    p.add_argument(
+        "--color",
+        default="rgb",
+        choices=["rgb", "ycbcr", "ycocg"],
+        help="colour decorrelation before projection (default rgb)",
+    )
     p.add_argument("--ridge", type=float, default=0.0, help="Tikhonov weight of the fit")
-    p.add_argument("--spatial-rank", type=int, default=None,
-                   help="spatial PCA over texel patches, keeping this many components")
-    p.add_argument("--spatial-energy", type=float, default=None,
-                   help="spatial PCA keeping the smallest rank with this variance fraction")
+    p.add_argument(
+        "--spatial-rank",
+        type=int,
+        default=None,
+        help="spatial PCA over texel patches, keeping this many components",
+    )
+    p.add_argument(
+        "--spatial-energy",
+        type=float,
+        default=None,
+        help="spatial PCA keeping the smallest rank with this variance fraction",
+    )
     p.add_argument("--spatial-block", type=int, default=4, help="patch side of the spatial PCA")
-    p.add_argument("--tile-rows", type=int, default=None,
-                   help="rows per random-access tile (default: ~32 MB of input, at most 64)")
-    p.add_argument("--linear", dest="assume_linear", action="store_true",
-                   help="8-bit input images are already linear (no sRGB decoding)")
+    p.add_argument(
+        "--tile-rows",
+        type=int,
+        default=None,
+        help="rows per random-access tile (default: ~32 MB of input, at most 64)",
+    )
+    p.add_argument(
+        "--linear",
+        dest="assume_linear",
+        action="store_true",
+        help="8-bit input images are already linear (no sRGB decoding)",
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -46,8 +80,19 @@ def run(args) -> dict:
 
     options = {"assume_linear": True} if args.assume_linear else {}
     source = open_stack(args.input, **options)
-    return encode(source, args.output, basis=args.basis, order=args.order, coeffs=args.coeffs,
-                  chroma_coeffs=args.chroma_coeffs, quant=args.quant, color=args.color,
-                  ridge=args.ridge, spatial_rank=args.spatial_rank,
-                  spatial_energy=args.spatial_energy, spatial_block=args.spatial_block,
-                  tile_rows=args.tile_rows, quiet=args.quiet or None)
+    return encode(
+        source,
+        args.output,
+        basis=args.basis,
+        order=args.order,
+        coeffs=args.coeffs,
+        chroma_coeffs=args.chroma_coeffs,
+        quant=args.quant,
+        color=args.color,
+        ridge=args.ridge,
+        spatial_rank=args.spatial_rank,
+        spatial_energy=args.spatial_energy,
+        spatial_block=args.spatial_block,
+        tile_rows=args.tile_rows,
+        quiet=args.quiet or None,
+    )

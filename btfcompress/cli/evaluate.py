@@ -12,13 +12,19 @@ from . import common_options
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "eval", help="compare a .btfc file with its input",
+        "eval",
+        help="compare a .btfc file with its input",
         description="psnr_db (peak 1), ssim and rmse of the decoded stack against INPUT, on "
-                    "INPUT's stored scale (sRGB for 8-bit images), at INPUT's lights.")
+        "INPUT's stored scale (sRGB for 8-bit images), at INPUT's lights.",
+    )
     p.add_argument("input", metavar="INPUT", help="the original light stack")
     p.add_argument("file", metavar="FILE.btfc")
-    p.add_argument("--linear", dest="assume_linear", action="store_true",
-                   help="8-bit input images are already linear (no sRGB decoding)")
+    p.add_argument(
+        "--linear",
+        dest="assume_linear",
+        action="store_true",
+        help="8-bit input images are already linear (no sRGB decoding)",
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -33,10 +39,16 @@ def run(args) -> dict:
     reference = read(args.input, **options)
     shape = (reference.height, reference.width, reference.channels)
     if shape != (stack.height, stack.width, stack.channels):
-        raise BtfError(f"{args.file}: holds {stack.height}x{stack.width}x{stack.channels} "
-                       f"texels, {args.input} has {shape[0]}x{shape[1]}x{shape[2]}")
+        raise BtfError(
+            f"{args.file}: holds {stack.height}x{stack.width}x{stack.channels} "
+            f"texels, {args.input} has {shape[0]}x{shape[1]}x{shape[2]}"
+        )
     decoded = stack.decode(reference.light_dirs)
     result = compare(reference, decoded.values)
-    return {**result, "num_lights": reference.num_lights, "bytes": stack.reader.size,
-            "ratio": reference.raw_bytes() / stack.reader.size,
-            "scale": f"{reference.color_space} {reference.bit_depth}-bit stored values"}
+    return {
+        **result,
+        "num_lights": reference.num_lights,
+        "bytes": stack.reader.size,
+        "ratio": reference.raw_bytes() / stack.reader.size,
+        "scale": f"{reference.color_space} {reference.bit_depth}-bit stored values",
+    }
