@@ -381,22 +381,26 @@ def azimuthal_frequency(phi_factor: torch.Tensor) -> int:
     return int(spec.argmax())
 
 
-def legendre_correlations(spectrum: Spectrum, *, modes: int = 9) -> list[dict]:
+def legendre_correlations(spectrum: Spectrum, *, modes: int = 9,
+                          grid_shape: tuple[int, int] | None = None) -> list[dict]:
     """Factor the first ``modes`` eigenmodes and compare each ``U_m`` with ``P_{2m+1}``.
 
-    Needs the paper grid (a regular ``(theta, phi)`` layout). ``n`` is the
+    Needs lights on a regular theta-major ``(theta, phi)`` grid: the paper grid
+    (detected), or ``grid_shape`` for another such grid. ``n`` is the
     dominant azimuthal frequency of ``V``, ``k`` the order from the mode index,
-    ``m = k - |n|``; the correlation is a ``sin theta``-weighted Pearson
-    correlation over the grid's ``theta`` (sign-free: its absolute value).
+    ``m = k - |n|``; the correlation is the normalised inner product with weight
+    ``sin theta`` (the hemisphere's measure; uncentred, as the ``P_{2m+1}`` are
+    orthogonal in it) over the grid's ``theta``, sign-free (its absolute value).
 
     Returns
     -------
     rows : list of dict
         ``index, order, n, m, separability, correlation`` per mode.
     """
-    shape = paper_grid_shape(spectrum.light_dirs)
-    if shape is None:
-        raise BtfError("legendre_correlations: needs lights on the paper's 38 x 180 grid")
+    shape = grid_shape or paper_grid_shape(spectrum.light_dirs)
+    if shape is None or shape[0] * shape[1] != spectrum.light_dirs.shape[0]:
+        raise BtfError("legendre_correlations: needs lights on the paper's 38 x 180 grid "
+                       "or a grid_shape matching the light count")
     theta, _ = dirs_to_angles(spectrum.light_dirs)
     theta = theta.reshape(shape)[:, 0]
     weight = torch.sin(theta)
@@ -414,7 +418,4 @@ def legendre_correlations(spectrum: Spectrum, *, modes: int = 9) -> list[dict]:
 
 
 def _weighted_corr(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> float:
-    w = w / w.sum()
-    a = a - (w * a).sum()
-    b = b - (w * b).sum()
     return float((w * a * b).sum() / torch.sqrt((w * a * a).sum() * (w * b * b).sum()))

@@ -109,7 +109,10 @@ def fit_tables(
         kernel = feats[:, num_analytic:]
         resid = target - analytic @ coef_a
         eye = torch.eye(kernel.shape[1], dtype=kernel.dtype)
-        parts.append(torch.linalg.solve(kernel.T @ kernel + ridge * eye, kernel.T @ resid))
+        if kernel.shape[0] == kernel.shape[1]:  # centres are the lights: smoothing interpolant
+            parts.append(torch.linalg.solve(kernel + ridge * eye, resid))
+        else:
+            parts.append(torch.linalg.solve(kernel.T @ kernel + ridge * eye, kernel.T @ resid))
     with torch.no_grad():
         decoder.lin_coeffs.copy_(torch.cat(parts).to(torch.float32))
 

@@ -152,11 +152,12 @@ def irradiance_fourier(light: Callable[[np.ndarray], np.ndarray], alpha, *, beta
     def light_half(s):
         return np.where(np.abs(s) <= math.pi / 4, light(2 * s), 0.0)
 
-    l_k = fourier_coefficients_numeric(light_half, k)
+    l_k = fourier_coefficients_numeric(light_half, k, samples=max(20 * order, 4000))
 
     def e_tilde(u):
         s = np.asarray(u, dtype=np.float64) / 2
-        basis = np.exp(-2j * s[:, None] * k[None, :]) / math.sqrt(math.pi)
+        # f_k = int f e_k  =>  f = sum_k f_k conj(e_k)
+        basis = np.exp(2j * s[:, None] * k[None, :]) / math.sqrt(math.pi)
         return 2.0 * np.real(basis @ (math.sqrt(math.pi) * l_k * h_k))
 
     alpha = np.asarray(alpha, dtype=np.float64)
