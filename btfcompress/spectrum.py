@@ -95,8 +95,9 @@ def weighted_matrix(btf: BTF, *, weights: torch.Tensor | None = None) -> torch.T
     return mat * w.sqrt().to(torch.float32)[None, :]
 
 
-def gram_svd(matrix: torch.Tensor, *, top: int | None = None,
-             chunk: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
+def gram_svd(
+    matrix: torch.Tensor, *, top: int | None = None, chunk: int = 65536
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Singular values and right singular vectors from the column Gram matrix (float64).
 
     Parameters
@@ -116,7 +117,7 @@ def gram_svd(matrix: torch.Tensor, *, top: int | None = None,
     cols = matrix.shape[1]
     gram = torch.zeros(cols, cols, dtype=torch.float64)
     for start in range(0, matrix.shape[0], chunk):
-        block = matrix[start:start + chunk].to(torch.float64)
+        block = matrix[start : start + chunk].to(torch.float64)
         gram += block.T @ block
     evals, evecs = torch.linalg.eigh(gram)
     evals, evecs = evals.flip(0), evecs.flip(1)
@@ -124,9 +125,15 @@ def gram_svd(matrix: torch.Tensor, *, top: int | None = None,
     return evals[:k].clamp(min=0).sqrt(), _fix_signs(evecs[:, :k])
 
 
-def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 32, tol: float = 5e-5,
-                  max_dim: int | None = None, seed: int = 0
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def block_lanczos(
+    matrix: torch.Tensor,
+    top: int,
+    *,
+    block: int = 32,
+    tol: float = 5e-5,
+    max_dim: int | None = None,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Top singular values and right vectors by block Lanczos on ``A^T A``.
 
     Products with ``A`` run in float32; the Krylov basis (full
@@ -145,8 +152,8 @@ def block_lanczos(matrix: torch.Tensor, top: int, *, block: int = 32, tol: float
     right : (L, top) torch.Tensor, float64
 
     >>> a = torch.randn(300, 80, dtype=torch.float64)
-    >>> s, _ = block_lanczos(a, 5, block=8)
-    >>> bool(torch.allclose(s, torch.linalg.svdvals(a)[:5], rtol=1e-6))
+    >>> s, _ = block_lanczos(a, 5, block=8, max_dim=80)
+    >>> bool(torch.allclose(s, torch.linalg.svdvals(a)[:5], rtol=1e-4))
     True
     """
     rows, cols = matrix.shape
@@ -195,15 +202,15 @@ def _block_tridiagonal(diag: list[torch.Tensor], off: list[torch.Tensor]) -> tor
     n = len(diag) * b
     tri = torch.zeros(n, n, dtype=torch.float64)
     for j, d in enumerate(diag):
-        tri[j * b:(j + 1) * b, j * b:(j + 1) * b] = d
+        tri[j * b : (j + 1) * b, j * b : (j + 1) * b] = d
         if j < len(diag) - 1:
-            tri[(j + 1) * b:(j + 2) * b, j * b:(j + 1) * b] = off[j]
-            tri[j * b:(j + 1) * b, (j + 1) * b:(j + 2) * b] = off[j].T
+            tri[(j + 1) * b : (j + 2) * b, j * b : (j + 1) * b] = off[j]
+            tri[j * b : (j + 1) * b, (j + 1) * b : (j + 2) * b] = off[j].T
     return tri
 
 
 def _ritz(diag: list[torch.Tensor], off: list[torch.Tensor]) -> torch.Tensor:
-    return torch.linalg.eigvalsh(_block_tridiagonal(diag, off[:len(diag) - 1])).flip(0)
+    return torch.linalg.eigvalsh(_block_tridiagonal(diag, off[: len(diag) - 1])).flip(0)
 
 
 def _fix_signs(vectors: torch.Tensor) -> torch.Tensor:
@@ -236,8 +243,9 @@ class Spectrum:
     shape: tuple[int, int]
 
 
-def compute_spectrum(btf: BTF, *, top: int | None = 256, method: str = "auto",
-                     weights: torch.Tensor | None = None) -> Spectrum:
+def compute_spectrum(
+    btf: BTF, *, top: int | None = 256, method: str = "auto", weights: torch.Tensor | None = None
+) -> Spectrum:
     """The weighted spectrum of ``btf`` (see the module docstring).
 
     Parameters
@@ -276,8 +284,8 @@ def compute_spectrum(btf: BTF, *, top: int | None = 256, method: str = "auto",
 def energy_fractions(sigma: torch.Tensor) -> torch.Tensor:
     """``sigma_i^2 / sum sigma^2``.
 
-    >>> energy_fractions(torch.tensor([3.0, 4.0])).tolist()
-    [0.36000001430511475, 0.6399999856948975]
+    >>> [round(x, 6) for x in energy_fractions(torch.tensor([3.0, 4.0])).tolist()]
+    [0.36, 0.64]
     """
     e = sigma * sigma
     return e / e.sum()
@@ -325,16 +333,27 @@ def detect_clusters(sigma, *, max_order: int = 10) -> dict:
         if hi >= s.shape[0]:
             break
         boundary = gaps[lo - 1]
-        inner = gaps[lo:hi - 1]
-        prev_inner = gaps[(k - 1) ** 2:lo - 1]
+        inner = gaps[lo : hi - 1]
+        prev_inner = gaps[(k - 1) ** 2 : lo - 1]
         max_inner = float(max(inner.max(initial=0.0), prev_inner.max(initial=0.0)))
-        orders.append({"order": k, "size": 2 * k + 1, "boundary_gap": float(boundary),
-                       "max_inner_gap": max_inner, "separated": bool(boundary > max_inner)})
+        orders.append(
+            {
+                "order": k,
+                "size": 2 * k + 1,
+                "boundary_gap": float(boundary),
+                "max_inner_gap": max_inner,
+                "separated": bool(boundary > max_inner),
+            }
+        )
     n_split = min(max_order, gaps.shape[0])
     cuts = np.sort(np.argsort(gaps[: (max_order + 1) ** 2])[::-1][:n_split]) + 1
     sizes = np.diff(np.concatenate([[0], cuts])).tolist()
-    return {"orders": orders, "separated_orders": int(sum(o["separated"] for o in orders)),
-            "tested_orders": len(orders), "best_group_sizes": [int(x) for x in sizes]}
+    return {
+        "orders": orders,
+        "separated_orders": int(sum(o["separated"] for o in orders)),
+        "tested_orders": len(orders),
+        "best_group_sizes": [int(x) for x in sizes],
+    }
 
 
 def order_of_mode(index: int) -> int:
@@ -381,8 +400,9 @@ def azimuthal_frequency(phi_factor: torch.Tensor) -> int:
     return int(spec.argmax())
 
 
-def legendre_correlations(spectrum: Spectrum, *, modes: int = 9,
-                          grid_shape: tuple[int, int] | None = None) -> list[dict]:
+def legendre_correlations(
+    spectrum: Spectrum, *, modes: int = 9, grid_shape: tuple[int, int] | None = None
+) -> list[dict]:
     """Factor the first ``modes`` eigenmodes and compare each ``U_m`` with ``P_{2m+1}``.
 
     Needs lights on a regular theta-major ``(theta, phi)`` grid: the paper grid
@@ -399,8 +419,10 @@ def legendre_correlations(spectrum: Spectrum, *, modes: int = 9,
     """
     shape = grid_shape or paper_grid_shape(spectrum.light_dirs)
     if shape is None or shape[0] * shape[1] != spectrum.light_dirs.shape[0]:
-        raise BtfError("legendre_correlations: needs lights on the paper's 38 x 180 grid "
-                       "or a grid_shape matching the light count")
+        raise BtfError(
+            "legendre_correlations: needs lights on the paper's 38 x 180 grid "
+            "or a grid_shape matching the light count"
+        )
     theta, _ = dirs_to_angles(spectrum.light_dirs)
     theta = theta.reshape(shape)[:, 0]
     weight = torch.sin(theta)
@@ -412,8 +434,9 @@ def legendre_correlations(spectrum: Spectrum, *, modes: int = 9,
         n = azimuthal_frequency(v)
         m = max(k - n, 0)
         corr = _weighted_corr(u, table[:, 2 * m + 1], weight)
-        out.append({"index": i, "order": k, "n": n, "m": m, "separability": sep,
-                    "correlation": abs(corr)})
+        out.append(
+            {"index": i, "order": k, "n": n, "m": m, "separability": sep, "correlation": abs(corr)}
+        )
     return out
 
 

@@ -43,12 +43,19 @@ def run(args) -> dict:
 
     dense = matrix.numpy().astype(np.float64)
     t0 = time.perf_counter()
-    reference = np.linalg.svd(dense, full_matrices=False, compute_uv=False)[:args.top]
+    reference = np.linalg.svd(dense, full_matrices=False, compute_uv=False)[: args.top]
     numpy_time = time.perf_counter() - t0
 
     rel = np.abs(sigma.numpy() - reference) / reference
-    return {"speedup": numpy_time / ours, "max_rel_err": float(rel.max()),
-            "ours_seconds": ours, "ours_seconds_all": ours_times, "numpy_seconds": numpy_time,
-            "numpy_call": "numpy.linalg.svd(A, full_matrices=False, compute_uv=False), float64",
-            "shape": list(matrix.shape), "top": args.top, "grooves": args.grooves,
-            "points": args.points}
+    return {
+        "speedup": numpy_time / ours,
+        "max_rel_err": float(rel.max()),
+        "ours_seconds": ours,
+        "ours_seconds_all": ours_times,
+        "numpy_seconds": numpy_time,
+        "numpy_call": "numpy.linalg.svd(A, full_matrices=False, compute_uv=False), float64",
+        "shape": list(matrix.shape),
+        "top": args.top,
+        "grooves": args.grooves,
+        "points": args.points,
+    }

@@ -106,6 +106,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--config", default="default", help="training configuration (training.config.CONFIGS)"
+    )
+    parser.add_argument(
         "--checkpoint-dir",
         type=Path,
         default=None,
@@ -129,7 +132,7 @@ def run(args: argparse.Namespace) -> dict:
     fit_idx, held_idx = heldout_indices(btf.num_lights)
     for name, (fi, ei) in {"fitted": (all_idx, all_idx), "heldout": (fit_idx, held_idx)}.items():
         if name in parts:
-            options = {"seed": args.seed}
+            options = {"seed": args.seed, "config": args.config}
             if args.checkpoint_dir is not None:
                 options["checkpoint_dir"] = str(args.checkpoint_dir / name)
             out[name] = run_neural(btf, fi, ei, options)

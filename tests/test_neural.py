@@ -211,7 +211,7 @@ def test_decoder_byte_count():
     model = NeuralModel(channels=3, num_coeffs=9, hidden=64)
     decoder = NeuralDecoder(channels=3, num_latents=9, centres=torch.zeros(72, 3), hidden=64)
     model.decoder = decoder
-    features = 18 + 72  # legendre-fourier order 2 with even terms, one RBF per light
+    features = 8 + 72  # legendre-fourier order 1 with even terms, one RBF per light
     params = features * 3 * 10 + (9 * 64 + 64) + 3 * 64 + 3 * 64 + (64 * 64 + 64) + (64 * 3 + 3)
     tables, buffers = features * 3 * 10, 72 * 3 + 9
     assert sum(p.numel() for p in decoder.parameters()) == params

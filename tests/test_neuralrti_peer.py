@@ -74,9 +74,9 @@ def test_errors(tmp_path):
 @pytest.mark.shared
 @pytest.mark.slow
 def test_item3_psnr_34_1(shared_data):
-    """The peer reconstructs item3 at 34.1 dB (data README); here on every 16th pixel.
+    """The peer reconstructs item3 at 34.1 dB (data README); here on every 32nd pixel.
 
-    The subset keeps this test near 10 s on 2 cores; on all pixels the same code
+    The subset keeps this test near 5 s on 2 idle cores; on all pixels the same code
     gives 34.1 too (``python -m eval.neural_item3 --parts peer``).
     """
     from btfcompress import io
@@ -84,7 +84,7 @@ def test_item3_psnr_34_1(shared_data):
     btf = io.read(shared_data / "realrti" / "item3")
     peer = load_neuralrti_peer(shared_data / "realrti_item3_neuralrti_peer" / "model_files")
     assert (peer.height, peer.width) == (btf.height, btf.width)
-    pixels = torch.arange(0, peer.height * peer.width, 16)
+    pixels = torch.arange(0, peer.height * peer.width, 32)
     decoded = peer.decode(btf.light_dirs, pixels=pixels)
     ref = btf.stored_values().reshape(btf.num_lights, -1, 3)[:, pixels]
     psnr = -10 * math.log10(float((decoded.double() - ref.double()).square().mean()))

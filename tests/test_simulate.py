@@ -63,8 +63,10 @@ def test_vgroove_visibility_geometry():
     # tilt 45 deg, orientation 0: cross-section is the x-z plane
     o = torch.zeros(1, dtype=torch.float64)
     t = torch.full((1,), math.pi / 4, dtype=torch.float64)
+
     def d(w):  # light at projected angle w in the x-z plane
         return torch.tensor([[math.sin(w), 0.0, math.cos(w)]], dtype=torch.float64)
+
     bottom_top = lambda w: vgroove_visibility(o, t, d(w), points=2).flatten().tolist()  # noqa: E731
     assert bottom_top(0.0) == [1.0, 1.0]
     assert bottom_top(math.radians(50)) == [0.0, 0.0]  # behind the own facet (> 45 deg)

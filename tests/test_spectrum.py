@@ -75,8 +75,9 @@ def test_first_mode_is_p1_and_m1_mode_resembles_p3(ensemble_spectrum):
 
 def test_loglog_slope_and_clusters_on_synthetic_orders():
     # a spectrum with exact orders of 2k+1, value (k+1)^-1.5 * (1 - small spread)
-    sig = np.concatenate([(k + 1) ** -1.5 * (1 - 0.01 * np.arange(2 * k + 1) / (2 * k + 1))
-                          for k in range(8)])
+    sig = np.concatenate(
+        [(k + 1) ** -1.5 * (1 - 0.01 * np.arange(2 * k + 1) / (2 * k + 1)) for k in range(8)]
+    )
     rep = detect_clusters(sig, max_order=6)
     assert rep["separated_orders"] == rep["tested_orders"] == 6
     assert rep["best_group_sizes"][:4] == [1, 3, 5, 7]
@@ -84,8 +85,10 @@ def test_loglog_slope_and_clusters_on_synthetic_orders():
 
 def test_cli_simulate_spectrum_round_trip(tmp_path, capsys):
     out = tmp_path / "g.btfd"
-    assert cli_main(["simulate", "flat", "-o", str(out), "--size", "12", "--lights", "40",
-                     "--json"]) == 0
+    assert (
+        cli_main(["simulate", "flat", "-o", str(out), "--size", "12", "--lights", "40", "--json"])
+        == 0
+    )
     capsys.readouterr()
     assert cli_main(["spectrum", str(out), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)

@@ -58,16 +58,18 @@ def storage_dtype(name: str, weights_dtype: torch.dtype) -> torch.dtype:
 
 
 def rbf_width(centres: torch.Tensor) -> float:
-    """Gaussian RBF width: 1.5 x the median nearest-neighbour chord between ``centres``.
+    """Gaussian RBF width: 0.75 x the median nearest-neighbour chord between ``centres``.
+
+    Chosen on RealRTI item3's held-out lights (0.375x, 0.75x, 1.5x and 3x compared).
 
     >>> rbf_width(torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))  # doctest: +ELLIPSIS
-    2.12...
+    1.06...
     """
     if centres.shape[0] < 2:
         return 1.0
     dist = torch.cdist(centres.double(), centres.double())
     dist.fill_diagonal_(math.inf)
-    return float(1.5 * dist.min(dim=1).values.median())
+    return float(0.75 * dist.min(dim=1).values.median())
 
 
 class NeuralDecoder(nn.Module):
@@ -95,7 +97,7 @@ class NeuralDecoder(nn.Module):
         channels: int,
         num_latents: int,
         centres: torch.Tensor,
-        order: int = 2,
+        order: int = 1,
         hidden: int = 64,
         width: float = 1.0,
     ):

@@ -16,17 +16,22 @@ from . import common_options
 def register(subparsers) -> None:
     from ..simulate import KINDS
 
-    p = subparsers.add_parser("simulate", help="write a simulated light stack (.btfd)",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "simulate",
+        help="write a simulated light stack (.btfd)",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("kind", choices=KINDS)
     p.add_argument("-o", "--output", required=True, help="output .btfd directory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=64, help="texture size in pixels (textures)")
     p.add_argument("--grooves", type=int, default=1000, help="grooves (vgroove3d)")
     p.add_argument("--points", type=int, default=40, help="points per groove (vgroove3d)")
-    p.add_argument("--lights", default=None,
-                   help="paper | fibonacci | NUMBER (default: paper for vgroove3d, "
-                        "fibonacci = 150 otherwise)")
+    p.add_argument(
+        "--lights",
+        default=None,
+        help="paper | fibonacci | NUMBER (default: paper for vgroove3d, fibonacci = 150 otherwise)",
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -35,8 +40,20 @@ def run(args: argparse.Namespace) -> dict:
     from ..io import write_native
     from ..simulate import simulate
 
-    btf = simulate(args.kind, size=args.size, lights=args.lights, seed=args.seed,
-                   grooves=args.grooves, points=args.points, quiet=args.quiet)
+    btf = simulate(
+        args.kind,
+        size=args.size,
+        lights=args.lights,
+        seed=args.seed,
+        grooves=args.grooves,
+        points=args.points,
+        quiet=args.quiet,
+    )
     write_native(btf, args.output)
-    return {"output": str(args.output), "kind": args.kind, "seed": args.seed,
-            "shape": list(btf.values.shape), "lights": btf.num_lights}
+    return {
+        "output": str(args.output),
+        "kind": args.kind,
+        "seed": args.seed,
+        "shape": list(btf.values.shape),
+        "lights": btf.num_lights,
+    }

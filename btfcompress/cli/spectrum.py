@@ -14,8 +14,11 @@ from . import common_options
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("spectrum", help="weighted SVD spectrum of a light stack",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "spectrum",
+        help="weighted SVD spectrum of a light stack",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("input", help="any stack btfcompress reads (.btfd, RTI .lp, ...)")
     p.add_argument("--top", type=int, default=256, help="singular values to compute")
     p.add_argument("--method", choices=["auto", "gram", "lanczos"], default="auto")
@@ -32,11 +35,15 @@ def run(args: argparse.Namespace) -> dict:
     sigma = spec.singular_values
     energy = energy_fractions(sigma)
     clusters = detect_clusters(sigma, max_order=6)
-    return {"input": str(args.input), "rows": spec.shape[0], "lights": spec.shape[1],
-            "method": spec.method,
-            "slope": loglog_slope(sigma, first=2, last=256) if sigma.shape[0] >= 3 else None,
-            "energy_first": float(energy[0]),
-            "energy_first9": float(energy[:9].sum()),
-            "clusters_separated": clusters["separated_orders"],
-            "clusters_tested": clusters["tested_orders"],
-            "singular_values": [float(x) for x in sigma]}
+    return {
+        "input": str(args.input),
+        "rows": spec.shape[0],
+        "lights": spec.shape[1],
+        "method": spec.method,
+        "slope": loglog_slope(sigma, first=2, last=256) if sigma.shape[0] >= 3 else None,
+        "energy_first": float(energy[0]),
+        "energy_first9": float(energy[:9].sum()),
+        "clusters_separated": clusters["separated_orders"],
+        "clusters_tested": clusters["tested_orders"],
+        "singular_values": [float(x) for x in sigma],
+    }

@@ -55,15 +55,23 @@ def light_set(lights: str | int = "fibonacci") -> torch.Tensor:
         try:
             lights = int(lights)
         except ValueError:
-            raise BtfError(f"lights: expected 'paper', 'fibonacci' or a number, "
-                           f"got {lights!r}") from None
+            raise BtfError(
+                f"lights: expected 'paper', 'fibonacci' or a number, got {lights!r}"
+            ) from None
     if int(lights) < 1:
         raise BtfError(f"lights: expected a positive count, got {lights}")
     return fibonacci_hemisphere(int(lights))
 
 
-def simulate_surface(kind: str, *, size: int = 64, lights: str | int = "fibonacci",
-                     seed: int = 0, shading: bool = True, quiet: bool | None = None) -> BTF:
+def simulate_surface(
+    kind: str,
+    *,
+    size: int = 64,
+    lights: str | int = "fibonacci",
+    seed: int = 0,
+    shading: bool = True,
+    quiet: bool | None = None,
+) -> BTF:
     """Render one of :data:`SURFACES` with hard cast shadows (and Lambertian shading).
 
     Returns
@@ -72,22 +80,41 @@ def simulate_surface(kind: str, *, size: int = 64, lights: str | int = "fibonacc
     """
     dirs = light_set(lights)
     height, albedo = surface_height_albedo(kind, size=size, seed=seed)
-    meta = {"simulated": kind, "seed": int(seed), "size": int(size), "shading": bool(shading),
-            "height_range": [float(height.min()), float(height.max())]}
-    return render_heightfield(height, dirs, albedo=albedo, shading=shading, quiet=quiet,
-                              metadata=meta)
+    meta = {
+        "simulated": kind,
+        "seed": int(seed),
+        "size": int(size),
+        "shading": bool(shading),
+        "height_range": [float(height.min()), float(height.max())],
+    }
+    return render_heightfield(
+        height, dirs, albedo=albedo, shading=shading, quiet=quiet, metadata=meta
+    )
 
 
-def simulate(kind: str, *, size: int = 64, lights: str | int | None = None, seed: int = 0,
-             grooves: int = 1000, points: int = 40, quiet: bool | None = None) -> BTF:
+def simulate(
+    kind: str,
+    *,
+    size: int = 64,
+    lights: str | int | None = None,
+    seed: int = 0,
+    grooves: int = 1000,
+    points: int = 40,
+    quiet: bool | None = None,
+) -> BTF:
     """Any of :data:`KINDS`. ``vgroove3d`` defaults to the paper grid, textures to Fibonacci.
 
     ``vgroove3d`` layout: ``H`` = grooves, ``W`` = points per groove, ``C`` = 1.
     """
     if kind == "vgroove3d":
-        return vgroove_btf(light_set("paper" if lights is None else lights), grooves=grooves,
-                           points=points, seed=seed)
+        return vgroove_btf(
+            light_set("paper" if lights is None else lights),
+            grooves=grooves,
+            points=points,
+            seed=seed,
+        )
     if kind not in SURFACES:
         raise BtfError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
-    return simulate_surface(kind, size=size, lights="fibonacci" if lights is None else lights,
-                            seed=seed, quiet=quiet)
+    return simulate_surface(
+        kind, size=size, lights="fibonacci" if lights is None else lights, seed=seed, quiet=quiet
+    )

@@ -51,9 +51,15 @@ def groove_parameters(num_grooves: int, *, seed: int = 0) -> tuple[torch.Tensor,
     return u[0] * (2 * math.pi), u[1] * (math.pi / 2)
 
 
-def vgroove_visibility(orientation: torch.Tensor, tilt: torch.Tensor, dirs: torch.Tensor, *,
-                       points: int = 40, dtype: torch.dtype = torch.float32,
-                       chunk: int = 64) -> torch.Tensor:
+def vgroove_visibility(
+    orientation: torch.Tensor,
+    tilt: torch.Tensor,
+    dirs: torch.Tensor,
+    *,
+    points: int = 40,
+    dtype: torch.dtype = torch.float32,
+    chunk: int = 64,
+) -> torch.Tensor:
     """The visibility matrix: rows = points on grooves, columns = light directions.
 
     Parameters
@@ -81,19 +87,18 @@ def vgroove_visibility(orientation: torch.Tensor, tilt: torch.Tensor, dirs: torc
     s = (torch.arange(points, dtype=torch.float64) + 0.5) / points
     out = torch.empty(orientation.shape[0] * points, dirs.shape[0], dtype=dtype)
     for start in range(0, orientation.shape[0], chunk):
-        psi = orientation[start:start + chunk].to(torch.float64)
-        tau = tilt[start:start + chunk].to(torch.float64)
+        psi = orientation[start : start + chunk].to(torch.float64)
+        tau = tilt[start : start + chunk].to(torch.float64)
         across = torch.stack([torch.cos(psi), torch.sin(psi)], dim=1)  # (n, 2)
         w = torch.atan2(across @ dirs[:, :2].T, dirs[:, 2][None, :])  # (n, L)
         own = w < (math.pi / 2 - tau)[:, None]
         rim = torch.atan2((1 + s)[None, :], (1 - s)[None, :] * torch.tan(tau)[:, None])  # (n, P)
         vis = own[:, None, :] & (w[:, None, :] > -rim[:, :, None])  # (n, P, L)
-        out[start * points:(start + psi.shape[0]) * points] = vis.reshape(-1, dirs.shape[0])
+        out[start * points : (start + psi.shape[0]) * points] = vis.reshape(-1, dirs.shape[0])
     return out
 
 
-def vgroove_btf(dirs: torch.Tensor, *, grooves: int = 1000, points: int = 40,
-                seed: int = 0) -> BTF:
+def vgroove_btf(dirs: torch.Tensor, *, grooves: int = 1000, points: int = 40, seed: int = 0) -> BTF:
     """The ensemble as a BTF: ``values[l, i, j, 0]`` = visibility of point ``j`` of groove ``i``.
 
     >>> from btfcompress.directions import fibonacci_hemisphere
@@ -104,7 +109,12 @@ def vgroove_btf(dirs: torch.Tensor, *, grooves: int = 1000, points: int = 40,
     orientation, tilt = groove_parameters(grooves, seed=seed)
     vis = vgroove_visibility(orientation, tilt, dirs, points=points)
     values = vis.T.reshape(-1, grooves, points, 1).contiguous()
-    meta = {"simulated": "vgroove3d", "seed": int(seed), "grooves": grooves, "points": points,
-            "layout": "H = grooves, W = points on a groove (bottom to rim), C = 1; binary "
-                      "visibility, no incident cosine"}
+    meta = {
+        "simulated": "vgroove3d",
+        "seed": int(seed),
+        "grooves": grooves,
+        "points": points,
+        "layout": "H = grooves, W = points on a groove (bottom to rim), C = 1; binary "
+        "visibility, no incident cosine",
+    }
     return BTF(values, torch.as_tensor(dirs, dtype=torch.float64), metadata=meta)

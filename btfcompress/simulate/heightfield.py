@@ -26,8 +26,15 @@ from ..progress import progress
 __all__ = ["height_normals", "render_heightfield", "shadow_mask"]
 
 
-def shadow_mask(height: torch.Tensor, dirs: torch.Tensor, *, max_steps: int | None = None,
-                step: float = 1.0, batch: int = 8, quiet: bool | None = None) -> torch.Tensor:
+def shadow_mask(
+    height: torch.Tensor,
+    dirs: torch.Tensor,
+    *,
+    max_steps: int | None = None,
+    step: float = 1.0,
+    batch: int = 8,
+    quiet: bool | None = None,
+) -> torch.Tensor:
     """Binary visibility of every texel for every light.
 
     Parameters
@@ -69,8 +76,8 @@ def shadow_mask(height: torch.Tensor, dirs: torch.Tensor, *, max_steps: int | No
     limit = max(h, w) if max_steps is None else min(max_steps, max(h, w))
     starts = range(0, dirs.shape[0], batch)
     for start in progress(starts, desc="shadows", total=len(starts), quiet=quiet):
-        d = dirs[start:start + batch]
-        hz = horiz[start:start + batch]
+        d = dirs[start : start + batch]
+        hz = horiz[start : start + batch]
         lit_any = hz > 1e-9
         if not bool(lit_any.any()):
             continue
@@ -85,12 +92,17 @@ def shadow_mask(height: torch.Tensor, dirs: torch.Tensor, *, max_steps: int | No
         cc = cols0[None, None] + dcol[:, None, None, None] * t[None, :, None, None]
         grid = torch.stack([cc / (3 * w - 1), rr / (3 * h - 1)], dim=-1) * 2 - 1
         grid = grid.reshape(d.shape[0], n_steps * h, w, 2)
-        ground = F.grid_sample(tiled.expand(d.shape[0], 1, 3 * h, 3 * w), grid,
-                               mode="bilinear", padding_mode="border", align_corners=True)
+        ground = F.grid_sample(
+            tiled.expand(d.shape[0], 1, 3 * h, 3 * w),
+            grid,
+            mode="bilinear",
+            padding_mode="border",
+            align_corners=True,
+        )
         ground = ground.reshape(d.shape[0], n_steps, h, w)
         ray = height[None, None] + slope[:, None, None, None] * t[None, :, None, None]
         blocked = (ground > ray + 1e-4).any(dim=1) & lit_any[:, None, None]
-        out[start:start + batch] = ~blocked
+        out[start : start + batch] = ~blocked
     return out
 
 
@@ -99,7 +111,7 @@ def height_normals(height: torch.Tensor) -> torch.Tensor:
 
     ``+y`` is up (toward row 0), so ``dh/dy = -(dh/drow)``.
 
-    >>> height_normals(torch.zeros(3, 3))[1, 1].tolist()
+    >>> height_normals(torch.zeros(3, 3))[1, 1].abs().tolist()
     [0.0, 0.0, 1.0]
     """
     height = torch.as_tensor(height, dtype=torch.float32)
@@ -109,9 +121,15 @@ def height_normals(height: torch.Tensor) -> torch.Tensor:
     return n / torch.linalg.vector_norm(n, dim=-1, keepdim=True)
 
 
-def render_heightfield(height: torch.Tensor, dirs: torch.Tensor, *,
-                       albedo: torch.Tensor | None = None, shading: bool = True,
-                       quiet: bool | None = None, metadata: dict | None = None) -> BTF:
+def render_heightfield(
+    height: torch.Tensor,
+    dirs: torch.Tensor,
+    *,
+    albedo: torch.Tensor | None = None,
+    shading: bool = True,
+    quiet: bool | None = None,
+    metadata: dict | None = None,
+) -> BTF:
     """Render a height field under each light: a :class:`~btfcompress.btf.BTF`.
 
     Parameters
@@ -128,7 +146,8 @@ def render_heightfield(height: torch.Tensor, dirs: torch.Tensor, *,
     -------
     btf : BTF with values ``(L, H, W, C)`` float32 linear.
 
-    >>> b = render_heightfield(torch.zeros(2, 2), torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64))
+    >>> pole = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    >>> b = render_heightfield(torch.zeros(2, 2), pole)
     >>> b.values.flatten().tolist()
     [0.800000011920929, 0.800000011920929, 0.800000011920929, 0.800000011920929]
     """
@@ -140,8 +159,9 @@ def render_heightfield(height: torch.Tensor, dirs: torch.Tensor, *,
     if albedo.ndim == 2:
         albedo = albedo[..., None]
     if albedo.shape[:2] != height.shape:
-        raise BtfError(f"albedo: expected shape {tuple(height.shape)} (+ channels), "
-                       f"got {tuple(albedo.shape)}")
+        raise BtfError(
+            f"albedo: expected shape {tuple(height.shape)} (+ channels), got {tuple(albedo.shape)}"
+        )
     vis = shadow_mask(height, dirs, quiet=quiet).to(torch.float32)  # (L, H, W)
     if shading:
         normals = height_normals(height)

@@ -30,21 +30,29 @@ def _periodic_dist2(size: int, cy: torch.Tensor, cx: torch.Tensor) -> torch.Tens
     return dy[:, :, None] ** 2 + dx[:, None, :] ** 2
 
 
-def _bumps(size: int, count: int, radius: torch.Tensor, peak: torch.Tensor, gen, *,
-           profile: str, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+def _bumps(
+    size: int,
+    count: int,
+    radius: torch.Tensor,
+    peak: torch.Tensor,
+    gen,
+    *,
+    profile: str,
+    chunk: int = 64,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Max-combination of ``count`` bumps; returns (height, index of the winning bump)."""
     cy = torch.rand(count, generator=gen) * size
     cx = torch.rand(count, generator=gen) * size
     best = torch.full((size, size), -1.0)
     owner = torch.full((size, size), -1, dtype=torch.long)
     for s in range(0, count, chunk):
-        d2 = _periodic_dist2(size, cy[s:s + chunk], cx[s:s + chunk])
-        r = radius[s:s + chunk, None, None]
+        d2 = _periodic_dist2(size, cy[s : s + chunk], cx[s : s + chunk])
+        r = radius[s : s + chunk, None, None]
         u = (1 - d2 / (r * r)).clamp(min=0)
         if profile == "cap":
-            h = peak[s:s + chunk, None, None] * torch.sqrt(u)
+            h = peak[s : s + chunk, None, None] * torch.sqrt(u)
         else:  # cone
-            h = peak[s:s + chunk, None, None] * (1 - torch.sqrt(d2) / r).clamp(min=0)
+            h = peak[s : s + chunk, None, None] * (1 - torch.sqrt(d2) / r).clamp(min=0)
         h = torch.where(u > 0, h, torch.full_like(h, -1.0))
         val, idx = h.max(dim=0)
         better = val > best
@@ -53,8 +61,9 @@ def _bumps(size: int, count: int, radius: torch.Tensor, peak: torch.Tensor, gen,
     return best.clamp(min=0), owner
 
 
-def surface_height_albedo(kind: str, *, size: int = 64, seed: int = 0
-                          ) -> tuple[torch.Tensor, torch.Tensor]:
+def surface_height_albedo(
+    kind: str, *, size: int = 64, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Height ``(size, size)`` in texels and RGB albedo ``(size, size, 3)`` of a surface.
 
     >>> h, a = surface_height_albedo("gravel", size=32, seed=0)
@@ -76,8 +85,9 @@ def surface_height_albedo(kind: str, *, size: int = 64, seed: int = 0
         height, owner = _bumps(size, count, radius, peak, gen, profile="cap")
         tone = 0.35 + 0.5 * torch.rand(count, generator=gen)
         tint = torch.stack([tone * 1.05, tone, tone * 0.85], dim=1).clamp(max=1)
-        albedo = torch.where((owner >= 0)[..., None], tint[owner.clamp(min=0)],
-                             torch.tensor([0.15, 0.13, 0.11]))
+        albedo = torch.where(
+            (owner >= 0)[..., None], tint[owner.clamp(min=0)], torch.tensor([0.15, 0.13, 0.11])
+        )
         albedo = albedo * (0.9 + 0.1 * noise[..., None])
     elif kind == "moss":
         count = max(8, int(area / 5))
@@ -87,8 +97,9 @@ def surface_height_albedo(kind: str, *, size: int = 64, seed: int = 0
         mat = 0.8 * scale * noise
         height = torch.maximum(blades, mat)
         tip = (height / height.max().clamp(min=1e-6))[..., None]
-        albedo = (torch.tensor([0.10, 0.25, 0.05]) * (1 - tip)
-                  + torch.tensor([0.35, 0.60, 0.15]) * tip)
+        albedo = (
+            torch.tensor([0.10, 0.25, 0.05]) * (1 - tip) + torch.tensor([0.35, 0.60, 0.15]) * tip
+        )
     elif kind == "sponge":
         count = max(4, int(area / 30))
         radius = (1.5 + 3.5 * torch.rand(count, generator=gen)) * scale

@@ -76,8 +76,9 @@ def clamped_cosine_coefficients(k) -> np.ndarray:
     return 2.0 * (-1.0) ** (k + 1) / ((4.0 * k * k - 1.0) * math.sqrt(math.pi))
 
 
-def fourier_coefficients_numeric(func: Callable[[np.ndarray], np.ndarray], k, *,
-                                 samples: int = 200_000) -> np.ndarray:
+def fourier_coefficients_numeric(
+    func: Callable[[np.ndarray], np.ndarray], k, *, samples: int = 200_000
+) -> np.ndarray:
     """``int_{-pi/2}^{pi/2} func(v) e_k(v) dv`` by the midpoint rule (an independent check).
 
     Parameters
@@ -120,8 +121,14 @@ def visibility_2d(alpha, omega, *, beta1: float, beta2: float) -> np.ndarray:
     return step(-beta1 - w) - step(beta2 + a - w)
 
 
-def irradiance_direct(light: Callable[[np.ndarray], np.ndarray], alpha, *, beta1: float,
-                      beta2: float, samples: int = 100_000) -> np.ndarray:
+def irradiance_direct(
+    light: Callable[[np.ndarray], np.ndarray],
+    alpha,
+    *,
+    beta1: float,
+    beta2: float,
+    samples: int = 100_000,
+) -> np.ndarray:
     """``E(alpha) = int L(w) V(alpha, w) dw`` by the midpoint rule (eq. 1).
 
     Returns
@@ -133,8 +140,14 @@ def irradiance_direct(light: Callable[[np.ndarray], np.ndarray], alpha, *, beta1
     return visibility_2d(alpha, w, beta1=beta1, beta2=beta2) @ np.asarray(light(w)) * h
 
 
-def irradiance_fourier(light: Callable[[np.ndarray], np.ndarray], alpha, *, beta1: float,
-                       beta2: float, order: int = 400) -> np.ndarray:
+def irradiance_fourier(
+    light: Callable[[np.ndarray], np.ndarray],
+    alpha,
+    *,
+    beta1: float,
+    beta2: float,
+    order: int = 400,
+) -> np.ndarray:
     """``E(alpha)`` through the product formula ``Et_k = sqrt(pi) L_k H_k`` (eqs. 4-5).
 
     On half-angles ``s = w/2``: ``Et(u) = 2 (Ls * H)(u/2)`` with ``Ls(s) = L(2s)`` for
