@@ -38,6 +38,7 @@ from .errors import BtfError
 
 __all__ = [
     "Spectrum",
+    "azimuthal_spectrum",
     "block_lanczos",
     "compute_spectrum",
     "detect_clusters",
@@ -234,6 +235,8 @@ class Spectrum:
     method : str
     shape : tuple
         ``(rows, L)`` of the matrix.
+    weights : (L,) torch.Tensor or None
+        The solid-angle weights used (``modes * sqrt(weights)`` are orthonormal).
     """
 
     singular_values: torch.Tensor
@@ -241,6 +244,7 @@ class Spectrum:
     light_dirs: torch.Tensor
     method: str
     shape: tuple[int, int]
+    weights: torch.Tensor | None = None
 
 
 def compute_spectrum(
@@ -278,7 +282,7 @@ def compute_spectrum(
     else:
         raise BtfError(f"method: expected 'auto', 'gram' or 'lanczos', got {method!r}")
     modes = right / w.sqrt()[:, None]
-    return Spectrum(sigma, modes, btf.light_dirs, method, tuple(mat.shape))
+    return Spectrum(sigma, modes, btf.light_dirs, method, tuple(mat.shape), w.to(torch.float64))
 
 
 def energy_fractions(sigma: torch.Tensor) -> torch.Tensor:
@@ -400,44 +404,224 @@ def azimuthal_frequency(phi_factor: torch.Tensor) -> int:
     return int(spec.argmax())
 
 
+def _grid_setup(
+    light_dirs: torch.Tensor,
+    grid_shape: tuple[int, int] | None,
+    weights: torch.Tensor | None,
+    who: str,
+) -> tuple[tuple[int, int], torch.Tensor, torch.Tensor]:
+    """Grid shape, the grid's theta values ``(T,)`` and the weights as a ``(T, P)`` grid."""
+    shape = grid_shape or paper_grid_shape(light_dirs)
+    if shape is None or shape[0] * shape[1] != light_dirs.shape[0]:
+        raise BtfError(
+            f"{who}: needs lights on the paper's 38 x 180 grid "
+            "or a grid_shape matching the light count"
+        )
+    w = light_weights(light_dirs) if weights is None else torch.as_tensor(weights)
+    theta, _ = dirs_to_angles(light_dirs)
+    return shape, theta.reshape(shape)[:, 0], w.to(torch.float64).reshape(shape)
+
+
+def _frequency_components(
+    blocks: torch.Tensor, count: int
+) -> list[tuple[float, int, torch.Tensor, int]]:
+    """Definite-``|n|`` components of a set of weighted modes, strongest first.
+
+    ``blocks`` is ``(g, T, P)`` complex: each mode's ``sigma * sqrt(w) * value``
+    Fourier-transformed along ``phi`` (unitary). The rotation-averaged kernel of the
+    modes is block-diagonal in the frequency ``n``; its block ``n`` is factored by an
+    SVD. Returns ``(sigma, n, u, real_modes)`` with ``u`` the complex ``(T,)`` theta
+    profile and ``real_modes`` 2 for a ``+-n`` pair (cos and sin), 1 for ``n = 0`` or
+    when only one more mode fits, until ``count`` real modes are covered.
+    """
+    p = blocks.shape[2]
+    found = []
+    for n in range(p // 2 + 1):
+        _, s, vh = torch.linalg.svd(blocks[:, :, n], full_matrices=False)
+        found += [(float(s[j]), n, vh[j].conj()) for j in range(s.shape[0]) if s[j] > 0]
+    found.sort(key=lambda c: -c[0])
+    out, covered = [], 0
+    for sigma, n, u in found:
+        if covered >= count:
+            break
+        real_modes = 1 if n in (0, p // 2) or covered + 2 > count else 2
+        out.append((sigma, n, u, real_modes))
+        covered += real_modes
+    return out
+
+
+def _real_profile(u: torch.Tensor) -> torch.Tensor:
+    """A complex theta profile made real by its best global phase."""
+    big = u[u.abs().argmax()]
+    return (u * torch.exp(-1j * torch.angle(big))).real
+
+
 def legendre_correlations(
-    spectrum: Spectrum, *, modes: int = 9, grid_shape: tuple[int, int] | None = None
+    spectrum: Spectrum,
+    *,
+    modes: int = 9,
+    grid_shape: tuple[int, int] | None = None,
+    resolve: bool = True,
+    group_tol: float = 0.15,
 ) -> list[dict]:
     """Factor the first ``modes`` eigenmodes and compare each ``U_m`` with ``P_{2m+1}``.
 
-    Needs lights on a regular theta-major ``(theta, phi)`` grid: the paper grid
-    (detected), or ``grid_shape`` for another such grid. ``n`` is the
-    dominant azimuthal frequency of ``V``, ``k`` the order from the mode index,
-    ``m = k - |n|``; the correlation is the normalised inner product with weight
-    ``sin theta`` (the hemisphere's measure; uncentred, as the ``P_{2m+1}`` are
-    orthogonal in it) over the grid's ``theta``, sign-free (its absolute value).
+    Needs lights on a regular theta-major ``(theta, phi)`` grid, uniform in ``phi``:
+    the paper grid (detected), or ``grid_shape`` for another such grid (e.g.
+    :func:`~btfcompress.directions.gauss_hemisphere`).
+
+    Labels do not assume the paper's ``2k + 1`` clusters: ``n`` is the azimuthal
+    frequency, ``m`` the rank of the mode among the earlier modes with the same
+    ``|n|`` (a ``+-n`` pair counted once) and ``order = m + |n|``.
+
+    With ``resolve`` (default), modes whose singular values lie within ``group_tol``
+    (relative) of their neighbour form a group, and the group is rotated into
+    definite-``|n|`` components: the group's rotation-averaged kernel is
+    block-diagonal in ``n`` and each block is factored separately (an ensemble
+    symmetric about ``z`` has such eigenfunctions exactly; a finite sample mixes
+    nearly degenerate ones). Each component, projected back onto the group's
+    span, is the mode that is factored. Without ``resolve``, the SVD modes are
+    factored as they are and ``n`` is the dominant frequency of ``V``.
+
+    The correlation is the normalised inner product with the grid's solid-angle
+    weight per theta row (uncentred, as the ``P_{2m+1}`` are orthogonal in it over
+    the whole hemisphere), sign-free (its absolute value).
 
     Returns
     -------
     rows : list of dict
-        ``index, order, n, m, separability, correlation`` per mode.
+        Per mode: ``index, order, n, m, sigma, separability`` (of the SVD mode at
+        that index), ``separability_resolved`` (of the factored mode),
+        ``correlation``, ``mode`` ``(L,)`` (the factored eigenfunction) and
+        ``theta_factor`` ``(T,)``.
     """
-    shape = grid_shape or paper_grid_shape(spectrum.light_dirs)
-    if shape is None or shape[0] * shape[1] != spectrum.light_dirs.shape[0]:
-        raise BtfError(
-            "legendre_correlations: needs lights on the paper's 38 x 180 grid "
-            "or a grid_shape matching the light count"
-        )
-    theta, _ = dirs_to_angles(spectrum.light_dirs)
-    theta = theta.reshape(shape)[:, 0]
-    weight = torch.sin(theta)
+    shape, theta, wgrid = _grid_setup(
+        spectrum.light_dirs, grid_shape, spectrum.weights, "legendre_correlations"
+    )
+    t, p = shape
+    w_theta = wgrid.sum(dim=1)
     table = legendre_table(torch.cos(theta), 2 * modes + 1)
+    sigma = spectrum.singular_values.to(torch.float64)
+    count = min(modes, spectrum.modes.shape[1])
+    values = spectrum.modes.to(torch.float64).T.reshape(-1, t, p)  # (K, T, P)
+    before = [factor_mode(values[i])[2] for i in range(count)]
+
+    picked: list[tuple[float, int, torch.Tensor, int]] = []  # sigma, n, mode grid, pair id
+    if resolve:
+        scaled = values * wgrid.sqrt()[None]  # orthonormal right vectors as grids
+        start = 0
+        while start < count:
+            stop = start + 1
+            while stop < values.shape[0] and float(sigma[stop] / sigma[stop - 1]) > 1 - group_tol:
+                stop += 1
+            span = scaled[start:stop].reshape(stop - start, -1)  # (g, L)
+            blocks = torch.fft.fft(
+                sigma[start:stop, None, None] * scaled[start:stop], dim=2, norm="ortho"
+            )
+            for s_c, n, u, real_modes in _frequency_components(blocks, stop - start):
+                prof = _real_profile(u)
+                phase = torch.arange(p, dtype=torch.float64) * (2 * math.pi * n / p)
+                pid = len(picked)
+                cands = []
+                for az in (torch.cos(phase), torch.sin(phase))[: 1 if n in (0, p // 2) else 2]:
+                    r = torch.outer(prof, az).reshape(-1)
+                    r = span.T @ (span @ r)  # back onto the group's span
+                    cands.append(r)
+                # a lone member of a +-n pair: the phase that the group's span holds
+                cands.sort(key=lambda r: -float(r.norm()))
+                for r in cands[:real_modes]:
+                    grid = r.reshape(t, p) / wgrid.sqrt()
+                    picked.append((s_c, n, grid, pid))
+            start = stop
+    else:
+        for i in range(count):
+            _, v, _ = factor_mode(values[i])
+            picked.append((float(sigma[i]), azimuthal_frequency(v), values[i], i))
+
     out = []
-    for i in range(min(modes, spectrum.modes.shape[1])):
-        u, v, sep = factor_mode(spectrum.modes[:, i].reshape(shape))
-        k = order_of_mode(i)
-        n = azimuthal_frequency(v)
-        m = max(k - n, 0)
-        corr = _weighted_corr(u, table[:, 2 * m + 1], weight)
+    seen: dict[int, set[int]] = {}
+    for i, (s_c, n, grid, pid) in enumerate(picked[:count]):
+        ids = seen.setdefault(n, set())
+        if resolve:
+            m = len(ids - {pid})
+            ids.add(pid)
+        else:  # consecutive modes of one frequency n > 0 are taken as a pair
+            m = len(ids) // 2 if n > 0 else len(ids)
+            ids.add(i)
+        u, _, sep = factor_mode(grid)
+        corr = _weighted_corr(u, table[:, 2 * m + 1], w_theta)
         out.append(
-            {"index": i, "order": k, "n": n, "m": m, "separability": sep, "correlation": abs(corr)}
+            {
+                "index": i,
+                "order": m + n,
+                "n": n,
+                "m": m,
+                "sigma": s_c,
+                "separability": before[i],
+                "separability_resolved": sep,
+                "correlation": abs(corr),
+                "mode": grid.reshape(-1),
+                "theta_factor": u,
+            }
         )
     return out
+
+
+def azimuthal_spectrum(
+    btf: BTF,
+    *,
+    grid_shape: tuple[int, int] | None = None,
+    weights: torch.Tensor | None = None,
+    max_frequency: int = 12,
+    per_frequency: int = 8,
+) -> list[dict]:
+    """The spectrum of the rotation-averaged operator, labelled by ``(m, n)``.
+
+    Averaging the light matrix's Gram operator over the grid's rotations about
+    ``z`` (the symmetry of the paper's V-groove ensemble; equivalently, adding
+    every ``phi``-shifted copy of each row) makes it block-diagonal in the
+    azimuthal frequency ``n``: block ``n`` is ``sum_rows conj(a_n) a_n^T`` with
+    ``a_n`` the rows' unitary Fourier coefficients along ``phi``. Its eigenvalues
+    are exactly degenerate in ``+-n`` and carry exact labels, free of the sampling
+    noise that splits and mixes the modes of a finite ensemble.
+
+    Parameters
+    ----------
+    btf : BTF
+        Lights on a theta-major grid uniform in ``phi`` (the paper grid, or
+        ``grid_shape``).
+    max_frequency, per_frequency : int
+        Frequencies ``0..max_frequency``, the top ``per_frequency`` values of each.
+
+    Returns
+    -------
+    rows : list of dict
+        ``sigma, m, n, multiplicity`` (2 for ``0 < n < P/2``) and ``theta_factor``
+        ``(T,)`` (eigenfunction values), largest ``sigma`` first.
+    """
+    shape, _, wgrid = _grid_setup(btf.light_dirs, grid_shape, weights, "azimuthal_spectrum")
+    t, p = shape
+    mat = weighted_matrix(btf, weights=wgrid.reshape(-1)).to(torch.float64).reshape(-1, t, p)
+    coeffs = torch.fft.rfft(mat, dim=2, norm="ortho")  # (R, T, P//2 + 1)
+    rows = []
+    for n in range(min(max_frequency, p // 2) + 1):
+        block = coeffs[:, :, n]
+        evals, evecs = torch.linalg.eigh(block.conj().T @ block)
+        evals, evecs = evals.flip(0), evecs.flip(1)
+        for m in range(min(per_frequency, t)):
+            prof = _real_profile(evecs[:, m]) / wgrid[:, 0].sqrt()
+            prof = prof * torch.sign(prof[prof.abs().argmax()])
+            rows.append(
+                {
+                    "sigma": float(evals[m].real.clamp(min=0).sqrt()),
+                    "m": m,
+                    "n": n,
+                    "multiplicity": 1 if n in (0, p // 2) else 2,
+                    "theta_factor": prof,
+                }
+            )
+    rows.sort(key=lambda r: -r["sigma"])
+    return rows
 
 
 def _weighted_corr(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> float:

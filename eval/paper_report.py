@@ -27,10 +27,10 @@ from btfcompress.simulate.vgroove import (  # noqa: E402
     step_operator_singular_values,
 )
 from btfcompress.spectrum import (  # noqa: E402
+    azimuthal_spectrum,
     compute_spectrum,
     detect_clusters,
     energy_fractions,
-    factor_mode,
     legendre_correlations,
     loglog_slope,
 )
@@ -153,20 +153,21 @@ def main(argv=None) -> int:
     fig2, ax2 = plt.subplots(3, 3, figsize=(10, 8))
     table = legendre_table(torch.cos(torch.as_tensor(th)), 19).numpy()
     for i, r in enumerate(rows):
-        grid = spec.modes[:, i].reshape(38, 180)
+        grid = r["mode"].reshape(38, 180)
         a = ax.flat[i]
         a.imshow(grid.numpy(), aspect="auto", cmap="RdYlGn", extent=[-180, 178, 88, 14])
         a.set_title(f"mode {i + 1}: (m={r['m']}, n={r['n']})", fontsize=9)
-        u, _, _ = factor_mode(grid)
         p = table[:, 2 * r["m"] + 1]
-        u = u.numpy()
+        u = r["theta_factor"].numpy()
         a2 = ax2.flat[i]
         a2.plot(np.degrees(th), u / np.abs(u).max(), label="U_m")
         a2.plot(
             np.degrees(th), p * np.sign(p @ u) / np.abs(p).max(), "--", label=f"P_{2 * r['m'] + 1}"
         )
         a2.set_title(
-            f"mode {i + 1}: corr {r['correlation']:.2f}, sep {r['separability']:.2f}", fontsize=9
+            f"({r['m']},{r['n']}): corr {r['correlation']:.2f}, "
+            f"sep {r['separability']:.2f}->{r['separability_resolved']:.2f}",
+            fontsize=9,
         )
         a2.legend(fontsize=7)
     _save(fig, out / "fig8_eigenmodes.png")
@@ -178,13 +179,26 @@ def main(argv=None) -> int:
         "",
         "![](fig9_factors.png)",
         "",
-        "| mode | k | n | m | separability | corr(U_m, P_2m+1) |",
+        "Modes are rotated inside groups of close singular values into definite-|n| "
+        "components before factoring (`legendre_correlations(resolve=True)`); labels come "
+        "from the azimuthal frequency, not from an assumed 2k+1 grouping.",
+        "",
+        "| mode | k | n | m | separability (SVD -> resolved) | corr(U_m, P_2m+1) |",
         "|---|---|---|---|---|---|",
     ]
     md += [
-        f"| {r['index'] + 1} | {r['order']} | {r['n']} | {r['m']} | {r['separability']:.3f} "
-        f"| {r['correlation']:.3f} |"
+        f"| {r['index'] + 1} | {r['order']} | {r['n']} | {r['m']} | {r['separability']:.3f} -> "
+        f"{r['separability_resolved']:.3f} | {r['correlation']:.3f} |"
         for r in rows
+    ]
+    az = azimuthal_spectrum(b)
+    md += [
+        "",
+        "Rotation-averaged (exact +-n degeneracy) spectrum of the same ensemble, "
+        "sigma / sigma_1 with (m, n): "
+        + ", ".join(f"({a['m']},{a['n']}) {a['sigma'] / az[0]['sigma']:.3f}" for a in az[:12])
+        + ". The |n| = 2 pair sits with order 1 and |n| = 4 with order 2, so the groups "
+        "are not 2k+1 in this model (see tests/test_spectrum.py).",
     ]
     md.append("")
 

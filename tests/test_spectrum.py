@@ -13,6 +13,7 @@ from btfcompress.cli import main as cli_main
 from btfcompress.directions import paper_grid, paper_grid_weights
 from btfcompress.simulate import simulate_surface, vgroove_btf
 from btfcompress.spectrum import (
+    azimuthal_spectrum,
     block_lanczos,
     compute_spectrum,
     detect_clusters,
@@ -20,6 +21,7 @@ from btfcompress.spectrum import (
     gram_svd,
     legendre_correlations,
     loglog_slope,
+    weighted_matrix,
 )
 
 # a 19 x 90 sub-grid of the paper grid (every 2nd theta and phi), cells 4x larger
@@ -27,10 +29,14 @@ _IDX = torch.arange(6840).reshape(38, 180)[::2, ::2].reshape(-1)
 
 
 @pytest.fixture(scope="module")
-def ensemble_spectrum():
-    dirs, w = paper_grid()[_IDX], paper_grid_weights()[_IDX] * 4
-    b = vgroove_btf(dirs, grooves=300, points=20, seed=0)
-    return compute_spectrum(b, top=None, method="gram", weights=w)
+def ensemble_btf():
+    return vgroove_btf(paper_grid()[_IDX], grooves=300, points=20, seed=0)
+
+
+@pytest.fixture(scope="module")
+def ensemble_spectrum(ensemble_btf):
+    w = paper_grid_weights()[_IDX] * 4
+    return compute_spectrum(ensemble_btf, top=None, method="gram", weights=w)
 
 
 def test_gram_and_lanczos_match_numpy():
@@ -63,14 +69,53 @@ def test_gravel_is_not_rank_one():
     assert float(energy_fractions(s.singular_values)[0]) < 0.95
 
 
-def test_first_mode_is_p1_and_m1_mode_resembles_p3(ensemble_spectrum):
-    rows = legendre_correlations(ensemble_spectrum, modes=4, grid_shape=(19, 90))
-    assert rows[0]["n"] == 0 and rows[0]["correlation"] > 0.95
-    m1 = [r for r in rows if r["order"] == 1 and r["n"] == 0]
-    assert m1, rows
-    # measured 0.76 (seed 0) and 0.76 (seed 1): below the paper's "close to P_3"
-    # (the 0.95 target is not met; see the report).
-    assert m1[0]["correlation"] > 0.7
+def test_eigenmode_labels_and_legendre_factors(ensemble_spectrum):
+    rows = legendre_correlations(ensemble_spectrum, modes=9, grid_shape=(19, 90))
+    # labels from the azimuthal frequency: the first nine are the paper's Fig. 8 set
+    labels = sorted((r["m"], r["n"]) for r in rows)
+    assert labels == sorted(
+        [(0, 0), (1, 0), (0, 1), (0, 1), (2, 0), (1, 1), (1, 1), (0, 2), (0, 2)]
+    )
+    assert rows[1]["m"] == 1 and rows[1]["n"] == 0
+    # rotating near-degenerate groups into definite |n| makes every mode factor
+    # (seeds 0..2: separability before >= 0.70, after >= 0.954)
+    assert min(r["separability_resolved"] for r in rows) > 0.93
+    assert rows[0]["correlation"] > 0.95  # U_0 vs P_1: 0.971, 0.965, 0.967 (seeds 0..2)
+    # U_1 (m=1, n=0) vs P_3: 0.757, 0.761, 0.758 (seeds 0..2), NOT the 0.95.
+    # Not noise or mixing: the exact rotation-averaged operator gives 0.740 on the paper
+    # grid and 0.793 on a full Gauss-Legendre hemisphere (uniform-alpha point sampling:
+    # 0.72 / 0.77). The ensemble's modes crowd toward grazing light (U_1 changes sign
+    # near 53 deg, P_3 at 39 deg), so "close to P_3" holds in shape only.
+    assert 0.70 < rows[1]["correlation"] < 0.82
+
+
+def test_azimuthal_spectrum_matches_rotated_ensemble():
+    # independent reference: the ensemble plus all 45 phi-shifted copies of every row
+    idx = torch.arange(6840).reshape(38, 180)[::4, ::4].reshape(-1)  # 10 x 45 lights
+    dirs, w = paper_grid()[idx], paper_grid_weights()[idx] * 16
+    b = vgroove_btf(dirs, grooves=12, points=4, seed=3)
+    az = azimuthal_spectrum(b, grid_shape=(10, 45), weights=w, max_frequency=22)
+    mat = weighted_matrix(b, weights=w).double().reshape(-1, 10, 45)
+    rotated = torch.cat([torch.roll(mat, k, dims=2) for k in range(45)]).reshape(-1, 450)
+    ref, _ = gram_svd(rotated / math.sqrt(45), top=30)
+    ours = np.concatenate([[r["sigma"]] * r["multiplicity"] for r in az])
+    ours = np.sort(ours)[::-1][:30]
+    np.testing.assert_allclose(ours, ref.numpy(), rtol=1e-6)
+
+
+def test_vgroove_orders_are_not_2k_plus_1(ensemble_btf):
+    # The paper: 2k+1 modes per order k. This groove model (section 4.1, binary
+    # visibility) gives, noise-free (rotation-averaged), the sequence (0,0), (1,0),
+    # (0,+-1), (0,+-2), (1,+-1), (2,0), ... : the |n| = 2 pair lies 15 % below |n| = 1
+    # and 60 % above (1,+-1), so order 1 and 2 do not separate at index 4
+    # (measured groups from the largest gaps: [1, 1, 2, 2, 3, 4, 5, ...], seeds 0..2).
+    w = paper_grid_weights()[_IDX] * 4
+    az = azimuthal_spectrum(ensemble_btf, grid_shape=(19, 90), weights=w, max_frequency=6)
+    assert [(r["m"], r["n"]) for r in az[:6]] == [(0, 0), (1, 0), (0, 1), (0, 2), (1, 1), (2, 0)]
+    s = np.array([r["sigma"] for r in az])
+    assert 0.80 < s[3] / s[2] < 0.92 and s[4] / s[3] < 0.7
+    # the first nine still hold exactly the paper's nine labels
+    assert sum(r["multiplicity"] for r in az[:6]) == 9
 
 
 def test_loglog_slope_and_clusters_on_synthetic_orders():

@@ -51,8 +51,9 @@ class TrainResult:
         On the u8 grid of ``latent_lo`` / ``latent_hi``.
     latent_lo, latent_hi : (k,) torch.Tensor
     report : dict
-        ``train_seconds``, ``steps``, ``psnr_db`` (working domain, training lights,
-        clipped to [0, 1]), ``pca_psnr_db`` (PCA with u8 latents, same measure),
+        ``train_seconds`` (wall), ``train_cpu_seconds`` (all threads), ``steps``,
+        ``psnr_db`` (working domain, training lights, clipped to [0, 1]),
+        ``pca_psnr_db`` (PCA with u8 latents, same measure),
         ``resumed_from_step``.
     """
 
@@ -219,7 +220,7 @@ def _train(
     weights_dtype: torch.dtype,
     cfg: NeuralTrainConfig,
 ) -> TrainResult:
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     torch.manual_seed(cfg.seed)
     num_texels, channels, _ = values.shape
     mean, eigvecs, pca_latents = joint_pca(values, k)
@@ -338,6 +339,7 @@ def _train(
     seconds = time.perf_counter() - t_start
     report = {
         "train_seconds": seconds,
+        "train_cpu_seconds": time.process_time() - cpu_start,
         "steps": total,
         "psnr_db": _psnr(mse),
         "pca_psnr_db": _psnr(pca_mse),
