@@ -493,20 +493,37 @@ def _stored_scale(values: torch.Tensor, color_space: str, bit_depth: int) -> tor
     return to_stored_scale(values, color_space=color_space, bit_depth=bit_depth)
 
 
-def _sample_texels(source: StackSource, count: int, color: str, *, seed: int = 0) -> torch.Tensor:
-    """About ``count`` texels ``(T, C, L)`` from evenly spaced rows, decorrelated."""
+#: Data-driven models learn on every texel when the values fit in this many bytes.
+LEARN_ALL_BYTES = 2 << 30
+
+
+def _sample_texels(
+    source: StackSource, count: int | None, color: str, *, seed: int = 0
+) -> torch.Tensor:
+    """Texels ``(T, C, L)`` to learn from, decorrelated, in one pass over the rows.
+
+    ``count=None`` takes every texel when they fit in :data:`LEARN_ALL_BYTES`, else
+    as many as fit. Otherwise about ``count`` texels from evenly spaced rows. The
+    rows are read in row blocks: for image stacks a row read decodes every image,
+    so one row at a time would decode the stack once per row.
+    """
     total = source.height * source.width
+    per_texel = source.channels * source.num_lights * 4
+    if count is None:
+        count = max(1, min(total, LEARN_ALL_BYTES // per_texel))
     gen = torch.Generator().manual_seed(seed)
     if total <= count:
-        rows = list(range(source.height))
+        wanted = set(range(source.height))
     else:
         num_rows = min(source.height, max(1, math.ceil(count / source.width) * 4))
-        rows = sorted(set(np.linspace(0, source.height - 1, num_rows).round().astype(int)))
+        wanted = set(np.linspace(0, source.height - 1, num_rows).round().astype(int).tolist())
     parts = []
-    for y in rows:
-        block = source.read_rows(int(y), int(y) + 1)  # (L, 1, W, C)
-        _release(source, int(y), int(y) + 1)
-        parts.append(block[:, 0].permute(1, 2, 0))  # (W, C, L)
+    for y0, y1, block in source.iter_row_blocks(_tile_rows(source, 1, None)):
+        _release(source, y0, y1)
+        keep = [y - y0 for y in range(y0, y1) if y in wanted]
+        if keep:
+            rows = block[:, keep]  # (L, R, W, C)
+            parts.append(rows.permute(1, 2, 3, 0).reshape(-1, source.channels, source.num_lights))
     texels = torch.cat(parts)
     if texels.shape[0] > count:
         texels = texels[torch.randperm(texels.shape[0], generator=gen)[:count]]
@@ -562,7 +579,7 @@ def encode(
     spatial_energy: float | None = None,
     spatial_block: int = 4,
     tile_rows: int | None = None,
-    learn_texels: int = 65536,
+    learn_texels: int | None = None,
     spatial_samples: int = 20000,
     model_options: dict[str, Any] | None = None,
     quiet: bool | None = None,
@@ -586,8 +603,11 @@ def encode(
         Patch side ``b`` of the spatial PCA.
     tile_rows : int, optional
         Rows per random-access tile (default: about 32 MB of input, at most 64).
-    learn_texels, spatial_samples : int
-        Sample sizes for learning data-driven models and the spatial PCA.
+    learn_texels : int, optional
+        Texels a data-driven model learns from; default every texel when they
+        fit in :data:`LEARN_ALL_BYTES` (2 GiB), else an even sample of that size.
+    spatial_samples : int
+        Sample size for learning the spatial PCA.
 
     Returns
     -------

@@ -28,7 +28,14 @@ from .bases.base import Basis, basis_from_config
 from .errors import BtfError
 from .fit import FitDiagnostics, FitOperator
 
-__all__ = ["BasisModel", "LightModel", "available_models", "model_from_state", "register_model"]
+__all__ = [
+    "BasisModel",
+    "LightModel",
+    "available_models",
+    "load_trainer",
+    "model_from_state",
+    "register_model",
+]
 
 _MODELS: dict[str, type[LightModel]] = {}
 
@@ -203,6 +210,24 @@ class BasisModel(LightModel):
     @classmethod
     def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> BasisModel:
         return cls(basis_from_config(config["basis"]), config["counts"], ridge=config["ridge"])
+
+
+def load_trainer(name: str):
+    """The training module installed for ``name`` (entry point group ``btfcompress.trainers``).
+
+    Training code lives in the ``training`` package; the library finds it through
+    this entry point instead of importing it, so ``btfcompress`` never depends on
+    ``training`` and a third party can install its own trainer.
+    """
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="btfcompress.trainers"):
+        if ep.name == name:
+            return ep.load()
+    raise BtfError(
+        f"no trainer for {name!r} is installed (entry point group 'btfcompress.trainers'); "
+        f"reinstall btfcompress: pip install -e ."
+    )
 
 
 #: Builders for data-driven models by basis name, set by their modules:

@@ -343,16 +343,19 @@ def test_encode_errors_leave_nothing(tmp_path):
 
 @pytest.mark.parametrize("name", sorted(DATA_DRIVEN))
 def test_data_driven_models_through_the_codec(tmp_path, name):
-    if name == "neural":
-        pytest.skip("neural training is exercised by its own tests (slow)")
     btf, _ = lf_stack(order=2, noise=0.01)
     out = tmp_path / "d.btfc"
-    try:
-        report = codec.encode(
-            btf, out, basis=name, coeffs=9 if name == "ptm-lrgb" else 6, quant="u8", quiet=True
-        )
-    except BtfError as exc:
-        pytest.skip(f"{name}: {exc}")
+    options = {"config": "tiny", "quiet": True} if name == "neural" else None
+    report = codec.encode(
+        btf,
+        out,
+        basis=name,
+        coeffs=9 if name == "ptm-lrgb" else 6,
+        quant="u8",
+        quiet=True,
+        model_options=options,
+    )
+    assert report["bytes"] == out.stat().st_size
     stack = codec.open_compressed(out)
     assert not isinstance(stack.model, BasisModel) or name == "ptm-lrgb"
     decoded = stack.decode()
@@ -366,10 +369,7 @@ def test_real_capture(shared_data, tmp_path):
     from btfcompress.io import detect_format
 
     path = shared_data / "loewenkopf_rti"
-    try:
-        detect_format(path)
-    except BtfError as exc:
-        pytest.skip(f"no reader for loewenkopf_rti yet: {exc}")
+    assert detect_format(path) == "rti-lp"
     source = open_stack(path)
     report = codec.encode(
         source, tmp_path / "lk.btfc", basis="legendre-fourier", order=2, quant="u8", quiet=True

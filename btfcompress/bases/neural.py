@@ -40,7 +40,7 @@ from torch import nn
 
 from ..color import linear_to_srgb, srgb_to_linear
 from ..errors import BtfError
-from ..lightmodel import DATA_DRIVEN, LightModel, register_model
+from ..lightmodel import DATA_DRIVEN, LightModel, load_trainer, register_model
 from .legendre_fourier import LegendreFourier
 
 __all__ = ["NeuralDecoder", "NeuralModel", "build_neural_model", "rbf_width", "storage_dtype"]
@@ -297,9 +297,7 @@ class NeuralModel(LightModel):
         summary (times, PSNR) is kept in :attr:`report`.
         """
         self._check(values, dirs)
-        from training.neural import train_neural  # the loop lives in training/
-
-        result = train_neural(
+        result = load_trainer("neural").train_neural(
             dirs,
             self.to_domain(values),
             num_latents=self.k,
@@ -345,13 +343,12 @@ class NeuralModel(LightModel):
         decoder = self._need_decoder()
         found, latents = self._lookup_learned(dirs, values)
         if not bool(found.all()):
-            from training.neural import refine_latents, resolve_config
-
-            cfg = resolve_config(**self.options)
+            trainer = load_trainer("neural")
+            cfg = trainer.resolve_config(**self.options)
             rest = ~found
             target = self.to_domain(values[rest])
             init = self.project(dirs, target)
-            latents[rest] = refine_latents(
+            latents[rest] = trainer.refine_latents(
                 decoder,
                 dirs,
                 target,
