@@ -59,7 +59,13 @@ import torch
 
 from . import __version__
 from .btf import BTF
-from .color import COLOR_MODES, from_decorrelated, to_decorrelated
+from .color import (
+    COLOR_MODES,
+    from_decorrelated,
+    linear_to_srgb,
+    srgb_to_linear,
+    to_decorrelated,
+)
 from .container import ContainerReader, ContainerWriter
 from .errors import BtfError
 from .fit import check_finite
@@ -126,7 +132,9 @@ def build_light_model(
     ridge : float
         Tikhonov weight for analytic fits.
     options : dict
-        Extra keyword options for a data-driven builder.
+        Extra keyword options: for an analytic basis, its constructor's
+        (``constant=True`` for legendre-fourier, ...); for a data-driven one,
+        its builder's (``config="tiny"`` for neural, ...).
 
     >>> m = build_light_model("legendre-fourier", channels=3, coeffs=5, chroma_coeffs=1)
     >>> m.counts, m.basis.order
@@ -158,23 +166,21 @@ def build_light_model(
     if basis not in available_bases():
         names = sorted(set(available_bases()) | set(DATA_DRIVEN))
         raise BtfError(f"unknown basis {basis!r}; expected one of: {', '.join(names)}")
-    if options:
-        raise BtfError(f"basis {basis!r}: unexpected options {sorted(options)}")
     if order is not None:
-        fn = get_basis(basis, order=order)
+        fn = get_basis(basis, order=order, **options)
         count = fn.num_coeffs
     else:
         fn = None
         for trial in range(0, 65):
             try:
-                candidate = get_basis(basis, order=trial)
+                candidate = get_basis(basis, order=trial, **options)
             except BtfError:
                 continue
             if candidate.num_coeffs >= coeffs:
                 fn = candidate
                 break
         if fn is None:
-            fn = get_basis(basis)
+            fn = get_basis(basis, **options)
             if fn.num_coeffs < coeffs:
                 raise BtfError(
                     f"basis {basis!r} has {fn.num_coeffs} functions; --coeffs {coeffs} is too many"
@@ -215,6 +221,32 @@ def color_inverse(values: torch.Tensor, color: str) -> torch.Tensor:
         return values
     zero = to_decorrelated(torch.zeros(1, 3, dtype=values.dtype), color)[0]
     return from_decorrelated(values + zero, color)
+
+
+#: Where the light model fits: "stored" (the source's own encoding, where PSNR is
+#: measured: sRGB for 8-bit captures) or "linear" (linear radiance, for linear relighting).
+DOMAINS = ("stored", "linear")
+
+
+def resolve_transfer(domain: str, color_space: str) -> str:
+    """The transfer applied before the colour stage: ``"srgb"`` or ``"linear"`` (identity).
+
+    >>> resolve_transfer("stored", "srgb"), resolve_transfer("stored", "linear")
+    ('srgb', 'linear')
+    """
+    if domain not in DOMAINS:
+        raise BtfError(f"--domain: expected one of {', '.join(DOMAINS)}, got {domain!r}")
+    return "srgb" if domain == "stored" and color_space == "srgb" else "linear"
+
+
+def transfer_forward(values: torch.Tensor, transfer: str) -> torch.Tensor:
+    """Linear values to the fitting domain (sRGB-encode for ``"srgb"``)."""
+    return linear_to_srgb(values) if transfer == "srgb" else values
+
+
+def transfer_inverse(values: torch.Tensor, transfer: str) -> torch.Tensor:
+    """Inverse of :func:`transfer_forward` (negative values clamp to 0 under sRGB)."""
+    return srgb_to_linear(values.clamp(min=0.0)) if transfer == "srgb" else values
 
 
 def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
@@ -260,7 +292,11 @@ def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torc
 
 
 def reconstruct_planes(
-    model: LightModel, planes: torch.Tensor, dirs: torch.Tensor, color: str
+    model: LightModel,
+    planes: torch.Tensor,
+    dirs: torch.Tensor,
+    color: str,
+    transfer: str = "linear",
 ) -> torch.Tensor:
     """Linear values ``(N, H, W, C)`` float32 at ``dirs`` ``(N, 3)`` from planes ``(P, H, W)``."""
     p, h, w = planes.shape
@@ -275,7 +311,7 @@ def reconstruct_planes(
     else:
         out = model.decode(flat.T, dirs).to(torch.float32).permute(2, 0, 1)
     out = out.reshape(dirs.shape[0], h, w, -1)
-    return color_inverse(out, color)
+    return transfer_inverse(color_inverse(out, color), transfer)
 
 
 # --------------------------------------------------------------------------- spatial PCA
@@ -498,7 +534,7 @@ LEARN_ALL_BYTES = 2 << 30
 
 
 def _sample_texels(
-    source: StackSource, count: int | None, color: str, *, seed: int = 0
+    source: StackSource, count: int | None, color: str, transfer: str, *, seed: int = 0
 ) -> torch.Tensor:
     """Texels ``(T, C, L)`` to learn from, decorrelated, in one pass over the rows.
 
@@ -528,7 +564,8 @@ def _sample_texels(
     if texels.shape[0] > count:
         texels = texels[torch.randperm(texels.shape[0], generator=gen)[:count]]
     check_finite(texels, "input values")
-    return color_forward(texels.permute(0, 2, 1), color).permute(0, 2, 1).contiguous()
+    texels = transfer_forward(texels.permute(0, 2, 1), transfer)
+    return color_forward(texels, color).permute(0, 2, 1).contiguous()
 
 
 def _tile_rows(source: StackSource, block: int, tile_rows: int | None) -> int:
@@ -574,6 +611,7 @@ def encode(
     chroma_coeffs: int | None = None,
     quant: str = "u8",
     color: str = "rgb",
+    domain: str = "stored",
     ridge: float = 0.0,
     spatial_rank: int | None = None,
     spatial_energy: float | None = None,
@@ -596,6 +634,13 @@ def encode(
         The light model, see :func:`build_light_model`.
     quant : {"f32", "f16", "u16", "u8"}
     color : {"rgb", "ycbcr", "ycocg"}
+    domain : {"stored", "linear"}
+        Where the light model fits. ``"stored"`` (default) fits the source's own
+        encoding: sRGB values for sRGB captures, which is where PSNR is measured,
+        and errors in shadows are not amplified by the sRGB curve (on RealRTI
+        item3, legendre-fourier order 3 + constant: 30.2 dB held-out against
+        23.1 dB when fitted on linear values). ``"linear"`` fits linear radiance,
+        so decoded images combine linearly under several lights.
     spatial_rank, spatial_energy : optional
         Turn on spatial PCA with this rank, or the smallest rank keeping
         this fraction of the patch variance.
@@ -622,6 +667,7 @@ def encode(
     path = Path(path)
     if quant not in QUANT_MODES:
         raise BtfError(f"--quant: expected one of {', '.join(QUANT_MODES)}, got {quant!r}")
+    transfer = resolve_transfer(domain, source.color_space)
     if color not in COLOR_MODES:
         raise BtfError(f"--color: expected one of {', '.join(COLOR_MODES)}, got {color!r}")
     if color != "rgb" and source.channels != 3:
@@ -644,7 +690,7 @@ def encode(
         for count in sorted(set(model.counts)):
             model.operator(dirs, count)  # refuses ill-posed fits before any work
     if model.data_driven:
-        model.learn(dirs, _sample_texels(source, learn_texels, color))
+        model.learn(dirs, _sample_texels(source, learn_texels, color, transfer))
     block = spatial_block if spatial else 1
     rows = _tile_rows(source, block, tile_rows)
     num_tiles = -(-source.height // rows)
@@ -662,7 +708,7 @@ def encode(
         for y0, y1, values in progress(
             source.iter_row_blocks(rows), desc="project", total=num_tiles, quiet=quiet
         ):
-            planes = project(model, dirs, color_forward(values, color))
+            planes = project(model, dirs, color_forward(transfer_forward(values, transfer), color))
             del values
             _release(source, y0, y1)
             latents.append(planes)
@@ -708,7 +754,7 @@ def encode(
                 rec = quantizer.dequantize(q)
                 if pca is not None:
                     rec = pca.inverse(rec, planes=p, height=y1 - y0, width=source.width)
-                out = reconstruct_planes(model, rec, dirs, color)
+                out = reconstruct_planes(model, rec, dirs, color, transfer)
                 ref = source.read_rows(y0, y1)
                 _release(source, y0, y1)
                 diff = _stored_scale(out, source.color_space, source.bit_depth) - _stored_scale(
@@ -733,6 +779,7 @@ def encode(
                         "name": Path(source.path).name,
                     },
                     "color": color,
+                    "transfer": transfer,
                     "model": {"config": config, "tensors": sorted(tensors)},
                     "num_latents": p,
                     "quant": {
@@ -827,6 +874,7 @@ class CompressedStack:
             self.light_dirs = torch.tensor(src["light_dirs"], dtype=torch.float64)
             self.color_space, self.bit_depth = src["color_space"], int(src["bit_depth"])
             self.color = meta["color"]
+            self.transfer = meta.get("transfer", "linear")
             self.num_latents = int(meta["num_latents"])
             quant = meta["quant"]
             self.quantizer = PlaneQuantizer(
@@ -917,7 +965,9 @@ class CompressedStack:
                 f"0 <= x0 < x1 <= {self.width}"
             )
         planes = self.planes(y0, y1)[:, :, x0:x1]
-        values = reconstruct_planes(self.model, planes, dirs.to(torch.float64), self.color)
+        values = reconstruct_planes(
+            self.model, planes, dirs.to(torch.float64), self.color, self.transfer
+        )
         return BTF(
             values=values.contiguous(),
             light_dirs=dirs.to(torch.float64),

@@ -50,7 +50,8 @@ def run_neural(btf, fit_idx: list[int], eval_idx: list[int], options: dict) -> d
     lights, height, width, channels = btf.values.shape
     values = btf.values.permute(1, 2, 3, 0).reshape(height * width, channels, lights)
     dirs = btf.light_dirs
-    model = DATA_DRIVEN["neural"](channels=channels, num_coeffs=9, **options)
+    # linear values in, the model sRGB-encodes them itself: the loss is on the stored scale
+    model = DATA_DRIVEN["neural"](channels=channels, num_coeffs=9, transfer="srgb", **options)
     t0 = time.perf_counter()
     model.learn(dirs[fit_idx], values[:, :, fit_idx])
     train_s = time.perf_counter() - t0

@@ -380,3 +380,37 @@ def test_real_capture(shared_data, tmp_path):
     decoded = codec.decode(tmp_path / "lk.btfc")
     btf = source.read()
     assert metrics.compare(btf, decoded.values)["psnr_db"] == pytest.approx(report["psnr_db"])
+
+
+def test_transfer_round_trip_and_resolution():
+    x = torch.rand(50, 3, dtype=torch.float64)
+    assert torch.allclose(codec.transfer_inverse(codec.transfer_forward(x, "srgb"), "srgb"), x)
+    assert codec.resolve_transfer("stored", "srgb") == "srgb"
+    assert codec.resolve_transfer("linear", "srgb") == "linear"
+    assert codec.resolve_transfer("stored", "linear") == "linear"
+    with pytest.raises(BtfError, match="--domain"):
+        codec.resolve_transfer("gamma", "srgb")
+
+
+def test_stored_domain_beats_linear_on_an_srgb_capture(shared_data, tmp_path):
+    """Fitting sRGB-encoded values avoids amplifying shadow errors by the sRGB curve."""
+    btf = open_stack(shared_data / "realrti" / "item3").read().crop(150, 214, 150, 214)
+    fitted, held = btf.split_lights()
+    scores = {}
+    for domain in ("stored", "linear"):
+        out = tmp_path / f"{domain}.btfc"
+        codec.encode(
+            fitted,
+            out,
+            basis="legendre-fourier",
+            order=3,
+            quant="f32",
+            domain=domain,
+            model_options={"constant": True},
+            quiet=True,
+        )
+        stack = codec.open_compressed(out)
+        assert stack.transfer == ("srgb" if domain == "stored" else "linear")
+        decoded = stack.decode(held.light_dirs)
+        scores[domain] = metrics.compare(held, decoded.values)["psnr_db"]
+    assert scores["stored"] > scores["linear"] + 2.0, scores

@@ -17,11 +17,13 @@ channel ``c``,
   whose last layer starts at zero, so an untrained decoder *is* PCA.
 
 Decoding is therefore a function of (latent, light direction) only, and works
-at lights never measured. The model works in the sRGB-encoded domain by
-default (``transfer="srgb"``): :meth:`NeuralModel.learn` and
-:meth:`NeuralModel.encode` take linear values and encode them, and
-:meth:`NeuralModel.decode` returns linear values; the loss is thus the
-squared error on the stored 8-bit scale, where PSNR is measured.
+at lights never measured. The model learns the values it is given
+(``transfer="linear"``, the default, applies nothing): the codec already hands
+every light model values in its fitting domain (sRGB-encoded for sRGB
+captures, see :func:`btfcompress.codec.resolve_transfer`). With
+``transfer="srgb"`` the model takes linear values, encodes them itself and
+decodes back to linear, so its loss is the squared error on the stored 8-bit
+scale; ``eval/neural_item3.py`` uses that when it calls the model directly.
 
 The MLP's weights are stored as float16 (``weights_dtype``), the eigenvector
 tables and RBF centres as float32 (:data:`FLOAT32_TENSORS`); training ends with
@@ -229,7 +231,7 @@ class NeuralModel(LightModel):
         *,
         channels: int,
         num_coeffs: int,
-        transfer: str = "srgb",
+        transfer: str = "linear",
         weights_dtype: str = "float16",
         **options: Any,
     ):

@@ -44,6 +44,25 @@ def register(subparsers) -> None:
         choices=["rgb", "ycbcr", "ycocg"],
         help="colour decorrelation before projection (default rgb)",
     )
+    p.add_argument(
+        "--domain",
+        default="stored",
+        choices=["stored", "linear"],
+        help="fit the source's stored encoding (sRGB for 8-bit captures; default) "
+        "or linear radiance",
+    )
+    p.add_argument(
+        "--constant",
+        action="store_true",
+        help="legendre-fourier: add the constant term (data not dark at grazing light)",
+    )
+    p.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a basis or model option, e.g. even=true or config=tiny (repeatable)",
+    )
     p.add_argument("--ridge", type=float, default=0.0, help="Tikhonov weight of the fit")
     p.add_argument(
         "--spatial-rank",
@@ -79,6 +98,9 @@ def run(args) -> dict:
     from ..io import open_stack
 
     options = {"assume_linear": True} if args.assume_linear else {}
+    model_options = parse_options(args.option)
+    if args.constant:
+        model_options["constant"] = True
     source = open_stack(args.input, **options)
     return encode(
         source,
@@ -89,10 +111,34 @@ def run(args) -> dict:
         chroma_coeffs=args.chroma_coeffs,
         quant=args.quant,
         color=args.color,
+        domain=args.domain,
         ridge=args.ridge,
+        model_options=model_options or None,
         spatial_rank=args.spatial_rank,
         spatial_energy=args.spatial_energy,
         spatial_block=args.spatial_block,
         tile_rows=args.tile_rows,
         quiet=args.quiet or None,
     )
+
+
+def parse_options(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings to a dict; values parse as JSON when they can (``true``, ``3``).
+
+    >>> parse_options(["even=true", "config=tiny", "steps=10"])
+    {'even': True, 'config': 'tiny', 'steps': 10}
+    """
+    import json
+
+    from ..errors import BtfError
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise BtfError(f"--option: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
