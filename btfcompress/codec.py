@@ -278,10 +278,14 @@ def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torc
         for count in sorted(set(model.counts)):
             matrix = model.operator(dirs, count).matrix.to(torch.float32)
             out = torch.matmul(matrix, flat).view(count, h * w, c)
+            if all(k == count for k in model.counts):  # one reordering copy, not C
+                planes.view(c, count, h * w).copy_(out.permute(2, 0, 1))
+                break
             for ch, k in enumerate(model.counts):
                 if k == count:
                     planes[model.offsets[ch] : model.offsets[ch] + k] = out[:, :, ch]
-        if not bool(torch.isfinite(planes).all()):
+        # NaN and Inf propagate through a sum: one cheap pass instead of isfinite()
+        if not math.isfinite(float(planes.sum())):
             check_finite(values, "input values")
             raise BtfError("input values: the projection overflowed float32")
         return planes.view(model.num_latents, h, w)
