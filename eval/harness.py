@@ -495,51 +495,9 @@ def quick_sweep(*, datasets: list[dict[str, Any]] | None = None) -> dict[str, An
 # --------------------------------------------------------------------------- codec adapter
 
 
-@contextlib.contextmanager
-def _basis_options_patch(options: dict[str, Any]):
-    """Let :func:`btfcompress.codec.encode` build an analytic basis with ``options``.
-
-    The codec's ``build_light_model`` takes no options for analytic bases
-    (e.g. legendre-fourier ``constant=True``); the file it writes stores the
-    basis' full config, so the standard decoder reads it back unchanged.
-    """
-    from btfcompress import codec
-    from btfcompress.bases import get_basis
-    from btfcompress.lightmodel import DATA_DRIVEN, BasisModel
-
-    original = codec.build_light_model
-
-    def build(
-        basis, *, channels, order=None, coeffs=None, chroma_coeffs=None, ridge=0.0, options=None
-    ):
-        if basis in DATA_DRIVEN or order is None:
-            return original(
-                basis,
-                channels=channels,
-                order=order,
-                coeffs=coeffs,
-                chroma_coeffs=chroma_coeffs,
-                ridge=ridge,
-                options=options,
-            )
-        fn = get_basis(basis, order=order, **extra)
-        counts = [fn.num_coeffs] * channels
-        if chroma_coeffs is not None:
-            counts = [fn.num_coeffs, chroma_coeffs, chroma_coeffs]
-        return BasisModel(fn, counts, ridge=ridge)
-
-    extra = dict(options)
-    codec.build_light_model = build
-    try:
-        yield
-    finally:
-        codec.build_light_model = original
-
-
 def encode_file(btf: BTF, path: str | Path, cfg: dict[str, Any]) -> dict[str, Any]:
     """Encode ``btf`` to ``path`` with one expanded config; the codec's report dict."""
     from btfcompress import codec
-    from btfcompress.lightmodel import DATA_DRIVEN
 
     kwargs = {
         "basis": cfg["basis"],
@@ -551,15 +509,11 @@ def encode_file(btf: BTF, path: str | Path, cfg: dict[str, Any]) -> dict[str, An
         "ridge": cfg["ridge"],
         "quiet": True,
     }
-    options = cfg.get("options") or {}
-    if cfg["basis"] in DATA_DRIVEN:
-        if options:
-            kwargs["model_options"] = options
-        return codec.encode(btf, path, **kwargs)
-    if not options:
-        return codec.encode(btf, path, **kwargs)
-    with _basis_options_patch(options):
-        return codec.encode(btf, path, **kwargs)
+    if cfg.get("domain"):
+        kwargs["domain"] = cfg["domain"]
+    if cfg.get("options"):
+        kwargs["model_options"] = dict(cfg["options"])
+    return codec.encode(btf, path, **kwargs)
 
 
 def open_file(path: str | Path):

@@ -17,8 +17,8 @@ import warnings
 
 from ..errors import BtfError
 
-#: Command modules, in help order. A module listed here that is missing is skipped.
-COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate", "report"]
+#: Command modules, in help order.
+COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,13 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__name__}.{name}":
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(f"{__name__}.{name}").register(sub)
     return parser
 
 
