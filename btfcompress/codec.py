@@ -849,6 +849,11 @@ def _check_output(path: Path) -> None:
         raise BtfError(f"{path}: cannot write, directory {parent} does not exist")
     if path.is_dir():
         raise BtfError(f"{path}: is a directory, expected a .btfc file path")
+    try:  # fail before any work, not after minutes of encoding
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise BtfError(f"{path}: cannot write in {parent} ({exc.strerror})") from None
 
 
 # --------------------------------------------------------------------------- decode
