@@ -33,7 +33,10 @@ from btfcompress.progress import progress
 
 __all__ = ["add_to_document", "figures", "run_stability", "stability_for"]
 
-RIDGE = 1e-3
+#: The ridge of the "with ridge" fits. 1e-3 changes nothing measurable; 0.1 is where it
+#: pays on domes with holes (RealRTI item3 crop, legendre-fourier order 6: held-out
+#: 26.2 dB without, 28.7 dB with), while order 5 is unchanged (31.3 dB).
+RIDGE = 0.1
 MAX_TEXELS = 3000
 
 
@@ -45,19 +48,36 @@ def _basis(name: str, order: int, constant: bool = False):
     return get_basis(name, order=order)
 
 
+def _transfer(btf: BTF) -> str:
+    """The codec's default fitting domain for ``btf`` (sRGB values for sRGB captures)."""
+    from btfcompress.codec import resolve_transfer
+
+    return resolve_transfer("stored", btf.color_space)
+
+
+def _linear(btf: BTF, values: torch.Tensor) -> torch.Tensor:
+    """Fitting-domain values (channels at dim 1 or last: the transfer is elementwise) to linear."""
+    from btfcompress.codec import transfer_inverse
+
+    return transfer_inverse(values, _transfer(btf))
+
+
 def _texels(btf: BTF, max_texels: int, seed: int = 0) -> torch.Tensor:
-    """``(T, C, L)`` float64 texels, a seeded subsample."""
+    """``(T, C, L)`` float64 texels in the codec's fitting domain, a seeded subsample."""
+    from btfcompress.codec import transfer_forward
+
     t = btf.values.permute(1, 2, 3, 0).reshape(-1, btf.channels, btf.num_lights)
     if t.shape[0] > max_texels:
         idx = torch.randperm(t.shape[0], generator=torch.Generator().manual_seed(seed))
         t = t[idx[:max_texels]]
-    return t.to(torch.float64)
+    return transfer_forward(t.to(torch.float64), _transfer(btf))
 
 
 def _psnr(btf: BTF, ref: torch.Tensor, test: torch.Tensor) -> float | None:
     from btfcompress import metrics
 
     kw = {"color_space": btf.color_space, "bit_depth": btf.bit_depth}
+    ref, test = _linear(btf, ref), _linear(btf, test)
     return metrics.psnr_db(metrics.to_stored_scale(ref, **kw), metrics.to_stored_scale(test, **kw))
 
 
@@ -178,9 +198,10 @@ def extremes(btf, fit_t, held_t, fit_dirs, held_dirs) -> dict[str, Any]:
     models = _models_for_extremes(fit_t, fit_dirs)
     elev = elevation_deg(held_dirs)
     kw = {"color_space": btf.color_space, "bit_depth": btf.bit_depth}
-    stored = to_stored_scale(held_t, **kw)
+    stored = to_stored_scale(_linear(btf, held_t), **kw)
     dark = stored.mean(dim=(1, 2)) < 0.05
-    sat = (to_stored_scale(torch.cat([fit_t, held_t], -1), **kw) >= 0.995).any(-1).any(-1)
+    every = _linear(btf, torch.cat([fit_t, held_t], -1))
+    sat = (to_stored_scale(every, **kw) >= 0.995).any(-1).any(-1)
     phis = torch.linspace(-math.pi, math.pi, 17, dtype=torch.float64)[:-1]
     pole = angles_to_dirs(torch.full_like(phis, 1e-7), phis)
     graze = angles_to_dirs(torch.full_like(phis, math.pi / 2), phis)
@@ -386,7 +407,8 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
     d.heading("Stability at the extremes")
     d.para(
         f"Fits in float64 through the light models on at most {stab['max_texels']} sampled "
-        f"texels per dataset, no quantisation; held-out protocol as above; ridge "
+        f"texels per dataset, no quantisation, in the codec's default fitting domain "
+        f"(sRGB values for sRGB captures); held-out protocol as above; ridge "
         f"{stab['ridge']:g} where a ridge is used."
     )
     for path, caption in figs:
