@@ -671,6 +671,11 @@ def encode(
     path = Path(path)
     if quant not in QUANT_MODES:
         raise BtfError(f"--quant: expected one of {', '.join(QUANT_MODES)}, got {quant!r}")
+    if source.height * source.width * source.num_lights == 0:
+        raise BtfError(
+            f"{source.path}: empty stack ({source.num_lights} lights of "
+            f"{source.height}x{source.width} texels)"
+        )
     transfer = resolve_transfer(domain, source.color_space)
     if color not in COLOR_MODES:
         raise BtfError(f"--color: expected one of {', '.join(COLOR_MODES)}, got {color!r}")

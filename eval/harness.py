@@ -314,7 +314,7 @@ def load_dataset(
         btf = read(spec.path, **options)
         identity = dataset_identity(spec.path)
     full_shape = [btf.num_lights, btf.height, btf.width, btf.channels]
-    if spec.crop is not None and (btf.height > spec.crop or btf.width > spec.crop):
+    if spec.crop and (btf.height > spec.crop or btf.width > spec.crop):  # 0 or None: every texel
         h, w = min(btf.height, spec.crop), min(btf.width, spec.crop)
         y0, x0 = (btf.height - h) // 2, (btf.width - w) // 2
         btf = btf.crop(y0, y0 + h, x0, x0 + w)

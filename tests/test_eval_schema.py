@@ -166,3 +166,10 @@ def test_expand_configs_counts_and_labels():
     assert "hsh K=2 f16 ycbcr chroma=2" in labels and "hsh K=1" in labels
     with pytest.raises(BtfError, match="exactly one"):
         harness.expand_configs({"configs": [{"basis": "hsh"}]})
+
+
+@pytest.mark.parametrize("crop, expected", [(0, (12, 10)), (None, (12, 10)), (8, (8, 8))])
+def test_crop_zero_or_none_keeps_every_texel(stack_path, crop, expected):
+    spec = harness.DatasetSpec.from_dict({"name": "s", "path": str(stack_path), "crop": crop})
+    btf, _ = harness.load_dataset(spec)
+    assert (btf.height, btf.width) == expected
