@@ -302,6 +302,10 @@ def run_stability(
 # --------------------------------------------------------------------------- figures, text
 
 
+#: Upper limit of the held-out PSNR axes (dB); higher values are off the plot.
+PSNR_AXIS_MAX = 60.0
+
+
 def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     """PNG figures; ``[(relative path, caption)]``."""
     from .report import _plt
@@ -332,6 +336,8 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
         axes[1, j].set_title(f"{basis}: held-out PSNR (o ridge 0, x ridge {stab['ridge']:g})")
         axes[1, j].set_xlabel("order")
         axes[1, j].set_ylabel("held-out PSNR (dB)")
+        # an exactly representable set (sim-flat reaches ~150 dB) would squash the rest
+        axes[1, j].set_ylim(0, PSNR_AXIS_MAX)
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=6, ncol=2)
@@ -342,7 +348,8 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
         (
             "figures/stability-order.png",
             "Condition number and held-out PSNR against order; a line stops where the "
-            "unridged fit is refused (rank-deficient design).",
+            "unridged fit is refused (rank-deficient design). PSNR above "
+            f"{PSNR_AXIS_MAX:g} dB (the flat control) is off the plot.",
         )
     )
 
