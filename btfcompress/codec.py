@@ -1,8 +1,15 @@
-"""The encode/decode pipeline: colour, light basis, spatial stage, quantisation, container.
+"""The encode/decode pipeline: transfer, colour, light basis, spatial stage, quantisation.
 
 Encoding, stage by stage (each invertible where it should be, each a
 function or small class here, tested on its own):
 
+0. **Transfer** (:func:`resolve_transfer`, :func:`transfer_forward`): the
+   domain the light model fits. ``domain="stored"`` (default) sRGB-encodes
+   the linear values of an sRGB capture, so the fit minimises the error on the
+   stored scale where PSNR is measured (an error in the shadows is not
+   amplified by the sRGB curve afterwards); ``"linear"`` fits radiance. The
+   file records the transfer and decoding inverts it, so decoded values are
+   always linear.
 1. **Colour** (:func:`btfcompress.color.to_decorrelated`): ``rgb`` (identity),
    ``ycbcr`` or ``ycocg``, with separate coefficient counts for luma and
    chroma (``chroma_coeffs``).
@@ -11,7 +18,7 @@ function or small class here, tested on its own):
    analytic basis the projection is one float32 matrix product per distinct
    coefficient count with the float64-built :class:`~btfcompress.fit.FitOperator`
    (no copy of the stack, no loop over texels); data-driven models first
-   learn on a bounded texel subsample.
+   learn on every texel that fits in :data:`LEARN_ALL_BYTES`, or a sample.
 3. **Spatial PCA** (optional, :class:`SpatialPCA`): the planes are cut in
    ``b x b`` texel patches, each patch of all planes one vector of
    ``P b^2`` values; PCA over patches (centred, float64 SVD, signs fixed)
@@ -38,7 +45,9 @@ Quantisation bound (:func:`quantization_bound`): with per-plane latent error
 ``l`` of channel ``c`` (in the decorrelated space) with error at most
 ``sum_k |A[l, k]| e_(c, k)``, ``A`` the design matrix; through spatial PCA
 ``e`` of a latent is ``sum_r |component[r, .]| e_r``; the inverse colour
-transform ``M`` maps the bound to ``|M| e``. All on the linear scale.
+transform ``M`` maps the bound to ``|M| e``. All in the fitting domain
+(linear for linear sources; for ``transfer="srgb"`` multiply by the slope of
+the sRGB decoding curve, at most 2.28 on ``[0, 1]``, to bound linear values).
 
 Metrics during encoding (``psnr_db``) are on the input's stored scale,
 clipped to ``[0, 1]`` for integer sources, as :mod:`btfcompress.metrics`
@@ -1019,7 +1028,10 @@ def _color_matrix(color: str) -> torch.Tensor:
 def quantization_bound(
     stack: CompressedStack, light_dirs: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Bound ``(N, C)`` on ``|decode - decode without quantisation|``, linear scale.
+    """Bound ``(N, C)`` on ``|decode - decode without quantisation|`` in the fitting domain.
+
+    The fitting domain is linear unless the file's ``transfer`` is ``"srgb"``;
+    then the bound is on the sRGB-encoded values (times 2.28 bounds linear ones).
 
     See the module docstring for the derivation. Analytic light models only.
     """
