@@ -260,6 +260,7 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
         "model": model,
         "num_latents": m.get("num_latents"),
         "color": m.get("color"),
+        "transfer": m.get("transfer", "linear"),
         "quant": m.get("quant", {}).get("dtype"),
         "spatial": m.get("spatial", {}).get("kind"),
         "spatial_rank": m.get("spatial", {}).get("rank"),
