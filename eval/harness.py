@@ -105,6 +105,7 @@ ROW_FIELDS: dict[str, tuple[type, ...]] = {
     "color": (str,),
     "chroma_coeffs": (int, type(None)),
     "ridge": _NUM,
+    "domain": (str,),
     "height": (int,),
     "width": (int,),
     "channels": (int,),
@@ -349,6 +350,7 @@ def config_label(
     quant: str = "u8",
     color: str = "rgb",
     chroma_coeffs: int | None = None,
+    domain: str = "stored",
 ) -> str:
     """Short human label, e.g. ``"legendre-fourier K=3 +const"`` or ``"pca k=8 f16 ycbcr"``."""
     size = f"K={order}" if order is not None else f"k={coeffs}"
@@ -358,7 +360,7 @@ def config_label(
         if v not in (False, None)
     ]
     extra = [e.replace("+constant", "+const") for e in extra]
-    tail = [t for t, default in ((quant, "u8"), (color, "rgb")) if t != default]
+    tail = [t for t, default in ((quant, "u8"), (color, "rgb"), (domain, "stored")) if t != default]
     if chroma_coeffs is not None:
         tail.append(f"chroma={chroma_coeffs}")
     return " ".join([basis, size, *extra, *tail])
@@ -392,6 +394,7 @@ def expand_configs(spec: dict[str, Any]) -> list[dict[str, Any]]:
                         "quant": quant,
                         "color": color,
                         "ridge": float(entry.get("ridge", spec.get("ridge", 0.0))),
+                        "domain": str(entry.get("domain", spec.get("domain", "stored"))),
                     }
                     cfg[key] = int(value)
                     ident = json.dumps(cfg, sort_keys=True)
@@ -643,6 +646,7 @@ def evaluate_config(
             quant=cfg["quant"],
             color=cfg["color"],
             chroma_coeffs=cfg.get("chroma_coeffs"),
+            domain=cfg["domain"],
         ),
         "order": cfg["order"],
         "coeffs": cfg["coeffs"],
@@ -652,6 +656,7 @@ def evaluate_config(
         "color": cfg["color"],
         "chroma_coeffs": cfg.get("chroma_coeffs"),
         "ridge": float(cfg["ridge"]),
+        "domain": cfg["domain"],
         "height": fitted.height,
         "width": fitted.width,
         "channels": fitted.channels,

@@ -217,9 +217,12 @@ def overview_figure(rows: list[dict[str, Any]], name: str, path: Path) -> None:
         if xkey == "ratio":
             ax.set_xscale("log")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(
-        fontsize=8, title="solid: held-out, dashed: fitted" if has_held else None, title_fontsize=8
-    )
+    if axes[0, 0].get_legend_handles_labels()[0]:  # a sweep of variants only has no curves
+        axes[0, 0].legend(
+            fontsize=8,
+            title="solid: held-out, dashed: fitted" if has_held else None,
+            title_fontsize=8,
+        )
     ax = axes[1, 1]
     for fam, rs in sorted(by_family.items()):
         rs = sorted(rs, key=lambda r: r["num_coeffs"])
