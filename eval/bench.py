@@ -15,11 +15,24 @@ import json
 import os
 import platform
 import sys
+import time
 from pathlib import Path
 
 import torch
 
 BENCHES = sorted(p.stem[len("bench_") :] for p in Path(__file__).parent.glob("bench_*.py"))
+
+
+def best_of(fn, repeats: int, *, warmup: bool = True) -> tuple[float, object]:
+    """``(seconds, result)``: the fastest of ``repeats`` calls of ``fn`` (after one warm-up)."""
+    if warmup:
+        fn()
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return min(times), out
 
 
 def metadata() -> dict:

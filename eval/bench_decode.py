@@ -13,10 +13,11 @@ the ceiling). ``max_abs_err`` is against the same decode in float64.
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import torch
+
+from eval.bench import best_of
 
 
 def add_arguments(parser) -> None:
@@ -28,13 +29,7 @@ def add_arguments(parser) -> None:
 
 
 def _best(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    return best_of(fn, repeats)[0]
 
 
 def run(args) -> dict:

@@ -20,13 +20,13 @@ else with the minimal loader here (parse the ``.lp``, ``skimage.io.imread``,
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from btfcompress.bases.pca import pca_fit
+from eval.bench import best_of
 
 DEFAULT_ITEM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "realrti" / "item3"
 
@@ -73,12 +73,7 @@ def relative_error(x: np.ndarray, mean: np.ndarray, comps: np.ndarray) -> float:
 
 
 def best_time(fn, repeats: int):
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
+    return best_of(fn, repeats, warmup=False)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -10,9 +10,9 @@ against the float64 least-squares coefficients.
 
 from __future__ import annotations
 
-import time
-
 import torch
+
+from eval.bench import best_of
 
 
 def add_arguments(parser) -> None:
@@ -23,13 +23,7 @@ def add_arguments(parser) -> None:
 
 
 def _best(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    return best_of(fn, repeats)[0]
 
 
 def run(args) -> dict:

@@ -31,16 +31,16 @@ import math
 
 import torch
 
-from .base import Basis, check_dirs, register_basis
+from .base import check_dirs, register_basis
 from .legendre import assoc_legendre_table
 from .legendre_fourier import azimuth_table
-from .sh import check_order, harmonic_columns, harmonic_labels, unit_frame
+from .sh import HarmonicBasis, harmonic_columns, unit_frame
 
 __all__ = ["HemisphericalHarmonics"]
 
 
 @register_basis
-class HemisphericalHarmonics(Basis):
+class HemisphericalHarmonics(HarmonicBasis):
     """Gautron et al.'s hemispherical harmonics up to order ``L`` (module docstring).
 
     Parameters
@@ -55,16 +55,6 @@ class HemisphericalHarmonics(Basis):
     """
 
     name = "hsh"
-
-    def __init__(self, order: int = 2):
-        self.order = check_order(order, self.name)
-
-    @property
-    def labels(self) -> list:
-        return harmonic_labels(self.order)
-
-    def to_config(self) -> dict:
-        return {"name": self.name, "order": self.order}
 
     def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
         """Values at ``dirs``.

@@ -84,8 +84,22 @@ def unit_frame(dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return cos, rho, norm, phi
 
 
+class HarmonicBasis(Basis):
+    """What SH and HSH share: an order, ``(l, m)`` labels and the config."""
+
+    def __init__(self, order: int = 2):
+        self.order = check_order(order, self.name)
+
+    @property
+    def labels(self) -> list:
+        return harmonic_labels(self.order)
+
+    def to_config(self) -> dict:
+        return {"name": self.name, "order": self.order}
+
+
 @register_basis
-class SphericalHarmonics(Basis):
+class SphericalHarmonics(HarmonicBasis):
     """Real spherical harmonics up to order ``L`` (see the module docstring).
 
     Parameters
@@ -100,16 +114,6 @@ class SphericalHarmonics(Basis):
     """
 
     name = "sh"
-
-    def __init__(self, order: int = 2):
-        self.order = check_order(order, self.name)
-
-    @property
-    def labels(self) -> list:
-        return harmonic_labels(self.order)
-
-    def to_config(self) -> dict:
-        return {"name": self.name, "order": self.order}
 
     def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
         """Values at ``dirs``.

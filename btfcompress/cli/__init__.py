@@ -40,6 +40,16 @@ def common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on error")
 
 
+def linear_option(parser: argparse.ArgumentParser) -> None:
+    """``--linear``: 8-bit input images are already linear (reader option ``assume_linear``)."""
+    parser.add_argument(
+        "--linear",
+        dest="assume_linear",
+        action="store_true",
+        help="8-bit input images are already linear (no sRGB decoding)",
+    )
+
+
 def print_result(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, allow_nan=False, default=str))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from . import common_options
+from . import common_options, linear_option
 
 
 def register(subparsers) -> None:
@@ -83,12 +83,7 @@ def register(subparsers) -> None:
         default=None,
         help="rows per random-access tile (default: ~32 MB of input, at most 64)",
     )
-    p.add_argument(
-        "--linear",
-        dest="assume_linear",
-        action="store_true",
-        help="8-bit input images are already linear (no sRGB decoding)",
-    )
+    linear_option(p)
     common_options(p)
     p.set_defaults(func=run)
 

@@ -7,7 +7,7 @@ input's lights. The input is loaded whole.
 from __future__ import annotations
 
 from ..errors import BtfError
-from . import common_options
+from . import common_options, linear_option
 
 
 def register(subparsers) -> None:
@@ -19,12 +19,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("input", metavar="INPUT", help="the original light stack")
     p.add_argument("file", metavar="FILE.btfc")
-    p.add_argument(
-        "--linear",
-        dest="assume_linear",
-        action="store_true",
-        help="8-bit input images are already linear (no sRGB decoding)",
-    )
+    linear_option(p)
     common_options(p)
     p.set_defaults(func=run)
 

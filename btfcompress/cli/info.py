@@ -6,7 +6,7 @@ import importlib.util
 from pathlib import Path
 
 from ..errors import BtfError
-from . import common_options
+from . import common_options, linear_option
 
 
 def register(subparsers) -> None:
@@ -22,12 +22,7 @@ def register(subparsers) -> None:
         action="store_true",
         help="decode every image; exit non-zero on the first problem",
     )
-    p.add_argument(
-        "--linear",
-        dest="assume_linear",
-        action="store_true",
-        help="8-bit images are already linear (no sRGB decoding)",
-    )
+    linear_option(p)
     p.add_argument(
         "--format", dest="format", default=None, help="skip detection and read as this format"
     )
