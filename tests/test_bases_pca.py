@@ -147,7 +147,13 @@ def test_heldout_lights_through_the_extension():
     # A mix of measured and new lights: measured columns stay exact.
     mixed = torch.cat([held.light_dirs[:3], fitted.light_dirs[:3]])
     out = model.decode(lat, mixed, dtype=torch.float64)
-    assert torch.equal(out[:, :, 3:], model.decode(lat, fitted.light_dirs[:3], dtype=torch.float64))
+    # Equal up to rounding: a matmul's summation order depends on its shape.
+    torch.testing.assert_close(
+        out[:, :, 3:],
+        model.decode(lat, fitted.light_dirs[:3], dtype=torch.float64),
+        rtol=0,
+        atol=1e-12,
+    )
     # Encoding from other lights: least squares on the extended eigenvectors.
     assert model.encode(held.light_dirs, true).shape == lat.shape
 

@@ -72,6 +72,12 @@ def azimuth_table(phi: torch.Tensor, order: int) -> torch.Tensor:
     return torch.cat([sin, const, torch.cos(angle)], dim=1)
 
 
+# Highest order with even terms: at order 17 the Gram-Schmidt remainder of the highest
+# even term falls to ~1e-12 of its norm (an odd polynomial of degree 35 approximates
+# it on [0, 1]), so whether it passes a threshold depends on the BLAS kernel.
+MAX_EVEN_ORDER = 16
+
+
 @register_basis
 class LegendreFourier(Basis):
     """Odd-Legendre x Fourier basis of eq. (14), optionally with a constant or even terms.
@@ -97,6 +103,11 @@ class LegendreFourier(Basis):
             raise BtfError(
                 "legendre-fourier: even=True already contains the constant; "
                 "pass only one of constant, even"
+            )
+        if even and order > MAX_EVEN_ORDER:
+            raise BtfError(
+                f"legendre-fourier: even terms are numerically dependent on the odd ones "
+                f"above order {MAX_EVEN_ORDER}; got order {order}"
             )
         self.order = order
         self.constant = bool(constant)
