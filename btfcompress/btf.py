@@ -21,28 +21,9 @@ from typing import Any
 import torch
 
 from .errors import BtfError
+from .protocol import BYTES_PER_SAMPLE, heldout_indices, raw_bytes
 
 __all__ = ["BTF", "BYTES_PER_SAMPLE", "heldout_indices"]
-
-#: Bytes per stored sample by bit depth (32 = float32, 16 = uint16 or half).
-BYTES_PER_SAMPLE = {8: 1, 16: 2, 32: 4}
-
-
-def heldout_indices(
-    num_lights: int, *, every: int = 5, offset: int = 2
-) -> tuple[list[int], list[int]]:
-    """Light indices ``(fitted, held_out)``, holding out ``index % every == offset``.
-
-    >>> heldout_indices(7)
-    ([0, 1, 3, 4, 5, 6], [2])
-    """
-    if every < 2 or not 0 <= offset < every:
-        raise BtfError(
-            f"held-out split: expected every >= 2 and 0 <= offset < every, "
-            f"got every={every}, offset={offset}"
-        )
-    held = [i for i in range(num_lights) if i % every == offset]
-    return [i for i in range(num_lights) if i % every != offset], held
 
 
 @dataclass
@@ -114,7 +95,7 @@ class BTF:
 
     def raw_bytes(self) -> int:
         """The input's own raw size: lights x texels x channels x bytes per sample."""
-        return self.values.numel() * BYTES_PER_SAMPLE[self.bit_depth]
+        return raw_bytes(*self.values.shape, bit_depth=self.bit_depth)
 
     def stored_values(self, values: torch.Tensor | None = None) -> torch.Tensor:
         """``values`` (default: this BTF's) mapped to the source's stored scale in [0, 1].
@@ -138,7 +119,7 @@ class BTF:
     def split_lights(self, *, every: int = 5, offset: int = 2) -> tuple[BTF, BTF]:
         """``(fitted, held_out)``: every ``every``-th light (index % every == offset) held out.
 
-        The project's standard held-out protocol (DESIGN.md section 7).
+        The project's standard held-out protocol (:func:`btfcompress.protocol.heldout_indices`).
 
         >>> up = torch.tensor([[0.0, 0.0, 1.0]] * 10, dtype=torch.float64)
         >>> b = BTF(torch.zeros(10, 1, 1, 1), up)

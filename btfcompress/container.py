@@ -22,21 +22,10 @@ Header keys (JSON object):
     ``"raw"``, ``blake2b`` is the hex digest (16 bytes) of the stored bytes,
     checked on every read. Arrays are C order.
 ``meta``
-    Free JSON set by the codec (:mod:`btfcompress.codec` documents its keys:
-    source size and lights, colour mode, the light model's configuration,
-    quantisation, spatial stage, the row-block ``tiles`` and
-    ``coefficients``).
+    Opaque JSON set by the caller; the container never reads it. The codec's
+    header (:mod:`btfcompress.codec.header`) documents its keys.
 
-Random access: the codec stores the coefficient planes as separate tensors
-per row block (``tiles``), so decoding a texel region reads and decompresses
-only the blocks that overlap it.
-
-Room for later issues: ``meta["coefficients"]`` holds ``per_channel`` (the
-coefficient count of each channel) and ``texel_groups`` (``null`` today; a
-target- or scene-driven encoder may set ``{"map": tensor name of an (H, W)
-int group map, "counts": [[count per channel] per group]}``). Readers of
-version 1 must refuse a file whose ``texel_groups`` is not ``null`` if they
-cannot honour it.
+Random access is by tensor: a reader decompresses only the tensors it reads.
 """
 
 from __future__ import annotations
@@ -55,7 +44,7 @@ import zstandard
 from .atomic import atomic_file
 from .errors import BtfError
 
-__all__ = ["MAGIC", "VERSION", "ContainerReader", "ContainerWriter", "describe"]
+__all__ = ["FORMAT", "MAGIC", "VERSION", "ContainerReader", "ContainerWriter"]
 
 MAGIC = b"\x89BTFC\r\n\x1a"
 TRAILER = struct.Struct("<QQI4s")
@@ -228,52 +217,3 @@ class ContainerReader:
     def tensor_bytes(self, prefix: str = "") -> int:
         """Stored bytes of the tensors whose names start with ``prefix``."""
         return sum(int(e["nbytes"]) for n, e in self.tensors.items() if n.startswith(prefix))
-
-
-def describe(path: str | os.PathLike) -> dict[str, Any]:
-    """A JSON-able summary of a ``.btfc`` without reading its tensors.
-
-    Keys: ``path``, ``format``, ``version``, ``bytes`` (file size), ``height``,
-    ``width``, ``channels``, ``num_lights``, ``raw_bytes``, ``ratio``,
-    ``model`` (kind and configuration), ``num_latents``, ``color``, ``quant``,
-    ``spatial``, ``coefficients``, ``tiles`` (count and rows per tile),
-    ``bytes_by_part`` (stored bytes of model tensors, coefficient tiles,
-    other) and ``num_tensors``.
-    """
-    r = ContainerReader(path)
-    m = r.meta
-    src = m.get("source", {})
-    tiles = m.get("tiles", [])
-    raw = src.get("raw_bytes")
-    model = m.get("model", {}).get("config", {})
-    return {
-        "path": str(r.path),
-        "format": FORMAT,
-        "version": r.version,
-        "bytes": r.size,
-        "height": src.get("height"),
-        "width": src.get("width"),
-        "channels": src.get("channels"),
-        "num_lights": src.get("num_lights"),
-        "raw_bytes": raw,
-        "ratio": (raw / r.size) if raw else None,
-        "model": model,
-        "num_latents": m.get("num_latents"),
-        "color": m.get("color"),
-        "transfer": m.get("transfer", "linear"),
-        "quant": m.get("quant", {}).get("dtype"),
-        "spatial": m.get("spatial", {}).get("kind"),
-        "spatial_rank": m.get("spatial", {}).get("rank"),
-        "coefficients": m.get("coefficients"),
-        "tiles": {"count": len(tiles), "rows": m.get("tile_rows")},
-        "bytes_by_part": {
-            "model": r.tensor_bytes("model/"),
-            "tiles": r.tensor_bytes("tile/"),
-            "spatial": r.tensor_bytes("spatial/"),
-            "other": r.size
-            - r.tensor_bytes("model/")
-            - r.tensor_bytes("tile/")
-            - r.tensor_bytes("spatial/"),
-        },
-        "num_tensors": len(r.tensors),
-    }

@@ -3,11 +3,10 @@
 Conventions (used by ``encode``, ``eval`` and the reports):
 
 * Values are first mapped to the source's stored scale
-  (:func:`to_stored_scale`: sRGB-encoded for sRGB sources, as is for linear
-  ones), then, for integer sources (8 or 16 bits), clipped to ``[0, 1]``
-  as any viewer or image file would. Float sources are not clipped.
-* :func:`psnr_db`: ``10 log10(1 / MSE)``, peak 1.0, the MSE over every
-  light, texel and channel.
+  (:func:`btfcompress.protocol.stored_scale`, which defines it: clipped to
+  ``[0, 1]`` for integer sources, not for float ones).
+* :func:`psnr_db`: :func:`btfcompress.protocol.psnr_from_mse` of the MSE over
+  every light, texel and channel.
 * :func:`rmse`: ``sqrt(MSE)`` over the same values.
 * :func:`ssim`: :func:`skimage.metrics.structural_similarity` on each
   light's ``(H, W, C)`` image with ``data_range=1``, a 7 x 7 uniform window
@@ -28,18 +27,14 @@ import numpy as np
 import torch
 
 from .btf import BTF
-from .color import linear_to_srgb
 from .errors import BtfError
+from .protocol import psnr_from_mse, stored_scale
 
 __all__ = ["compare", "psnr_db", "psnr_from_mse", "rmse", "ssim", "to_stored_scale"]
 
 
-def to_stored_scale(values: torch.Tensor, *, color_space: str, bit_depth: int) -> torch.Tensor:
-    """Linear ``values`` mapped to the source's stored scale (clipped for integer sources)."""
-    out = linear_to_srgb(values) if color_space == "srgb" else values
-    if bit_depth in (8, 16):
-        out = out.clamp(0.0, 1.0)
-    return out
+#: Linear values to the source's stored scale (:func:`btfcompress.protocol.stored_scale`).
+to_stored_scale = stored_scale
 
 
 def _check(reference: torch.Tensor, test: torch.Tensor) -> None:
@@ -54,11 +49,6 @@ def mse(reference: torch.Tensor, test: torch.Tensor) -> float:
     """Mean squared error over every value, in float64."""
     _check(reference, test)
     return float((test.to(torch.float64) - reference.to(torch.float64)).square().mean())
-
-
-def psnr_from_mse(value: float) -> float | None:
-    """``10 log10(1 / mse)``; None for a perfect match (infinite PSNR, not JSON)."""
-    return 10.0 * math.log10(1.0 / value) if value > 0 else None
 
 
 def psnr_db(reference: torch.Tensor, test: torch.Tensor) -> float | None:

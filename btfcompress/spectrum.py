@@ -35,6 +35,7 @@ from .bases.legendre import legendre_table
 from .btf import BTF
 from .directions import dirs_to_angles, paper_grid, paper_grid_weights, solid_angle_weights
 from .errors import BtfError
+from .principal import fix_signs
 
 __all__ = [
     "Spectrum",
@@ -216,10 +217,7 @@ def _ritz(diag: list[torch.Tensor], off: list[torch.Tensor]) -> torch.Tensor:
 
 def _fix_signs(vectors: torch.Tensor) -> torch.Tensor:
     """Each column's largest-magnitude entry made positive (reproducible modes)."""
-    idx = vectors.abs().argmax(dim=0)
-    sign = torch.sign(vectors[idx, torch.arange(vectors.shape[1])])
-    sign[sign == 0] = 1.0
-    return vectors * sign[None, :]
+    return fix_signs(vectors.T).T
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 ``python -m eval.bench pca --json``. The matrix is item3 as
 ``(texels, lights x 3)`` float32 in the stored 8-bit/255 scale (158,790 x 216);
-16 components. Ours (:func:`btfcompress.bases.pca.pca_fit`, float64 Gram
+16 components. Ours (:func:`btfcompress.models.pca.pca_fit`, float64 Gram
 path), ``sklearn.decomposition.PCA(svd_solver="full")`` and
 ``PCA(svd_solver="randomized", random_state=0)`` run in this one process, each
 timed as the best of ``--repeats`` runs. ``speedup`` = time of the faster
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from btfcompress.bases.pca import pca_fit
+from btfcompress.models.pca import pca_fit
 from eval.bench import best_of
 
 DEFAULT_ITEM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "realrti" / "item3"

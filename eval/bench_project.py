@@ -29,7 +29,7 @@ def _best(fn, repeats: int) -> float:
 def run(args) -> dict:
     from btfcompress import directions, get_basis
     from btfcompress.codec import project
-    from btfcompress.lightmodel import BasisModel
+    from btfcompress.models import BasisModel
 
     gen = torch.Generator().manual_seed(0)
     size, num_lights = args.size, args.lights

@@ -580,7 +580,7 @@ def evaluate_config(
     keep: str | Path | None = None,
 ) -> dict[str, Any]:
     """One result row: encode ``fitted``, decode at its lights and at ``held``'s."""
-    from btfcompress.lightmodel import BasisModel
+    from btfcompress.models import BasisModel
 
     path = Path(keep) if keep is not None else workdir / "sweep.btfc"
     notes: list[str] = []

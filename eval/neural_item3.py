@@ -4,7 +4,7 @@
 
 loads ``../shared/data/realrti/item3`` with :func:`btfcompress.io.read`, then
 
-* ``fitted``: trains ``DATA_DRIVEN["neural"](channels=3, num_coeffs=9)`` on all
+* ``fitted``: trains ``get_model("neural").build(channels=3, num_coeffs=9)`` on all
   72 lights, encodes (u8 latents), decodes, and measures PSNR on the stored
   8-bit/255 sRGB scale over all pixels, lights and channels;
 * ``heldout``: the same trained on the lights with ``index % 5 != 2`` and
@@ -27,10 +27,10 @@ from pathlib import Path
 import torch
 
 from btfcompress import io
-from btfcompress.bases.neural import NeuralModel  # noqa: F401  (registers "neural")
 from btfcompress.btf import heldout_indices
 from btfcompress.io.neuralrti_peer import load_neuralrti_peer
-from btfcompress.lightmodel import DATA_DRIVEN
+from btfcompress.models import get_model
+from btfcompress.models.neural import NeuralModel  # noqa: F401  (registers "neural")
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / ".." / "shared" / "data"
@@ -51,7 +51,7 @@ def run_neural(btf, fit_idx: list[int], eval_idx: list[int], options: dict) -> d
     values = btf.values.permute(1, 2, 3, 0).reshape(height * width, channels, lights)
     dirs = btf.light_dirs
     # linear values in, the model sRGB-encodes them itself: the loss is on the stored scale
-    model = DATA_DRIVEN["neural"](channels=channels, num_coeffs=9, transfer="srgb", **options)
+    model = get_model("neural").build(channels=channels, num_coeffs=9, transfer="srgb", **options)
     t0 = time.perf_counter()
     model.learn(dirs[fit_idx], values[:, :, fit_idx])
     train_s = time.perf_counter() - t0

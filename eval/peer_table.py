@@ -10,7 +10,7 @@ evaluates all lights; "held-out" fits the lights with ``index % 5 != 2``
 same held-out fit evaluated on its own fitting lights. No clipping. Analytic bases
 are per-channel least squares (float64, no ridge); PCA-9 is joint RGB, its
 eigenvectors extended to the held-out lights as
-:mod:`btfcompress.bases.pca` states (default: legendre-fourier order 4 +
+:mod:`btfcompress.models.pca` states (default: legendre-fourier order 4 +
 constant, ridge 1e-3).
 """
 
@@ -25,10 +25,10 @@ import time
 import torch
 
 from btfcompress import get_basis
-from btfcompress.bases.pca import PCAModel
-from btfcompress.bases.ptm import PTMLRGBModel
 from btfcompress.btf import heldout_indices
-from btfcompress.lightmodel import BasisModel, LightModel
+from btfcompress.models import BasisModel, LightModel
+from btfcompress.models.pca import PCAModel
+from btfcompress.models.ptm_lrgb import PTMLRGBModel
 
 from .bench_pca import DEFAULT_ITEM, load_rti_stored
 

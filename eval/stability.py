@@ -83,7 +83,7 @@ def _psnr(btf: BTF, ref: torch.Tensor, test: torch.Tensor) -> float | None:
 
 def _fit(basis, dirs, values, ridge):
     """``(model, diagnostics, refusal)``: a BasisModel fitted at ``dirs`` or why it was refused."""
-    from btfcompress.lightmodel import BasisModel
+    from btfcompress.models import BasisModel
 
     model = BasisModel(basis, [basis.num_coeffs] * values.shape[1], ridge=ridge)
     with warnings.catch_warnings():
@@ -165,7 +165,7 @@ def dtype_error(fit_t, fit_dirs, held_dirs, orders=(2, 4, 8, 12)) -> list[dict]:
 
 def _models_for_extremes(fit_t, fit_dirs):
     """Fitted models (name -> (fitted model, latents)) for the per-light studies."""
-    from btfcompress.lightmodel import DATA_DRIVEN
+    from btfcompress.models import get_model
 
     out = {}
     for label, basis in (
@@ -176,13 +176,12 @@ def _models_for_extremes(fit_t, fit_dirs):
         model, _, refused = _fit(basis, fit_dirs, fit_t, 0.0)
         if model is not None:
             out[label] = (model, model.encode(fit_dirs, fit_t))
-    if "pca" in DATA_DRIVEN:
-        try:
-            pca = DATA_DRIVEN["pca"](channels=fit_t.shape[1], num_coeffs=8)
-            pca.learn(fit_dirs, fit_t.to(torch.float32))
-            out["pca k=8"] = (pca, pca.encode(fit_dirs, fit_t.to(torch.float32)))
-        except (BtfError, TypeError) as exc:
-            out["pca k=8 (failed)"] = (None, str(exc).splitlines()[0])
+    try:
+        pca = get_model("pca").build(channels=fit_t.shape[1], num_coeffs=8)
+        pca.learn(fit_dirs, fit_t.to(torch.float32))
+        out["pca k=8"] = (pca, pca.encode(fit_dirs, fit_t.to(torch.float32)))
+    except (BtfError, TypeError) as exc:
+        out["pca k=8 (failed)"] = (None, str(exc).splitlines()[0])
     return out
 
 

@@ -10,8 +10,8 @@ import torch
 from sklearn.decomposition import PCA
 
 from btfcompress import BTF, BtfError, directions, get_basis
-from btfcompress.bases.pca import PCAModel, auto_extension, kmeans, pca_fit
-from btfcompress.lightmodel import DATA_DRIVEN, model_from_state
+from btfcompress.models import get_model, model_from_state
+from btfcompress.models.pca import PCAModel, auto_extension, kmeans, pca_fit
 
 
 def low_rank_values(
@@ -88,7 +88,7 @@ def test_pca_float32_input_gives_float64_accurate_components():
 @pytest.mark.parametrize("joint", [True, False])
 def test_model_at_fitted_lights_is_the_exact_pca_reconstruction(joint):
     d, v = low_rank_values()
-    model = DATA_DRIVEN["pca"](channels=3, num_coeffs=4, joint=joint)
+    model = get_model("pca").build(channels=3, num_coeffs=4, joint=joint)
     model.learn(d, v)
     lat = model.encode(d, v)
     assert lat.shape == (400, 4 if joint else 12) and model.num_latents == lat.shape[1]
@@ -198,7 +198,7 @@ def test_kmeans_seeded_and_non_empty():
 
 
 def test_errors():
-    with pytest.raises(BtfError, match="light model"):
+    with pytest.raises(BtfError, match="unknown basis 'pca'"):  # a light model, not a basis
         get_basis("pca")
     model = PCAModel(channels=3, num_coeffs=4)
     d, v = low_rank_values(num_lights=10)
@@ -211,7 +211,7 @@ def test_errors():
     with pytest.raises(BtfError, match="num_coeffs"):
         PCAModel(channels=3, num_coeffs=0)
     with pytest.raises(BtfError, match="pca"):
-        DATA_DRIVEN["pca"](channels=3, num_coeffs=4, bogus=1)
+        get_model("pca").build(channels=3, num_coeffs=4, bogus=1)
 
 
 def test_item3_crop_fitted_and_heldout(shared_data):

@@ -16,8 +16,8 @@ import torch
 
 from btfcompress import BTF, BtfError, basis_from_config, directions, fit, get_basis
 from btfcompress.bases.legendre import assoc_legendre_table
-from btfcompress.bases.ptm import PTMLRGBModel, build_ptm_lrgb
-from btfcompress.lightmodel import DATA_DRIVEN, BasisModel, model_from_state
+from btfcompress.models import BasisModel, get_model, model_from_state
+from btfcompress.models.ptm_lrgb import PTMLRGBModel
 
 PEERS = [
     ("ptm", {}),
@@ -283,7 +283,7 @@ def test_ptm_lrgb_exact_for_separable_data_and_state():
     colour = torch.rand(10, 3, generator=gen, dtype=torch.float64) + 0.1
     lum = lum_coeffs @ get_basis("ptm").evaluate(d).T  # (10, 40)
     values = colour[:, :, None] * lum[:, None, :]
-    model = DATA_DRIVEN["ptm-lrgb"](channels=3, num_coeffs=9)
+    model = get_model("ptm-lrgb").build(channels=3, num_coeffs=9)
     lat = model.encode(d, values)
     assert lat.shape == (10, 9)
     # Y = mean of channels = colour.mean * lum; chroma = colour / colour.mean.
@@ -294,7 +294,7 @@ def test_ptm_lrgb_exact_for_separable_data_and_state():
     assert isinstance(again, PTMLRGBModel)
     torch.testing.assert_close(again.decode(lat, d), model.decode(lat, d))
     with pytest.raises(BtfError, match="9"):
-        build_ptm_lrgb(channels=3, num_coeffs=6)
+        PTMLRGBModel.build(channels=3, num_coeffs=6)
     zero = model.encode(d, torch.zeros(1, 3, 40))
     assert torch.equal(zero[0, 6:], torch.ones(3, dtype=torch.float64))
 

@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from btfcompress import BTF, codec, directions, get_basis, metrics
+from btfcompress.codec import stages
 from btfcompress.color import COLOR_MODES
 from btfcompress.errors import BtfError
 from btfcompress.fit import fit as lsq_fit
 from btfcompress.io import open_stack, write_native
-from btfcompress.lightmodel import DATA_DRIVEN, BasisModel, LightModel
+from btfcompress.models import BasisModel, LightModel
 
 # ----------------------------------------------------------------- stages on their own
 
@@ -76,7 +77,7 @@ def test_project_matches_float64_fit_per_channel():
 
 
 def _first(basis, k):
-    from btfcompress.lightmodel import _FirstColumns
+    from btfcompress.models.basis import _FirstColumns
 
     return _FirstColumns(basis, k)
 
@@ -143,16 +144,16 @@ def test_build_errors():
 @pytest.mark.parametrize(("h", "w", "b"), [(8, 8, 4), (7, 10, 4), (5, 3, 2), (4, 4, 1)])
 def test_patches_round_trip(h, w, b):
     planes = torch.randn(3, h, w)
-    patches = codec._to_patches(planes, b)
+    patches = stages.to_patches(planes, b)
     assert patches.shape == (math.ceil(h / b) * math.ceil(w / b), 3 * b * b)
-    torch.testing.assert_close(codec._from_patches(patches, 3, h, w, b), planes)
+    torch.testing.assert_close(stages.from_patches(patches, 3, h, w, b), planes)
 
 
 def test_spatial_pca_full_rank_is_exact_and_deterministic():
     planes = torch.randn(5, 12, 16)
-    patches = codec._to_patches(planes, 2)
-    pca = codec.SpatialPCA.learn(patches, block=2, rank=20)
-    again = codec.SpatialPCA.learn(patches.flip(0), block=2, rank=20)
+    patches = stages.to_patches(planes, 2)
+    pca = codec.SpatialPCA.fit(patches, block=2, rank=20)
+    again = codec.SpatialPCA.fit(patches.flip(0), block=2, rank=20)
     torch.testing.assert_close(pca.components, again.components, atol=1e-5, rtol=0)
     scores = pca.forward(planes)
     assert scores.shape == (20, 6, 8)
@@ -161,7 +162,7 @@ def test_spatial_pca_full_rank_is_exact_and_deterministic():
     )
     eye = pca.components @ pca.components.T
     torch.testing.assert_close(eye, torch.eye(20), atol=1e-5, rtol=0)
-    low = codec.SpatialPCA.learn(patches, block=2, energy=0.5)
+    low = codec.SpatialPCA.fit(patches, block=2, energy=0.5)
     assert 1 <= low.rank < 20 and low.energy >= 0.5
 
 
@@ -170,13 +171,13 @@ def test_quantizer_round_trip_within_bound(mode):
     x = torch.randn(6, 50) * torch.logspace(-3, 1, 6)[:, None]
     x[5] = 0.25  # a constant plane
     low, high = x.amin(1).double(), x.amax(1).double()
-    qz = codec.PlaneQuantizer.from_range(mode, low, high)
-    stored = qz.quantize(x)
+    qz = codec.Quantizer.fit(mode, low, high)
+    stored = qz.forward(x)
     assert (
         stored.dtype
         == {"f32": np.float32, "f16": np.float16, "u16": np.uint16, "u8": np.uint8}[mode]
     )
-    err = (qz.dequantize(stored).double() - x.double()).abs().amax(1)
+    err = (qz.inverse(stored).double() - x.double()).abs().amax(1)
     bound = qz.half_steps(low, high)
     assert bool((err <= bound * (1 + 1e-6) + 1e-7 * x.abs().amax(1).double()).all())
     if mode in ("u8", "u16"):
@@ -189,7 +190,7 @@ def test_quantizer_round_trip_within_bound(mode):
 
 def test_f16_overflow_is_refused():
     with pytest.raises(BtfError, match="float16"):
-        codec.PlaneQuantizer.from_range("f16", torch.tensor([0.0]), torch.tensor([1e6]))
+        codec.Quantizer.fit("f16", torch.tensor([0.0]), torch.tensor([1e6]))
 
 
 # ----------------------------------------------------------------- encode / decode
@@ -341,7 +342,7 @@ def test_encode_errors_leave_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("name", sorted(DATA_DRIVEN))
+@pytest.mark.parametrize("name", ["neural", "pca", "ptm-lrgb"])
 def test_data_driven_models_through_the_codec(tmp_path, name):
     btf, _ = lf_stack(order=2, noise=0.01)
     out = tmp_path / "d.btfc"

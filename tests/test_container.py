@@ -15,7 +15,6 @@ from btfcompress.container import (
     VERSION,
     ContainerReader,
     ContainerWriter,
-    describe,
 )
 from btfcompress.errors import BtfError
 
@@ -117,13 +116,3 @@ def test_failed_write_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(BtfError, match="does not exist"), ContainerWriter(tmp_path / "no" / "x"):
         pass
-
-
-def test_describe_reads_headers_only(tmp_path):
-    p = tmp_path / "x.btfc"
-    _write(p, source={"height": 2, "width": 3, "channels": 1, "num_lights": 4, "raw_bytes": 96})
-    d = describe(p)
-    assert d["bytes"] == p.stat().st_size and d["version"] == VERSION
-    assert d["ratio"] == pytest.approx(96 / p.stat().st_size)
-    assert d["num_tensors"] == 3
-    json.dumps(d)

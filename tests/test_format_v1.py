@@ -7,9 +7,11 @@ The expected values below were computed by that version when it wrote the file.
 
 from pathlib import Path
 
+import pytest
 import torch
 
-from btfcompress.codec import open_compressed
+from btfcompress import container
+from btfcompress.codec import describe, open_compressed
 
 FIXTURE = Path(__file__).parent / "data" / "v1_lf2_u8_16x16.btfc"
 
@@ -44,3 +46,21 @@ def test_v1_fixture_relights_to_stored_values():
         dtype=torch.float64,
     )
     assert torch.equal(w[:, 3, 12], expected)
+
+
+def test_describe_reads_headers_only(monkeypatch):
+    """``describe`` must not decompress a tensor: reading one fails here."""
+
+    def refuse(self, name):
+        raise AssertionError(f"describe read tensor {name!r}")
+
+    monkeypatch.setattr(container.ContainerReader, "read", refuse)
+    d = describe(FIXTURE)
+    size = FIXTURE.stat().st_size
+    assert d["bytes"] == size == 5862 and d["version"] == container.VERSION
+    assert d["raw_bytes"] == 20 * 16 * 16 * 3 * 4  # float32 source
+    assert d["ratio"] == pytest.approx(d["raw_bytes"] / size)
+    assert (d["height"], d["width"], d["num_lights"], d["num_latents"]) == (16, 16, 20, 17)
+    assert d["model"]["counts"] == [9, 4, 4] and d["color"] == "ycbcr"
+    assert d["tiles"]["count"] == 1 and d["quant"] == "u8"
+    assert sum(d["bytes_by_part"].values()) == size

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from btfcompress import directions
-from btfcompress.bases.neural import NeuralDecoder, NeuralModel, rbf_width
 from btfcompress.errors import BtfError
-from btfcompress.lightmodel import DATA_DRIVEN, available_models, model_from_state
+from btfcompress.models import available_models, get_model, model_from_state
+from btfcompress.models.neural import NeuralDecoder, NeuralModel, rbf_width
 from training.config import CONFIGS, NeuralTrainConfig, get_config
 from training.neural import train_neural, u8_grid
 from training.pca_init import joint_pca
@@ -40,7 +40,7 @@ def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def test_registered():
     assert "neural" in available_models()
-    model = DATA_DRIVEN["neural"](channels=3, num_coeffs=4, **TINY)
+    model = get_model("neural").build(channels=3, num_coeffs=4, **TINY)
     assert isinstance(model, NeuralModel) and model.data_driven and model.num_latents == 4
 
 

@@ -1,4 +1,4 @@
-"""Training loop of the neural light model (:mod:`btfcompress.bases.neural`).
+"""Training loop of the neural light model (:mod:`btfcompress.models.neural`).
 
 Seeded (every batch is drawn from a generator seeded by ``(seed, epoch)``),
 resumable (a checkpoint holds the decoder, latents, optimiser states, step and
@@ -19,8 +19,8 @@ from typing import Any
 import torch
 
 from btfcompress.atomic import atomic_file
-from btfcompress.bases.neural import NeuralDecoder, rbf_width, storage_dtype
 from btfcompress.errors import BtfError
+from btfcompress.models.neural import NeuralDecoder, rbf_width, storage_dtype
 from btfcompress.progress import progress
 
 from .config import NeuralTrainConfig, get_config

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from btfcompress.principal import fix_signs
+
 __all__ = ["joint_pca"]
 
 
@@ -36,8 +38,5 @@ def joint_pca(
     centred = x - mean
     gram = centred.T @ centred
     _, vecs = torch.linalg.eigh(gram)
-    vecs = vecs.flip(1)[:, :num_latents]
-    pick = vecs.abs().argmax(dim=0)
-    signs = torch.sign(vecs[pick, torch.arange(vecs.shape[1])])
-    vecs = vecs * torch.where(signs == 0, 1.0, signs)
+    vecs = fix_signs(vecs.flip(1)[:, :num_latents].T).T
     return mean, vecs, centred @ vecs

@@ -17,8 +17,8 @@ Contract
     A JSON-serialisable dict (with key ``"name"``) that rebuilds the basis,
     so a compressed file carries its basis inside.
 
-Data-driven bases (PCA, neural) follow the same contract once learned; how
-they learn is their own module's business.
+Only analytic bases live here; the data-driven light models (PCA, neural)
+are in :mod:`btfcompress.models`.
 """
 
 from __future__ import annotations
@@ -52,6 +52,29 @@ class Basis:
 
     def to_config(self) -> dict[str, Any]:
         raise NotImplementedError
+
+    #: The highest order :meth:`order_for` considers.
+    MAX_ORDER: ClassVar[int] = 64
+
+    @classmethod
+    def order_for(cls, num_coeffs: int, **options: Any) -> int:
+        """The smallest order whose basis has at least ``num_coeffs`` functions.
+
+        >>> from btfcompress.bases import get_basis
+        >>> type(get_basis("legendre-fourier")).order_for(5)
+        2
+        """
+        for order in range(cls.MAX_ORDER + 1):
+            try:
+                count = cls(order=order, **options).num_coeffs
+            except BtfError:  # an order the options rule out (e.g. too low)
+                continue
+            if count >= num_coeffs:
+                return order
+        raise BtfError(
+            f"basis {cls.name!r} has at most {count} functions up to order "
+            f"{cls.MAX_ORDER}; --coeffs {num_coeffs} is too many"
+        )
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> Basis:
@@ -91,6 +114,11 @@ def register_basis(cls: type[Basis]) -> type[Basis]:
 def available_bases() -> list[str]:
     """The registered basis names, sorted."""
     return sorted(_REGISTRY)
+
+
+def basis_class(name: str) -> type[Basis]:
+    """The class registered as ``name``."""
+    return _lookup(name)
 
 
 def get_basis(name: str, **options: Any) -> Basis:

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
-from ..errors import BtfError
 from . import common_options, linear_option
 
 
@@ -34,12 +32,7 @@ def register(subparsers) -> None:
 def run(args) -> dict:
     path = Path(args.path)
     if path.suffix.lower() == ".btfc":
-        if importlib.util.find_spec("btfcompress.container") is None:
-            raise BtfError(
-                f"{path}: describing .btfc files needs btfcompress.container, "
-                f"which this installation lacks"
-            )
-        from ..container import describe
+        from ..codec import describe
 
         return describe(path)
     from ..io.describe import describe_stack

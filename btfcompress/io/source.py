@@ -41,14 +41,10 @@ class StackSource:
 
     def raw_bytes(self) -> int:
         """lights x texels x channels x bytes per stored sample."""
-        from ..btf import BYTES_PER_SAMPLE
+        from ..protocol import raw_bytes
 
-        return (
-            self.num_lights
-            * self.height
-            * self.width
-            * self.channels
-            * BYTES_PER_SAMPLE[self.bit_depth]
+        return raw_bytes(
+            self.num_lights, self.height, self.width, self.channels, bit_depth=self.bit_depth
         )
 
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:

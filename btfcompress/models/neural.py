@@ -40,12 +40,12 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..bases.legendre_fourier import LegendreFourier
 from ..color import linear_to_srgb, srgb_to_linear
 from ..errors import BtfError
-from ..lightmodel import DATA_DRIVEN, LightModel, load_trainer, register_model
-from .legendre_fourier import LegendreFourier
+from .base import LightModel, load_trainer, register_model
 
-__all__ = ["NeuralDecoder", "NeuralModel", "build_neural_model", "rbf_width", "storage_dtype"]
+__all__ = ["NeuralDecoder", "NeuralModel", "rbf_width", "storage_dtype"]
 
 TRANSFERS = ("srgb", "linear")
 WEIGHT_DTYPES = {"float16": torch.float16, "float32": torch.float32}
@@ -395,6 +395,11 @@ class NeuralModel(LightModel):
         return config, tensors
 
     @classmethod
+    def build(cls, *, channels: int, num_coeffs: int, **options: Any) -> NeuralModel:
+        """The model for ``build_light_model("neural", coeffs=...)``."""
+        return cls(channels=channels, num_coeffs=num_coeffs, **options)
+
+    @classmethod
     def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> NeuralModel:
         try:
             model = cls(
@@ -430,11 +435,3 @@ class NeuralModel(LightModel):
     def decoder_bytes(self) -> int:
         """Bytes of the decoder's tensors as stored by :meth:`state`."""
         return sum(t.numel() * t.element_size() for t in self.state()[1].values())
-
-
-def build_neural_model(*, channels: int, num_coeffs: int, **options: Any) -> NeuralModel:
-    """Builder for :data:`btfcompress.lightmodel.DATA_DRIVEN` ``["neural"]``."""
-    return NeuralModel(channels=channels, num_coeffs=num_coeffs, **options)
-
-
-DATA_DRIVEN["neural"] = build_neural_model

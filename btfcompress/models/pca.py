@@ -1,11 +1,10 @@
 """PCA of the per-texel light functions: the data-driven light model ``"pca"``.
 
 PCA is a **light model** (:class:`PCAModel`, kind ``"pca"``, built through
-``lightmodel.DATA_DRIVEN["pca"]``), not a :class:`~btfcompress.bases.Basis`:
+``build_light_model("pca", ...)``), not a :class:`~btfcompress.bases.Basis`:
 it has a mean, it can couple the colour channels (joint RGB), and it is
 defined by the data rather than by a formula, so it does not fit the per-channel
-``evaluate(dirs)`` contract. ``get_basis("pca")`` therefore raises a
-:class:`~btfcompress.errors.BtfError` pointing here.
+``evaluate(dirs)`` contract.
 
 Model
 -----
@@ -56,13 +55,14 @@ from typing import Any
 
 import torch
 
+from ..bases.base import basis_from_config, check_dirs
 from ..errors import BtfError
 from ..fit import FitOperator, check_finite
-from ..lightmodel import DATA_DRIVEN, LightModel, register_model
+from ..principal import fix_signs, principal_axes
 from ..progress import progress
-from .base import Basis, basis_from_config, check_dirs, register_basis
+from .base import LightModel, register_model
 
-__all__ = ["PCAModel", "build_pca", "kmeans", "pca_fit"]
+__all__ = ["PCAModel", "kmeans", "pca_fit"]
 
 #: Rows per float64 chunk of the Gram accumulation.
 CHUNK_ROWS = 32768
@@ -111,7 +111,7 @@ def pca_fit(
     if method == "svd" or (method == "auto" and t < 4 * d):
         xd = x.to(torch.float64)
         mean = xd.mean(dim=0)
-        _, s, vh = torch.linalg.svd(xd - mean, full_matrices=False)
+        s, vh = principal_axes(xd - mean)
         eig = s.square()
         vecs = vh[:num_coeffs]
         total = eig.sum()
@@ -135,18 +135,6 @@ def pca_fit(
         total = torch.diagonal(gram).sum().clamp(min=0.0)
     vecs = fix_signs(vecs)
     return mean, vecs.contiguous(), eig[:num_coeffs] / (t - 1), total / (t - 1)
-
-
-def fix_signs(vectors: torch.Tensor) -> torch.Tensor:
-    """Flip rows of ``vectors`` ``(..., k, D)`` so each largest-magnitude entry is positive.
-
-    >>> fix_signs(torch.tensor([[0.25, -0.5], [0.5, 0.25]])).tolist()
-    [[-0.25, 0.5], [0.5, 0.25]]
-    """
-    idx = vectors.abs().argmax(dim=-1, keepdim=True)
-    sign = torch.sign(torch.gather(vectors, -1, idx))
-    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
-    return vectors * sign
 
 
 def kmeans(
@@ -383,11 +371,10 @@ class PCAModel(LightModel):
         basis = basis_from_config(self.extension)
         op = FitOperator(basis, self.light_dirs, ridge=self.extension_ridge)
         self._ext_basis = basis
-        b, g, d, cb = self.blocks, self.clusters, self.mean.shape[-1], self.block_channels
+        b, g, cb = self.blocks, self.clusters, self.block_channels
         mat = op.matrix.T  # (L, Kb)
         self._ext_mean = self.mean.reshape(b, g, cb, n) @ mat
         self._ext_comps = self.components.reshape(b, g, self.k, cb, n) @ mat
-        assert d == cb * n
 
     # -- evaluation at any directions ----------------------------------------
     def _match(self, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -502,6 +489,16 @@ class PCAModel(LightModel):
         return config, tensors
 
     @classmethod
+    def build(
+        cls, *, channels: int, num_coeffs: int, joint: bool = True, **options: Any
+    ) -> PCAModel:
+        """The model for ``build_light_model("pca", coeffs=...)``."""
+        try:
+            return cls(channels=channels, num_coeffs=num_coeffs, joint=joint, **options)
+        except TypeError as exc:
+            raise BtfError(f"pca: {exc}") from None
+
+    @classmethod
     def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> PCAModel:
         options = {k: v for k, v in config.items() if k != "kind"}
         try:
@@ -531,30 +528,3 @@ class PCAModel(LightModel):
 
 def _unit(dirs: torch.Tensor) -> torch.Tensor:
     return dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
-
-
-def build_pca(*, channels: int, num_coeffs: int, joint: bool = True, **options: Any) -> PCAModel:
-    """Builder for :data:`btfcompress.lightmodel.DATA_DRIVEN` ``["pca"]``."""
-    try:
-        return PCAModel(channels=channels, num_coeffs=num_coeffs, joint=joint, **options)
-    except TypeError as exc:
-        raise BtfError(f"pca: {exc}") from None
-
-
-DATA_DRIVEN["pca"] = build_pca
-
-
-@register_basis
-class _PCAIsALightModel(Basis):
-    """Placeholder so that ``get_basis("pca")`` explains where PCA lives."""
-
-    name = "pca"
-    #: Not a fixed basis: code iterating over the registry can skip it.
-    data_driven = True
-
-    def __init__(self, **options: Any):
-        raise BtfError(
-            "basis 'pca' is data-driven: use the light model kind 'pca' "
-            "(btfcompress.bases.pca.PCAModel, lightmodel.DATA_DRIVEN['pca'], "
-            "or --basis pca in the CLI), not get_basis"
-        )

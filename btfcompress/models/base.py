@@ -1,0 +1,154 @@
+"""The light-model interface and its one registry (kind -> class).
+
+This is the seam between the codec and every basis family. The codec hands a
+light model blocks of texels as ``(T, C, L)`` tensors (texels, channels,
+lights) and stores the ``(T, P)`` latents it returns, quantised, plus the
+model's :meth:`LightModel.state` (configuration and tensors: eigenvectors,
+decoder weights, ...), which counts in the file's bytes.
+
+* :class:`BasisModel` wraps any analytic :class:`~btfcompress.bases.Basis`
+  (legendre-fourier, ptm, sh, hsh): latents are per-channel coefficients,
+  with its own coefficient count per channel (more for luma than chroma).
+* Data-driven models (``"pca"``, ``"neural"``) learn from the data first
+  (:meth:`LightModel.learn`), then encode the same lights.
+
+Latent layout of :class:`BasisModel`: channel-major, channel ``c`` holds
+columns ``offsets[c] : offsets[c] + counts[c]``, each the first
+``counts[c]`` functions of the basis in its coefficient order.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+
+from ..errors import BtfError
+from ..fit import check_finite
+
+__all__ = [
+    "LightModel",
+    "available_models",
+    "get_model",
+    "load_trainer",
+    "model_from_state",
+    "register_model",
+]
+
+_MODELS: dict[str, type[LightModel]] = {}
+
+
+class LightModel:
+    """Interface of every light model.
+
+    Shapes: ``values`` ``(T, C, L)``; ``dirs`` ``(L, 3)``; latents ``(T, P)``.
+    """
+
+    kind: ClassVar[str] = ""
+
+    #: True if :meth:`learn` must run before :meth:`encode`.
+    data_driven: ClassVar[bool] = False
+
+    @property
+    def num_latents(self) -> int:
+        """P, the latent values per texel."""
+        raise NotImplementedError
+
+    @property
+    def channels(self) -> int:
+        raise NotImplementedError
+
+    def learn(self, dirs: torch.Tensor, values: torch.Tensor) -> None:
+        """Fit the model's own parameters to ``values`` at ``dirs`` (data-driven models)."""
+
+    def encode(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """Latents ``(T, P)`` of ``values`` ``(T, C, L)`` measured at ``dirs``."""
+        raise NotImplementedError
+
+    def decode(
+        self, latents: torch.Tensor, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
+        """Values ``(T, C, N)`` at any ``dirs`` ``(N, 3)``, in ``dtype``."""
+        raise NotImplementedError
+
+    def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        """JSON-able configuration (with key ``"kind"``) and the tensors needed to decode."""
+        raise NotImplementedError
+
+    @classmethod
+    def from_state(cls, config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> LightModel:
+        raise NotImplementedError
+
+    @classmethod
+    def build(cls, *, channels: int, num_coeffs: int, **options: Any) -> LightModel:
+        """The model ``build_light_model(kind, channels=..., coeffs=num_coeffs)`` returns."""
+        raise BtfError(f"light model {cls.kind!r} is not built by name")
+
+    # -- what the codec asks of every model ------------------------------------
+    @property
+    def per_channel_counts(self) -> list[int] | None:
+        """Latents per channel when latents are per channel (analytic bases), else None."""
+        return None
+
+    def check_fit(self, dirs: torch.Tensor) -> None:
+        """Refuse an ill-posed fit at ``dirs`` before any work (analytic bases)."""
+
+    def encode_planes(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """Latent planes ``(P, H, W)`` float32 of a block ``values`` ``(L, H, W, C)``."""
+        num_lights, h, w, c = values.shape
+        texels = values.permute(1, 2, 3, 0).reshape(h * w, c, num_lights)
+        check_finite(texels, "input values")
+        latents = self.encode(dirs, texels)
+        return latents.to(torch.float32).T.reshape(self.num_latents, h, w).contiguous()
+
+    def decode_planes(self, flat: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """Values ``(N, T, C)`` float32 at ``dirs`` ``(N, 3)`` of latent planes ``(P, T)``."""
+        return self.decode(flat.T, dirs).to(torch.float32).permute(2, 0, 1)
+
+    def error_bound(self, dirs: torch.Tensor, latent_error: torch.Tensor) -> torch.Tensor:
+        """Bound ``(N, C)`` on the value error at ``dirs`` from latent errors ``(P,)``."""
+        raise BtfError("quantization bound: defined for analytic bases only")
+
+
+def register_model(cls: type[LightModel]) -> type[LightModel]:
+    """Class decorator: make ``cls`` rebuildable by :func:`model_from_state`."""
+    _MODELS[cls.kind] = cls
+    return cls
+
+
+def available_models() -> list[str]:
+    """The registered light-model kinds, sorted."""
+    return sorted(_MODELS)
+
+
+def get_model(kind: str) -> type[LightModel]:
+    """The light-model class registered as ``kind``."""
+    if kind not in _MODELS:
+        raise BtfError(
+            f"light model: unknown kind {kind!r}; expected one of: {', '.join(available_models())}"
+        )
+    return _MODELS[kind]
+
+
+def model_from_state(config: dict[str, Any], tensors: dict[str, torch.Tensor]) -> LightModel:
+    """Rebuild a light model from :meth:`LightModel.state` output."""
+    kind = config.get("kind") if isinstance(config, dict) else None
+    return get_model(kind).from_state(config, tensors)
+
+
+def load_trainer(name: str):
+    """The training module installed for ``name`` (entry point group ``btfcompress.trainers``).
+
+    Training code lives in the ``training`` package; the library finds it through
+    this entry point instead of importing it, so ``btfcompress`` never depends on
+    ``training`` and a third party can install its own trainer.
+    """
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="btfcompress.trainers"):
+        if ep.name == name:
+            return ep.load()
+    raise BtfError(
+        f"no trainer for {name!r} is installed (entry point group 'btfcompress.trainers'); "
+        f"reinstall btfcompress: pip install -e ."
+    )
