@@ -71,6 +71,8 @@ __all__ = [
     "ROW_FIELDS",
     "DatasetSpec",
     "config_label",
+    "label",
+    "row_config",
     "dataset_identity",
     "default_sweep",
     "encode_file",
@@ -97,6 +99,7 @@ ROW_FIELDS: dict[str, tuple[type, ...]] = {
     "dataset": (str,),
     "basis": (str,),
     "label": (str,),
+    "config": (dict,),
     "order": (int, type(None)),
     "coeffs": (int, type(None)),
     "basis_options": (dict,),
@@ -366,6 +369,47 @@ def config_label(
     return " ".join([basis, size, *extra, *tail])
 
 
+#: The keys of an expanded configuration (:func:`expand_configs`), in order.
+CONFIG_KEYS = (
+    "basis",
+    "order",
+    "coeffs",
+    "chroma_coeffs",
+    "options",
+    "quant",
+    "color",
+    "ridge",
+    "domain",
+)
+
+
+def label(cfg: dict[str, Any]) -> str:
+    """The one label of an expanded configuration (every field that differs from the default)."""
+    return config_label(
+        cfg["basis"],
+        order=cfg["order"],
+        coeffs=cfg["coeffs"],
+        options=cfg["options"],
+        quant=cfg["quant"],
+        color=cfg["color"],
+        chroma_coeffs=cfg.get("chroma_coeffs"),
+        domain=cfg.get("domain", "stored"),
+    )
+
+
+def row_config(row: dict[str, Any]) -> dict[str, Any]:
+    """The expanded configuration a result row was measured with (its ``config`` field).
+
+    Rows written before rows carried ``config`` are rebuilt from their fields.
+    """
+    if "config" in row:
+        return dict(row["config"])
+    cfg = {k: row.get(k) for k in CONFIG_KEYS if k != "options"}
+    cfg["options"] = dict(row.get("basis_options", {}))
+    cfg["domain"] = row.get("domain", "stored")
+    return {k: cfg[k] for k in CONFIG_KEYS}
+
+
 def expand_configs(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """Every (basis, size, options, quant, colour) combination of a sweep, deduplicated."""
     seen, out = set(), []
@@ -580,8 +624,6 @@ def evaluate_config(
     keep: str | Path | None = None,
 ) -> dict[str, Any]:
     """One result row: encode ``fitted``, decode at its lights and at ``held``'s."""
-    from btfcompress.models import BasisModel
-
     path = Path(keep) if keep is not None else workdir / "sweep.btfc"
     notes: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
@@ -609,10 +651,10 @@ def evaluate_config(
 
         all_psnr = psnr_from_mse((fit_m["mse"] * n_fit + held_m["mse"] * n_held) / (n_fit + n_held))
     cond, rank = None, None
-    if isinstance(stack.model, BasisModel):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", IllConditionedWarning)  # noted below instead
-            diags = stack.model.diagnostics(fitted.light_dirs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IllConditionedWarning)  # noted below instead
+        diags = stack.model.diagnostics(fitted.light_dirs)
+    if diags:
         worst = max(diags, key=lambda d: d.condition_number)
         cond = worst.condition_number if math.isfinite(worst.condition_number) else None
         rank = worst.rank
@@ -638,16 +680,8 @@ def evaluate_config(
     return {
         "dataset": dataset,
         "basis": cfg["basis"],
-        "label": config_label(
-            cfg["basis"],
-            order=cfg["order"],
-            coeffs=cfg["coeffs"],
-            options=cfg["options"],
-            quant=cfg["quant"],
-            color=cfg["color"],
-            chroma_coeffs=cfg.get("chroma_coeffs"),
-            domain=cfg["domain"],
-        ),
+        "label": label(cfg),
+        "config": {k: cfg.get(k) for k in CONFIG_KEYS},
         "order": cfg["order"],
         "coeffs": cfg["coeffs"],
         "basis_options": dict(cfg["options"]),
@@ -787,20 +821,12 @@ def run_sweep(
                 fitted, held = btf, None
             t_ds = time.perf_counter()
             for i, cfg in enumerate(progress(configs, desc=dspec.name, quiet=quiet)):
-                label = config_label(
-                    cfg["basis"],
-                    order=cfg["order"],
-                    coeffs=cfg["coeffs"],
-                    options=cfg["options"],
-                    quant=cfg["quant"],
-                    color=cfg["color"],
-                    chroma_coeffs=cfg.get("chroma_coeffs"),
-                )
+                name = label(cfg)
                 if cfg["color"] != "rgb" and btf.channels != 3:
                     skipped.append(
                         {
                             "dataset": dspec.name,
-                            "config": label,
+                            "config": name,
                             "reason": f"colour {cfg['color']} needs 3 channels, "
                             f"the data has {btf.channels}",
                         }
@@ -823,7 +849,7 @@ def run_sweep(
                     )
                 except BtfError as exc:
                     skipped.append(
-                        {"dataset": dspec.name, "config": label, "reason": str(exc).splitlines()[0]}
+                        {"dataset": dspec.name, "config": name, "reason": str(exc).splitlines()[0]}
                     )
                     continue
                 if keep is not None:

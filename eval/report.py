@@ -37,6 +37,7 @@ from btfcompress.atomic import atomic_dir
 from btfcompress.errors import BtfError
 
 from . import harness
+from .plotting import pyplot
 
 TARGETS_DB = (25.0, 30.0, 35.0, 40.0)
 FAMILY_COLORS = {
@@ -172,18 +173,9 @@ def _inline(text: str) -> str:
 # --------------------------------------------------------------------------- figures
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def overview_figure(rows: list[dict[str, Any]], name: str, path: Path) -> None:
     """2 x 2: PSNR vs bits per sample, vs ratio, vs coefficients; throughput."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
     by_family: dict[str, list[dict]] = defaultdict(list)
     for r in rows:
@@ -247,7 +239,7 @@ def overview_figure(rows: list[dict[str, Any]], name: str, path: Path) -> None:
 
 def best_per_dataset_figure(rows: list[dict[str, Any]], path: Path) -> None:
     """Best held-out PSNR per dataset and basis family (bars)."""
-    plt = _plt()
+    plt = pyplot()
     import numpy as np
 
     datasets = sorted(
@@ -281,28 +273,35 @@ def best_per_dataset_figure(rows: list[dict[str, Any]], path: Path) -> None:
 
 def image_figure(
     reference, decoded, indices: list[int], titles: list[str], path: Path, heading: str
-) -> None:
-    """Ground truth | reconstruction | |error| map, one row per light, stored scale."""
-    from btfcompress.metrics import to_stored_scale
+) -> list[float | None]:
+    """Ground truth | reconstruction | |error| map, one row per light, stored scale.
 
-    plt = _plt()
+    Returns the PSNR at each shown light (None where exact). The images are
+    shown clipped to ``[0, 1]``; errors and PSNR are on the unclipped stored scale.
+    """
+    from btfcompress.protocol import psnr_from_mse, stored_scale
+
+    plt = pyplot()
     kw = {"color_space": reference.color_space, "bit_depth": reference.bit_depth}
-    ref = to_stored_scale(reference.values, **kw).clamp(0, 1)
-    rec = to_stored_scale(decoded.values, **kw).clamp(0, 1)
+    # the metric's stored scale: clipped for integer sources only (btfcompress.protocol)
+    ref = stored_scale(reference.values, **kw)
+    rec = stored_scale(decoded.values, **kw)
+    psnrs = []
     fig, axes = plt.subplots(len(indices), 3, figsize=(11, 3.6 * len(indices)), squeeze=False)
     for row, (i, title) in enumerate(zip(indices, titles)):
         g, r = ref[i], rec[i]
         err = (r - g).abs().mean(dim=-1)
         cmap = "gray" if g.shape[-1] == 1 else None
         show = (lambda t: t[..., 0]) if g.shape[-1] == 1 else (lambda t: t)
-        axes[row, 0].imshow(show(g).numpy(), cmap=cmap, vmin=0, vmax=1)
-        axes[row, 1].imshow(show(r).numpy(), cmap=cmap, vmin=0, vmax=1)
+        axes[row, 0].imshow(show(g.clamp(0, 1)).numpy(), cmap=cmap, vmin=0, vmax=1)
+        axes[row, 1].imshow(show(r.clamp(0, 1)).numpy(), cmap=cmap, vmin=0, vmax=1)
         im = axes[row, 2].imshow(err.numpy(), cmap="magma", vmin=0, vmax=0.25)
         fig.colorbar(im, ax=axes[row, 2], fraction=0.046, label="|error| (stored scale)")
-        mse = float((r - g).double().square().mean())
-        psnr = 10 * math.log10(1 / mse) if mse > 0 else float("inf")
+        psnr = psnr_from_mse(float((r - g).double().square().mean()))
+        psnrs.append(psnr)
         axes[row, 0].set_title(f"ground truth, {title}", fontsize=9)
-        axes[row, 1].set_title(f"reconstruction ({psnr:.1f} dB at this light)", fontsize=9)
+        shown = "exact" if psnr is None else f"{psnr:.1f} dB"
+        axes[row, 1].set_title(f"reconstruction ({shown} at this light)", fontsize=9)
         axes[row, 2].set_title("mean |error| over channels", fontsize=9)
         for ax in axes[row]:
             ax.set_xticks([])
@@ -311,6 +310,7 @@ def image_figure(
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+    return psnrs
 
 
 # --------------------------------------------------------------------------- tables
@@ -368,11 +368,7 @@ def dataset_images(
         else:
             fitted, shown = btf, btf
             which = "fitted"
-        cfg = {
-            k: best[k]
-            for k in ("basis", "order", "coeffs", "quant", "color", "ridge", "chroma_coeffs")
-        }
-        cfg["options"] = best["basis_options"]
+        cfg = harness.row_config(best)
         path = workdir / f"img-{name}.btfc"
         harness.encode_file(fitted, path, cfg)
         elev = elevation_deg(shown.light_dirs)
@@ -670,7 +666,12 @@ def main(argv: list[str] | None = None) -> int:
                 if not args.no_stability:
                     from . import stability as stab
 
-                    stability = stab.run_stability(btfs, quick=args.quick, quiet=args.quiet)
+                    stability = stab.run_stability(
+                        btfs,
+                        quick=args.quick,
+                        quiet=args.quiet,
+                        holdout=doc["metadata"]["configuration"]["holdout"],
+                    )
                     stab_figs = stab.figures(stability, figdir)
                     (tmp / "stability.json").write_text(
                         json.dumps(stability, indent=1, allow_nan=False)

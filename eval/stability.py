@@ -30,6 +30,9 @@ import torch
 from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
+from btfcompress.protocol import HELDOUT_EVERY, HELDOUT_OFFSET
+
+from .plotting import pyplot
 
 __all__ = ["add_to_document", "figures", "run_stability", "stability_for"]
 
@@ -37,7 +40,13 @@ __all__ = ["add_to_document", "figures", "run_stability", "stability_for"]
 #: pays on domes with holes (RealRTI item3 crop, legendre-fourier order 6: held-out
 #: 26.2 dB without, 28.7 dB with), while order 5 is unchanged (31.3 dB).
 RIDGE = 0.1
+#: Texels sampled per dataset (the fits are float64 over every light: this bounds memory).
 MAX_TEXELS = 3000
+#: The highest order of the order sweep.
+MAX_ORDER = 10
+#: ``--quick``: fewer texels and a lower top order, for a smoke run.
+QUICK_TEXELS = 800
+QUICK_MAX_ORDER = 6
 
 
 def _basis(name: str, order: int, constant: bool = False):
@@ -270,9 +279,20 @@ def few_lights(btf, fit_t, held_t, fit_dirs, held_dirs, counts=(12, 16, 24, 36, 
     return rows
 
 
-def stability_for(btf: BTF, *, max_order: int = 10, max_texels: int = MAX_TEXELS) -> dict[str, Any]:
-    """Every stability study on one dataset (held-out protocol of :meth:`BTF.split_lights`)."""
-    fitted, held = btf.split_lights()
+#: The default held-out split (:func:`btfcompress.protocol.heldout_indices`).
+DEFAULT_HOLDOUT = {"every": HELDOUT_EVERY, "offset": HELDOUT_OFFSET}
+
+
+def stability_for(
+    btf: BTF,
+    *,
+    max_order: int = 10,
+    max_texels: int = MAX_TEXELS,
+    holdout: dict[str, int] | None = None,
+) -> dict[str, Any]:
+    """Every stability study on one dataset, held out as ``holdout`` (every, offset)."""
+    split = holdout or DEFAULT_HOLDOUT
+    fitted, held = btf.split_lights(every=int(split["every"]), offset=int(split["offset"]))
     fit_t, held_t = _texels(fitted, max_texels), _texels(held, max_texels)
     fd, hd = fitted.light_dirs, held.light_dirs
     return {
@@ -287,13 +307,31 @@ def stability_for(btf: BTF, *, max_order: int = 10, max_texels: int = MAX_TEXELS
 
 
 def run_stability(
-    btfs: dict[str, BTF], *, quick: bool = False, quiet: bool | None = None
+    btfs: dict[str, BTF],
+    *,
+    quick: bool = False,
+    quiet: bool | None = None,
+    holdout: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """:func:`stability_for` on every dataset; JSON-able."""
-    out = {"ridge": RIDGE, "max_texels": 800 if quick else MAX_TEXELS, "datasets": {}}
+    """:func:`stability_for` on every dataset with the sweep's ``holdout``; JSON-able.
+
+    ``holdout=None`` (a sweep without held-out lights) uses the default split;
+    the result's ``holdout`` and ``holdout_from_sweep`` say which.
+    """
+    split = dict(holdout) if holdout else dict(DEFAULT_HOLDOUT)
+    out = {
+        "ridge": RIDGE,
+        "max_texels": QUICK_TEXELS if quick else MAX_TEXELS,
+        "holdout": split,
+        "holdout_from_sweep": bool(holdout),
+        "datasets": {},
+    }
     for name, btf in progress(list(btfs.items()), desc="stability", quiet=quiet):
         out["datasets"][name] = stability_for(
-            btf, max_order=6 if quick else 10, max_texels=out["max_texels"]
+            btf,
+            max_order=QUICK_MAX_ORDER if quick else MAX_ORDER,
+            max_texels=out["max_texels"],
+            holdout=split,
         )
     return out
 
@@ -307,9 +345,7 @@ PSNR_AXIS_MAX = 60.0
 
 def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     """PNG figures; ``[(relative path, caption)]``."""
-    from .report import _plt
-
-    plt = _plt()
+    plt = pyplot()
     names = list(stab["datasets"])
     out = []
     cmap = plt.get_cmap("tab20")
@@ -408,13 +444,21 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     return out
 
 
+def _split_text(stab: dict[str, Any]) -> str:
+    split = stab.get("holdout", DEFAULT_HOLDOUT)
+    rule = f"lights with index % {split['every']} == {split['offset']} held out"
+    if stab.get("holdout_from_sweep", True):
+        return f"{rule} (the sweep's split)"
+    return f"{rule} (the default split; the sweep held out none)"
+
+
 def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> None:
     """The "Stability at the extremes" section of a :class:`eval.report.Document`."""
     d.heading("Stability at the extremes")
     d.para(
         f"Fits in float64 through the light models on at most {stab['max_texels']} sampled "
         f"texels per dataset, no quantisation, in the codec's default fitting domain "
-        f"(sRGB values for sRGB captures); held-out protocol as above; ridge "
+        f"(sRGB values for sRGB captures); {_split_text(stab)}; ridge "
         f"{stab['ridge']:g} where a ridge is used."
     )
     for path, caption in figs:

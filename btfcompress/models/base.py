@@ -93,6 +93,10 @@ class LightModel:
     def check_fit(self, dirs: torch.Tensor) -> None:
         """Refuse an ill-posed fit at ``dirs`` before any work (analytic bases)."""
 
+    def diagnostics(self, dirs: torch.Tensor) -> list:
+        """Least-squares fit diagnostics per channel at ``dirs`` (empty if not a fit)."""
+        return []
+
     def encode_planes(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """Latent planes ``(P, H, W)`` float32 of a block ``values`` ``(L, H, W, C)``."""
         num_lights, h, w, c = values.shape
