@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
 
     progress.QUIET = bool(getattr(args, "quiet", False))
     debug = bool(getattr(args, "debug", False))
+    saved_format = warnings.formatwarning
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
@@ -84,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("btfcompress: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = saved_format
     if isinstance(result, dict):
         print_result(result, bool(getattr(args, "json", False)))
     return 0
