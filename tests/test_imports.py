@@ -116,3 +116,14 @@ def test_library_imports_neither_eval_nor_training():
         if t.split(".")[0] in ("eval", "training")
     }
     assert bad == set()
+
+
+def test_wheel_packages_and_builtin_trainer():
+    """The wheel installs ``btfcompress`` only, and neural training needs nothing else."""
+    import tomllib
+
+    from btfcompress.models import load_trainer
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert project["tool"]["setuptools"]["packages"]["find"]["include"] == ["btfcompress*"]
+    assert load_trainer("neural").__name__ == "btfcompress.training.neural"

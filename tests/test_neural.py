@@ -11,9 +11,9 @@ from btfcompress import directions
 from btfcompress.errors import BtfError
 from btfcompress.models import available_models, get_model, model_from_state
 from btfcompress.models.neural import NeuralDecoder, NeuralModel, rbf_width
-from training.config import CONFIGS, NeuralTrainConfig, get_config
-from training.neural import train_neural, u8_grid
-from training.pca_init import joint_pca
+from btfcompress.training.config import CONFIGS, NeuralTrainConfig, get_config
+from btfcompress.training.neural import train_neural, u8_grid
+from btfcompress.training.pca_init import joint_pca
 
 TINY = {"config": "tiny", "quiet": True}
 
@@ -116,7 +116,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     # A real interruption: stop after the checkpoint at step 8 by raising in the loop.
     ck = tmp_path / "b"
     cfg_b = cfg.with_options(checkpoint_dir=str(ck))
-    import training.neural as tn
+    import btfcompress.training.neural as tn
 
     original = tn._batch
 

@@ -1,1 +1,4 @@
-"""Training of learned bases. The decoders they produce live in btfcompress."""
+"""Training of learned light models: moved into the library, :mod:`btfcompress.training`.
+
+This folder stays for repository scripts; the wheel does not install it.
+"""

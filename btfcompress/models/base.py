@@ -140,19 +140,24 @@ def model_from_state(config: dict[str, Any], tensors: dict[str, torch.Tensor]) -
     return get_model(kind).from_state(config, tensors)
 
 
-def load_trainer(name: str):
-    """The training module installed for ``name`` (entry point group ``btfcompress.trainers``).
+#: The library's own trainers (module paths), found without package metadata.
+BUILTIN_TRAINERS = {"neural": "btfcompress.training.neural"}
 
-    Training code lives in the ``training`` package; the library finds it through
-    this entry point instead of importing it, so ``btfcompress`` never depends on
-    ``training`` and a third party can install its own trainer.
+
+def load_trainer(name: str):
+    """The training module for ``name``: the library's own, else entry point group
+    ``btfcompress.trainers`` (a third party's trainer).
+
+    Training code is imported only when a model trains, so decoding never loads it.
     """
+    import importlib
     from importlib.metadata import entry_points
 
+    if name in BUILTIN_TRAINERS:
+        return importlib.import_module(BUILTIN_TRAINERS[name])
     for ep in entry_points(group="btfcompress.trainers"):
         if ep.name == name:
             return ep.load()
     raise BtfError(
-        f"no trainer for {name!r} is installed (entry point group 'btfcompress.trainers'); "
-        f"reinstall btfcompress: pip install -e ."
+        f"no trainer for {name!r} is installed (entry point group 'btfcompress.trainers')"
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from btfcompress.errors import BtfError
+from ..errors import BtfError
 
 __all__ = ["CONFIGS", "NeuralTrainConfig", "get_config"]
 

@@ -18,11 +18,10 @@ from typing import Any
 
 import torch
 
-from btfcompress.atomic import atomic_file
-from btfcompress.errors import BtfError
-from btfcompress.models.neural import NeuralDecoder, rbf_width, storage_dtype
-from btfcompress.progress import progress
-
+from ..atomic import atomic_file
+from ..errors import BtfError
+from ..models.neural import NeuralDecoder, rbf_width, storage_dtype
+from ..progress import progress
 from .config import NeuralTrainConfig, get_config
 from .pca_init import joint_pca
 
