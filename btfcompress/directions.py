@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -47,7 +48,58 @@ __all__ = [
     "normalize_lights",
     "paper_grid",
     "solid_angle_weights",
+    "unit",
+    "unit_frame",
+    "UnitFrame",
 ]
+
+
+def unit(dirs: torch.Tensor) -> torch.Tensor:
+    """``dirs`` ``(..., 3)`` scaled to unit length."""
+    return dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
+
+
+class UnitFrame:
+    """The frame quantities of ``(N, 3)`` directions that need not be unit length.
+
+    Every basis evaluates from one of these (:meth:`btfcompress.bases.Basis.evaluate`),
+    so the normalisation is written once. Each is computed on first use:
+    ``norm`` (length), ``unit``, ``cos`` (``cos theta = z / norm`` clamped to
+    ``[-1, 1]``), ``rho`` (``hypot(x, y)``, not normalised), ``phi``
+    (``atan2(y, x)``).
+
+    >>> f = unit_frame(torch.tensor([[0.0, 3.0, 4.0]], dtype=torch.float64))
+    >>> float(f.norm[0]), float(f.cos[0]), f.unit.tolist()
+    (5.0, 0.8, [[0.0, 0.6, 0.8]])
+    """
+
+    def __init__(self, dirs: torch.Tensor):
+        self.dirs = dirs
+
+    @cached_property
+    def norm(self) -> torch.Tensor:
+        return torch.linalg.vector_norm(self.dirs, dim=-1)
+
+    @cached_property
+    def unit(self) -> torch.Tensor:
+        return self.dirs / self.norm[:, None]
+
+    @cached_property
+    def cos(self) -> torch.Tensor:
+        return torch.clamp(self.dirs[:, 2] / self.norm, -1.0, 1.0)
+
+    @cached_property
+    def rho(self) -> torch.Tensor:
+        return torch.hypot(self.dirs[:, 0], self.dirs[:, 1])
+
+    @cached_property
+    def phi(self) -> torch.Tensor:
+        return torch.atan2(self.dirs[:, 1], self.dirs[:, 0])
+
+
+def unit_frame(dirs: torch.Tensor) -> UnitFrame:
+    """The :class:`UnitFrame` of ``dirs`` ``(N, 3)``."""
+    return UnitFrame(dirs)
 
 
 def angles_to_dirs(theta, phi) -> torch.Tensor:

@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from ..directions import UnitFrame, unit_frame
 from ..errors import BtfError
 
 _REGISTRY: dict[str, type[Basis]] = {}
@@ -48,6 +49,11 @@ class Basis:
         raise NotImplementedError
 
     def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+        """Values ``(N, K)`` at ``dirs`` ``(N, 3)`` (normalised here), in the dtype of ``dirs``."""
+        return self._evaluate(unit_frame(check_dirs(dirs, self.name)))
+
+    def _evaluate(self, frame: UnitFrame) -> torch.Tensor:
+        """The family's functions on a checked :class:`~btfcompress.directions.UnitFrame`."""
         raise NotImplementedError
 
     def to_config(self) -> dict[str, Any]:
@@ -101,6 +107,13 @@ def check_dirs(dirs: torch.Tensor, where: str) -> torch.Tensor:
     if not dirs.is_floating_point():
         raise BtfError(f"{where}: expected floating-point dirs, got {dirs.dtype}")
     return dirs
+
+
+def check_order(order: Any, name: str) -> int:
+    """The one order check of every family: an integer >= 0 (not a bool)."""
+    if not isinstance(order, int) or isinstance(order, bool) or order < 0:
+        raise BtfError(f"{name}: order must be an integer >= 0, got {order!r}")
+    return order
 
 
 def register_basis(cls: type[Basis]) -> type[Basis]:

@@ -31,10 +31,11 @@ import math
 
 import torch
 
-from .base import check_dirs, register_basis
+from ..directions import UnitFrame
+from .base import register_basis
 from .legendre import assoc_legendre_table
 from .legendre_fourier import azimuth_table
-from .sh import HarmonicBasis, harmonic_columns, unit_frame
+from .sh import HarmonicBasis, harmonic_columns
 
 __all__ = ["HemisphericalHarmonics"]
 
@@ -56,21 +57,20 @@ class HemisphericalHarmonics(HarmonicBasis):
 
     name = "hsh"
 
-    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+    def _evaluate(self, f: UnitFrame) -> torch.Tensor:
         """Values at ``dirs``.
 
         Parameters
         ----------
-        dirs : (N, 3) torch.Tensor
-            Directions (normalised here); the output has their dtype.
+        f : UnitFrame
+            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
 
         Returns
         -------
         values : (N, (order + 1)^2) torch.Tensor
         """
-        dirs = check_dirs(dirs, self.name)
-        cos, rho, norm, phi = unit_frame(dirs)
-        cos = torch.clamp(cos, 0.0, 1.0)
+        dirs, rho, norm, phi = f.dirs, f.rho, f.norm, f.phi
+        cos = torch.clamp(f.cos, 0.0, 1.0)
         one_minus = torch.where(
             dirs[:, 2] > 0, rho * rho / (norm * (norm + dirs[:, 2].clamp(min=0.0))), 1.0 - cos
         )

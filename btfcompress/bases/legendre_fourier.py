@@ -37,8 +37,9 @@ import math
 import numpy as np
 import torch
 
+from ..directions import UnitFrame
 from ..errors import BtfError
-from .base import Basis, check_dirs, register_basis
+from .base import Basis, check_order, register_basis
 from .legendre import legendre_table
 
 __all__ = ["LegendreFourier", "lf_labels", "lf_index"]
@@ -91,8 +92,7 @@ class LegendreFourier(Basis):
     name = "legendre-fourier"
 
     def __init__(self, order: int = 4, *, constant: bool = False, even: bool = False):
-        if not isinstance(order, int) or isinstance(order, bool) or order < 0:
-            raise BtfError(f"legendre-fourier: order must be an integer >= 0, got {order!r}")
+        check_order(order, self.name)
         if constant and even:
             raise BtfError(
                 "legendre-fourier: even=True already contains the constant; "
@@ -134,22 +134,19 @@ class LegendreFourier(Basis):
             "even": self.even,
         }
 
-    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+    def _evaluate(self, f: UnitFrame) -> torch.Tensor:
         """Values at ``dirs``.
 
         Parameters
         ----------
-        dirs : (N, 3) torch.Tensor
-            Directions (normalised here); the output has their dtype.
+        f : UnitFrame
+            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
 
         Returns
         -------
         values : (N, num_coeffs) torch.Tensor
         """
-        dirs = check_dirs(dirs, self.name)
-        norm = torch.linalg.vector_norm(dirs, dim=-1)
-        x = torch.clamp(dirs[:, 2] / norm, -1.0, 1.0)
-        phi = torch.atan2(dirs[:, 1], dirs[:, 0])
+        dirs, x, phi = f.dirs, f.cos, f.phi
         legendre = legendre_table(x, 2 * self.order + 1)
         az = azimuth_table(phi, self.order)
         scale = self._core_scale.to(dirs.dtype)

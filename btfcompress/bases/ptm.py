@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import torch
 
-from ..errors import BtfError
-from .base import Basis, check_dirs, register_basis
+from ..directions import UnitFrame
+from .base import Basis, check_order, register_basis
 
 __all__ = ["PTM", "ptm_terms"]
 
@@ -47,9 +47,7 @@ class PTM(Basis):
     name = "ptm"
 
     def __init__(self, order: int = 2):
-        if not isinstance(order, int) or isinstance(order, bool) or order < 0:
-            raise BtfError(f"ptm: order must be an integer >= 0, got {order!r}")
-        self.order = order
+        self.order = check_order(order, self.name)
         self._terms = ptm_terms(order)
 
     @property
@@ -59,20 +57,19 @@ class PTM(Basis):
     def to_config(self) -> dict:
         return {"name": self.name, "order": self.order}
 
-    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+    def _evaluate(self, f: UnitFrame) -> torch.Tensor:
         """Values at ``dirs``.
 
         Parameters
         ----------
-        dirs : (N, 3) torch.Tensor
-            Directions (normalised here); the output has their dtype.
+        f : UnitFrame
+            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
 
         Returns
         -------
         values : (N, (order + 1)(order + 2) / 2) torch.Tensor
         """
-        dirs = check_dirs(dirs, self.name)
-        unit = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
+        unit = f.unit
         u, v = unit[:, 0], unit[:, 1]
         pu, pv = [torch.ones_like(u)], [torch.ones_like(v)]
         for _ in range(self.order):

@@ -26,8 +26,8 @@ import math
 
 import torch
 
-from ..errors import BtfError
-from .base import Basis, check_dirs, register_basis
+from ..directions import UnitFrame
+from .base import Basis, check_order, register_basis
 from .legendre import assoc_legendre_table
 from .legendre_fourier import azimuth_table
 
@@ -52,12 +52,6 @@ def harmonic_index(l: int, m: int) -> int:
     return l * l + l + m
 
 
-def check_order(order, name: str) -> int:
-    if not isinstance(order, int) or isinstance(order, bool) or order < 0:
-        raise BtfError(f"{name}: order must be an integer >= 0, got {order!r}")
-    return order
-
-
 def harmonic_columns(table: torch.Tensor, az: torch.Tensor, order: int) -> torch.Tensor:
     """``table[:, l, |m|] * az[:, m + order]`` for every ``(l, m)``, in column order.
 
@@ -73,15 +67,6 @@ def harmonic_columns(table: torch.Tensor, az: torch.Tensor, order: int) -> torch
     ms = torch.tensor([abs(m) for _, m in labels])
     cols = torch.tensor([m + order for _, m in labels])
     return table[:, ls, ms] * az[:, cols]
-
-
-def unit_frame(dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(cos theta, rho, norm, phi)`` of possibly non-unit ``dirs``; ``rho = hypot(x, y)``."""
-    norm = torch.linalg.vector_norm(dirs, dim=-1)
-    rho = torch.hypot(dirs[:, 0], dirs[:, 1])
-    cos = torch.clamp(dirs[:, 2] / norm, -1.0, 1.0)
-    phi = torch.atan2(dirs[:, 1], dirs[:, 0])
-    return cos, rho, norm, phi
 
 
 class HarmonicBasis(Basis):
@@ -115,22 +100,20 @@ class SphericalHarmonics(HarmonicBasis):
 
     name = "sh"
 
-    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
+    def _evaluate(self, f: UnitFrame) -> torch.Tensor:
         """Values at ``dirs``.
 
         Parameters
         ----------
-        dirs : (N, 3) torch.Tensor
-            Directions (normalised here); the output has their dtype.
+        f : UnitFrame
+            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
 
         Returns
         -------
         values : (N, (order + 1)^2) torch.Tensor
         """
-        dirs = check_dirs(dirs, self.name)
-        cos, rho, norm, phi = unit_frame(dirs)
         table = assoc_legendre_table(
-            cos, self.order, normalized=True, condon_shortley=False, sin=rho / norm
+            f.cos, self.order, normalized=True, condon_shortley=False, sin=f.rho / f.norm
         )
-        az = azimuth_table(phi, self.order) / math.sqrt(math.pi)
+        az = azimuth_table(f.phi, self.order) / math.sqrt(math.pi)
         return harmonic_columns(table, az, self.order)

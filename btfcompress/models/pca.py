@@ -56,6 +56,7 @@ from typing import Any
 import torch
 
 from ..bases.base import basis_from_config, check_dirs
+from ..directions import unit
 from ..errors import BtfError
 from ..fit import FitOperator, check_finite
 from ..principal import fix_signs, principal_axes
@@ -333,7 +334,7 @@ class PCAModel(LightModel):
                 f"pca: num_coeffs {self.k} exceeds the vector length {d} "
                 f"({self.block_channels} channel(s) x {n} lights)"
             )
-        self.light_dirs = _unit(dirs.to(torch.float64))
+        self.light_dirs = unit(dirs.to(torch.float64))
         blocks = self._blocks_of(values)
         if self.clusters > 1:
             glob_mean, glob_comp, _, _ = pca_fit(
@@ -379,8 +380,8 @@ class PCAModel(LightModel):
     # -- evaluation at any directions ----------------------------------------
     def _match(self, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """For each of ``dirs``: the index of the equal measured light, and whether there is one."""
-        unit = _unit(dirs.to(torch.float64))
-        dist = torch.cdist(unit, self.light_dirs, compute_mode="donot_use_mm_for_euclid_dist")
+        u = unit(dirs.to(torch.float64))
+        dist = torch.cdist(u, self.light_dirs, compute_mode="donot_use_mm_for_euclid_dist")
         best, idx = dist.min(dim=1)
         return idx, best <= MATCH_TOL
 
@@ -524,7 +525,3 @@ class PCAModel(LightModel):
         model.total_variance = tensors.get("total_variance", zeros[..., 0]).to(torch.float64)
         model._build_extension()
         return model
-
-
-def _unit(dirs: torch.Tensor) -> torch.Tensor:
-    return dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
