@@ -35,6 +35,23 @@ def best_of(fn, repeats: int, *, warmup: bool = True) -> tuple[float, object]:
     return min(times), out
 
 
+def best_time(fn, repeats: int) -> float:
+    """The seconds of :func:`best_of`."""
+    return best_of(fn, repeats)[0]
+
+
+def lf_setup(args) -> tuple:
+    """``(generator, dirs, basis, model)`` of the basis benches: legendre-fourier of
+    ``args.order`` at ``args.lights`` Fibonacci lights, all its functions on 3 channels."""
+    from btfcompress import directions, get_basis
+    from btfcompress.models import BasisModel
+
+    gen = torch.Generator().manual_seed(0)
+    dirs = directions.fibonacci_hemisphere(args.lights)
+    basis = get_basis("legendre-fourier", order=args.order)
+    return gen, dirs, basis, BasisModel(basis, [basis.num_coeffs] * 3)
+
+
 def metadata() -> dict:
     return {
         "python": platform.python_version(),

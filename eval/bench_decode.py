@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from eval.bench import best_of
+from eval.bench import best_time, lf_setup
 
 
 def add_arguments(parser) -> None:
@@ -28,27 +28,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-file", action="store_true", help="skip the .btfc decode timing")
 
 
-def _best(fn, repeats: int) -> float:
-    return best_of(fn, repeats)[0]
-
-
 def run(args) -> dict:
-    from btfcompress import directions, get_basis
     from btfcompress.codec import reconstruct_planes
-    from btfcompress.models import BasisModel
 
-    gen = torch.Generator().manual_seed(0)
-    size, num_lights = args.size, args.lights
-    dirs = directions.fibonacci_hemisphere(num_lights)
-    basis = get_basis("legendre-fourier", order=args.order)
-    k = basis.num_coeffs
-    model = BasisModel(basis, [k] * 3)
+    gen, dirs, basis, model = lf_setup(args)
+    size, num_lights, k = args.size, args.lights, basis.num_coeffs
     planes = torch.randn(3 * k, size, size, generator=gen) / k  # channel-major, like the codec
     weights = torch.randn(num_lights, k, generator=gen)
     flat = torch.randn(k, size * size * 3, generator=gen)
 
-    t_decode = _best(lambda: reconstruct_planes(model, planes, dirs, "rgb"), args.repeats)
-    t_matmul = _best(lambda: torch.matmul(weights, flat), args.repeats)
+    t_decode = best_time(lambda: reconstruct_planes(model, planes, dirs, "rgb"), args.repeats)
+    t_matmul = best_time(lambda: torch.matmul(weights, flat), args.repeats)
 
     out = reconstruct_planes(model, planes, dirs, "rgb")  # (L, H, W, 3) float32
     design = basis.evaluate(dirs)  # float64
@@ -76,7 +66,7 @@ def run(args) -> dict:
             path = Path(tmp) / "bench.btfc"
             encode(btf, path, basis="legendre-fourier", order=args.order, quant="u8", quiet=True)
             stack = open_compressed(path)
-            t_file = _best(lambda: stack.decode(dirs), max(1, args.repeats // 2))
+            t_file = best_time(lambda: stack.decode(dirs), max(1, args.repeats // 2))
         result["file_decode_seconds"] = t_file
         result["file_speedup"] = t_matmul / t_file
     return result

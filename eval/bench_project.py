@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from eval.bench import best_of
+from eval.bench import best_time, lf_setup
 
 
 def add_arguments(parser) -> None:
@@ -22,28 +22,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--repeats", type=int, default=7)
 
 
-def _best(fn, repeats: int) -> float:
-    return best_of(fn, repeats)[0]
-
-
 def run(args) -> dict:
-    from btfcompress import directions, get_basis
     from btfcompress.codec import project
-    from btfcompress.models import BasisModel
 
-    gen = torch.Generator().manual_seed(0)
-    size, num_lights = args.size, args.lights
-    dirs = directions.fibonacci_hemisphere(num_lights)
-    basis = get_basis("legendre-fourier", order=args.order)
-    k = basis.num_coeffs
+    gen, dirs, basis, model = lf_setup(args)
+    size, num_lights, k = args.size, args.lights, basis.num_coeffs
     values = torch.rand(num_lights, size, size, 3, generator=gen)
-    model = BasisModel(basis, [k] * 3)
     model.operator(dirs, k)  # built once, outside the timing (as in the codec)
     texels = torch.rand(size * size * 3, num_lights, generator=gen)
     weights = torch.rand(num_lights, k, generator=gen)
 
-    t_project = _best(lambda: project(model, dirs, values), args.repeats)
-    t_matmul = _best(lambda: torch.matmul(texels, weights), args.repeats)
+    t_project = best_time(lambda: project(model, dirs, values), args.repeats)
+    t_matmul = best_time(lambda: torch.matmul(texels, weights), args.repeats)
 
     planes = project(model, dirs, values)  # (3K, H, W), channel-major
     matrix = model.operator(dirs, k).matrix  # (K, L) float64

@@ -58,17 +58,7 @@ class HemisphericalHarmonics(HarmonicBasis):
     name = "hsh"
 
     def _evaluate(self, f: UnitFrame) -> torch.Tensor:
-        """Values at ``dirs``.
-
-        Parameters
-        ----------
-        f : UnitFrame
-            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
-
-        Returns
-        -------
-        values : (N, (order + 1)^2) torch.Tensor
-        """
+        """Values ``(N, (order + 1)^2)`` on the frame ``f``."""
         dirs, rho, norm, phi = f.dirs, f.rho, f.norm, f.phi
         cos = torch.clamp(f.cos, 0.0, 1.0)
         one_minus = torch.where(

@@ -135,17 +135,7 @@ class LegendreFourier(Basis):
         }
 
     def _evaluate(self, f: UnitFrame) -> torch.Tensor:
-        """Values at ``dirs``.
-
-        Parameters
-        ----------
-        f : UnitFrame
-            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
-
-        Returns
-        -------
-        values : (N, num_coeffs) torch.Tensor
-        """
+        """Values ``(N, num_coeffs)`` on the frame ``f``."""
         dirs, x, phi = f.dirs, f.cos, f.phi
         legendre = legendre_table(x, 2 * self.order + 1)
         az = azimuth_table(phi, self.order)

@@ -58,17 +58,7 @@ class PTM(Basis):
         return {"name": self.name, "order": self.order}
 
     def _evaluate(self, f: UnitFrame) -> torch.Tensor:
-        """Values at ``dirs``.
-
-        Parameters
-        ----------
-        f : UnitFrame
-            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
-
-        Returns
-        -------
-        values : (N, (order + 1)(order + 2) / 2) torch.Tensor
-        """
+        """Values ``(N, (order + 1)(order + 2) / 2)`` on the frame ``f``."""
         unit = f.unit
         u, v = unit[:, 0], unit[:, 1]
         pu, pv = [torch.ones_like(u)], [torch.ones_like(v)]

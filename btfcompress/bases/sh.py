@@ -101,17 +101,7 @@ class SphericalHarmonics(HarmonicBasis):
     name = "sh"
 
     def _evaluate(self, f: UnitFrame) -> torch.Tensor:
-        """Values at ``dirs``.
-
-        Parameters
-        ----------
-        f : UnitFrame
-            The checked directions (see :meth:`Basis.evaluate`); the output has their dtype.
-
-        Returns
-        -------
-        values : (N, (order + 1)^2) torch.Tensor
-        """
+        """Values ``(N, (order + 1)^2)`` on the frame ``f``."""
         table = assoc_legendre_table(
             f.cos, self.order, normalized=True, condon_shortley=False, sin=f.rho / f.norm
         )
