@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT = REPO / ".." / "shared" / "data" / "realrti" / "item1"
+from eval.paths import shared_data_dir
+
+DEFAULT = shared_data_dir() / "realrti" / "item1"
 
 
 def add_arguments(parser) -> None:

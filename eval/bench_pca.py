@@ -27,8 +27,9 @@ import torch
 
 from btfcompress.models.pca import pca_fit
 from eval.bench import best_of
+from eval.paths import shared_data_dir
 
-DEFAULT_ITEM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "realrti" / "item3"
+DEFAULT_ITEM = shared_data_dir() / "realrti" / "item3"
 
 
 def load_rti_stored(path: str | Path) -> tuple[torch.Tensor, torch.Tensor, str]:
@@ -39,25 +40,8 @@ def load_rti_stored(path: str | Path) -> tuple[torch.Tensor, torch.Tensor, str]:
     from btfcompress import io as bio
 
     path = Path(path).resolve()
-    try:
-        bio.detect_format(path)
-        btf = bio.read(path)
-        return btf.light_dirs, btf.stored_values().to(torch.float32), "btfcompress.io.read"
-    except Exception:  # noqa: BLE001  (no RTI reader registered yet: fall back)
-        pass
-    import skimage.io
-
-    from btfcompress.directions import normalize_lights
-
-    lp = next(iter(sorted(path.glob("*.lp"))))
-    lines = [ln.split() for ln in lp.read_text().splitlines()[1:] if ln.strip()]
-    names = [ln[0].replace("\\", "/") for ln in lines]
-    dirs = normalize_lights([[float(v) for v in ln[1:4]] for ln in lines], source=str(lp))
-    images = np.stack([skimage.io.imread(path / name) for name in names])
-    values = torch.from_numpy(images.astype(np.float32) / 255.0)
-    if values.ndim == 3:
-        values = values[..., None]
-    return dirs, values, "local .lp + skimage loader"
+    btf = bio.read(path)
+    return btf.light_dirs, btf.stored_values().to(torch.float32), "btfcompress.io.read"
 
 
 def relative_error(x: np.ndarray, mean: np.ndarray, comps: np.ndarray) -> float:

@@ -67,6 +67,8 @@ from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
 
+from .paths import REPO, shared_data_dir
+
 __all__ = [
     "ROW_FIELDS",
     "DatasetSpec",
@@ -86,7 +88,6 @@ __all__ = [
     "write_results",
 ]
 
-REPO = Path(__file__).resolve().parent.parent
 #: Hash the file contents when a dataset's files total at most this many bytes.
 CONTENT_HASH_LIMIT = 8 * 2**20
 #: Above this condition number a row gets a note (the codec itself warns at 1e8).
@@ -141,11 +142,6 @@ ROW_FIELDS: dict[str, tuple[type, ...]] = {
 
 
 # --------------------------------------------------------------------------- datasets
-
-
-def shared_data_dir() -> Path:
-    """``../shared/data`` relative to the repository root (may not exist)."""
-    return (REPO.parent / "shared" / "data").resolve()
 
 
 @dataclass
@@ -208,31 +204,19 @@ class DatasetSpec:
 
 
 def _simulate(kind: str, cache_dir: Path) -> Path | BTF:
-    """A simulated texture: ``btfcompress simulate KIND`` if available, else the V-grooves."""
-    if kind != "vgroove":
-        out = cache_dir / f"sim-{kind}.btfd"
-        if out.exists():
-            return out
-        cmd = [
-            str(REPO / ".venv" / "bin" / "btfcompress"),
-            "simulate",
-            kind,
-            "-o",
-            str(out),
-            "--quiet",
-        ]
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            raise BtfError(f"simulate {kind}: could not run btfcompress simulate ({exc})") from None
-        if proc.returncode != 0 or not out.exists():
-            msg = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-            raise BtfError(f"simulate {kind}: btfcompress simulate failed: {msg}")
-        return out
+    """A simulated texture (what ``btfcompress simulate KIND`` writes), else the V-grooves."""
     from btfcompress.directions import fibonacci_hemisphere
     from btfcompress.simulate.ensemble import vgroove_btf
 
-    return vgroove_btf(fibonacci_hemisphere(120), grooves=96, points=48, seed=0)
+    if kind == "vgroove":
+        return vgroove_btf(fibonacci_hemisphere(120), grooves=96, points=48, seed=0)
+    from btfcompress.io import write_native
+    from btfcompress.simulate import simulate
+
+    out = cache_dir / f"sim-{kind}.btfd"
+    if not out.exists():
+        write_native(simulate(kind, quiet=True), out)
+    return out
 
 
 def _file_listing(path: Path) -> list[Path]:
@@ -471,7 +455,7 @@ SIMULATED = ["vgroove", "gravel", "moss", "sponge", "flat"]
 def default_sweep(
     *, datasets: list[dict[str, Any]] | None = None, crop: int | None = 128, neural: bool = False
 ) -> dict[str, Any]:
-    """The full sweep: DESIGN.md's bases at every size, quant and colour on a few.
+    """The full sweep: every basis of the peer table at every size, quant and colour on a few.
 
     Bases: legendre-fourier orders 1..6 with and without constant, hsh 1..5,
     sh 1..4, ptm, pca 4..16 components, all u8 RGB; u8/f16 x rgb/ycbcr for

@@ -31,9 +31,9 @@ from btfcompress.btf import heldout_indices
 from btfcompress.io.neuralrti_peer import load_neuralrti_peer
 from btfcompress.models import get_model
 from btfcompress.models.neural import NeuralModel  # noqa: F401  (registers "neural")
+from eval.paths import shared_data_dir
 
-REPO = Path(__file__).resolve().parents[1]
-DATA = REPO / ".." / "shared" / "data"
+DATA = shared_data_dir()
 
 
 def psnr(pred: torch.Tensor, ref: torch.Tensor) -> float:

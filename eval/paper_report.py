@@ -34,6 +34,7 @@ from btfcompress.spectrum import (  # noqa: E402
     legendre_correlations,
     loglog_slope,
 )
+from eval.paths import shared_data_dir  # noqa: E402
 
 REAL = {
     "loewenkopf": "loewenkopf_rti",
@@ -54,9 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("-o", "--output", required=True)
     ap.add_argument("--grooves", type=int, default=300)
     ap.add_argument("--points", type=int, default=40)
-    ap.add_argument(
-        "--data", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
-    )
+    ap.add_argument("--data", default=str(shared_data_dir()))
     args = ap.parse_args(argv)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,9 @@
 ``python -m eval.peer_table [--item DIR] [--json]``
 
 Every fit is directly on the **stored** values (8-bit / 255, i.e. sRGB as
-stored; ``BTF.stored_values()``), to compare with DESIGN.md section 7. PSNR
+stored; ``BTF.stored_values()``), to compare with independent numpy fits made
+while planning (item3: PTM 19.96 / 25.51 dB fitted / held-out, HSH order 2 23.10 /
+27.29, legendre-fourier order 2 25.44 / 28.22, order 3 + constant 29.14 / 30.20). PSNR
 (peak 1) over all pixels, channels and the lights named: "fitted" fits and
 evaluates all lights; "held-out" fits the lights with ``index % 5 != 2``
 (``BTF.split_lights()``) and evaluates the others; the last column is that

@@ -375,7 +375,8 @@ def test_real_capture(shared_data, tmp_path):
     report = codec.encode(
         source, tmp_path / "lk.btfc", basis="legendre-fourier", order=2, quant="u8", quiet=True
     )
-    # DESIGN.md section 7: plain least squares, order 2, fitted lights, 26.51 dB (float)
+    # plain float64 least squares, order 2, all lights, unquantised: 26.51 dB on the
+    # stored scale (a numpy fit made independently while planning); u8 costs a little
     assert 25.5 < report["psnr_db"] < 26.7
     assert report["ratio"] > 8
     decoded = codec.decode(tmp_path / "lk.btfc")

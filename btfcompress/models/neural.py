@@ -1,6 +1,7 @@
 """The learned ("neural") light model: a per-texel latent code and a small decoder.
 
-NeuralRTI-style, but started from what PCA already knows (DESIGN.md section 7).
+NeuralRTI-style (Dulecha et al., CGI 2020), but started from what PCA already knows:
+on RealRTI item3 a joint-RGB PCA with 9 latents fits 34.9 dB (28.4 dB held out).
 For latent ``z`` (k values) and light direction ``l`` the decoder computes, per
 channel ``c``,
 
