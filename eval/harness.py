@@ -66,8 +66,12 @@ import torch
 from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
+from btfcompress.protocol import HELDOUT_EVERY, HELDOUT_OFFSET
 
 from .paths import REPO, shared_data_dir
+
+#: The default held-out split (:func:`btfcompress.protocol.heldout_indices`).
+DEFAULT_HOLDOUT = {"every": HELDOUT_EVERY, "offset": HELDOUT_OFFSET}
 
 __all__ = [
     "ROW_FIELDS",
@@ -484,7 +488,7 @@ def default_sweep(
         "configs": configs,
         "quant": ["u8"],
         "color": ["rgb"],
-        "holdout": {"every": 5, "offset": 2},
+        "holdout": dict(DEFAULT_HOLDOUT),
         "repeats": 3,
         "encode_repeats": 1,
         "ssim_max_lights": 12,
@@ -516,7 +520,7 @@ def quick_sweep(*, datasets: list[dict[str, Any]] | None = None) -> dict[str, An
         ],
         "quant": ["u8"],
         "color": ["rgb"],
-        "holdout": {"every": 5, "offset": 2},
+        "holdout": dict(DEFAULT_HOLDOUT),
         "repeats": 3,
         "encode_repeats": 2,
         "ssim_max_lights": 8,
@@ -775,7 +779,7 @@ def run_sweep(
     start = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     configs = expand_configs(spec)
-    holdout = spec.get("holdout", {"every": 5, "offset": 2})
+    holdout = spec.get("holdout", DEFAULT_HOLDOUT)
     repeats = int(spec.get("repeats", 3))
     encode_repeats = int(spec.get("encode_repeats", 1))
     ssim_max = spec.get("ssim_max_lights", 12)

@@ -7,7 +7,7 @@ loads ``../shared/data/realrti/item3`` with :func:`btfcompress.io.read`, then
 * ``fitted``: trains ``get_model("neural").build(channels=3, num_coeffs=9)`` on all
   72 lights, encodes (u8 latents), decodes, and measures PSNR on the stored
   8-bit/255 sRGB scale over all pixels, lights and channels;
-* ``heldout``: the same trained on the lights with ``index % 5 != 2`` and
+* ``heldout``: the same trained on the fitted lights of the default split (``BTF.split_lights``) and
   decoded at the 14 held-out lights;
 * ``pca_u8``: joint-RGB PCA-9 with u8 latents (per-plane min/max), same measure;
 * ``peer``: the shared NeuralRTI peer decoded by
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from btfcompress.btf import heldout_indices
 from btfcompress.io.neuralrti_peer import load_neuralrti_peer
 from btfcompress.models import get_model
 from btfcompress.models.neural import NeuralModel  # noqa: F401  (registers "neural")
+from btfcompress.protocol import psnr_from_mse
 from eval.paths import shared_data_dir
 
 DATA = shared_data_dir()
@@ -38,7 +38,7 @@ DATA = shared_data_dir()
 
 def psnr(pred: torch.Tensor, ref: torch.Tensor) -> float:
     """PSNR (peak 1) over every element, in float64."""
-    return -10.0 * math.log10(float((pred.double() - ref.double()).square().mean()))
+    return psnr_from_mse(float((pred.double() - ref.double()).square().mean()))
 
 
 def _stored(btf, values_tcl: torch.Tensor) -> torch.Tensor:

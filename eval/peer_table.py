@@ -7,7 +7,8 @@ stored; ``BTF.stored_values()``), to compare with independent numpy fits made
 while planning (item3: PTM 19.96 / 25.51 dB fitted / held-out, HSH order 2 23.10 /
 27.29, legendre-fourier order 2 25.44 / 28.22, order 3 + constant 29.14 / 30.20). PSNR
 (peak 1) over all pixels, channels and the lights named: "fitted" fits and
-evaluates all lights; "held-out" fits the lights with ``index % 5 != 2``
+evaluates all lights; "held-out" fits the lights kept by the default split
+(:func:`btfcompress.protocol.heldout_indices`)
 (``BTF.split_lights()``) and evaluates the others; the last column is that
 same held-out fit evaluated on its own fitting lights. No clipping. Analytic bases
 are per-channel least squares (float64, no ridge); PCA-9 is joint RGB, its
@@ -27,10 +28,10 @@ import time
 import torch
 
 from btfcompress import get_basis
-from btfcompress.btf import heldout_indices
 from btfcompress.models import BasisModel, LightModel
 from btfcompress.models.pca import PCAModel
 from btfcompress.models.ptm_lrgb import PTMLRGBModel
+from btfcompress.protocol import heldout_indices, psnr_from_mse
 
 from .bench_pca import DEFAULT_ITEM, load_rti_stored
 
@@ -63,8 +64,8 @@ ROWS = [
 
 
 def psnr(pred: torch.Tensor, true: torch.Tensor) -> float:
-    mse = float((pred.double() - true.double()).square().mean())
-    return -10 * math.log10(mse) if mse > 0 else math.inf
+    db = psnr_from_mse(float((pred.double() - true.double()).square().mean()))
+    return math.inf if db is None else db
 
 
 def evaluate(
@@ -85,7 +86,8 @@ def evaluate(
         true = values[start : start + 32768][:, :, eval_idx]
         total += float((pred - true.double()).square().sum())
         count += pred.numel()
-    return -10 * math.log10(total / count)
+    db = psnr_from_mse(total / count)
+    return math.inf if db is None else db
 
 
 def run(item: str) -> dict:

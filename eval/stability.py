@@ -30,8 +30,8 @@ import torch
 from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
-from btfcompress.protocol import HELDOUT_EVERY, HELDOUT_OFFSET
 
+from .harness import DEFAULT_HOLDOUT
 from .plotting import pyplot
 
 __all__ = ["add_to_document", "figures", "run_stability", "stability_for"]
@@ -277,10 +277,6 @@ def few_lights(btf, fit_t, held_t, fit_dirs, held_dirs, counts=(12, 16, 24, 36, 
                 }
             )
     return rows
-
-
-#: The default held-out split (:func:`btfcompress.protocol.heldout_indices`).
-DEFAULT_HOLDOUT = {"every": HELDOUT_EVERY, "offset": HELDOUT_OFFSET}
 
 
 def stability_for(

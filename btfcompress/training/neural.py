@@ -22,6 +22,7 @@ from ..atomic import atomic_file
 from ..errors import BtfError
 from ..models.neural import NeuralDecoder, rbf_width, storage_dtype
 from ..progress import progress
+from ..protocol import psnr_from_mse
 from .config import NeuralTrainConfig, get_config
 from .pca_init import joint_pca
 
@@ -118,7 +119,7 @@ def fit_tables(
 
 
 def _psnr(mse: float) -> float:
-    return -10.0 * math.log10(max(mse, 1e-20))
+    return psnr_from_mse(max(mse, 1e-20))  # capped at 200 dB: the log needs a number
 
 
 def _mse_clipped(
