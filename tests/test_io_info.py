@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -86,18 +85,16 @@ def test_info_btfc_delegates(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1
 
 
-def test_info_shared_sets_fast(shared_data, capsys):
+def test_info_shared_sets(shared_data, capsys):
+    """Every shared capture describes from headers (timing: ``python -m eval.bench info``)."""
     sets = ["loewenkopf_rti", "diligent_cat", "ubo2003_wallpaper_tv000_pv000"] + [
         f"realrti/item{i}" for i in range(1, 9)
     ]
     for name in sets:
-        t = time.perf_counter()
         if name.endswith("item7"):
             with pytest.warns(HorizonWarning):
                 code, out, _ = _info(capsys, shared_data / name, "--json")
         else:
             code, out, _ = _info(capsys, shared_data / name, "--json")
-        elapsed = time.perf_counter() - t
         assert code == 0, name
         assert KEYS <= set(json.loads(out))
-        assert elapsed < 1.0, (name, elapsed)

@@ -233,13 +233,18 @@ def test_errors():
         get_config("nope")
 
 
-def test_configs_frozen():
-    cfg = CONFIGS["default"]
-    assert isinstance(cfg, NeuralTrainConfig)
-    with pytest.raises(AttributeError):
-        cfg.seed = 3  # type: ignore[misc]
+def test_config_options_make_a_new_config():
+    """Options override a named config and leave the shared one as it was."""
+    base = CONFIGS["default"]
+    cfg = get_config("default", seed=base.seed + 3)
+    assert isinstance(cfg, NeuralTrainConfig) and cfg.seed == base.seed + 3
+    assert CONFIGS["default"].seed == base.seed and cfg != base
 
 
-def test_rbf_width_positive():
+def test_rbf_width_against_scipy():
+    """0.75 x the median nearest-neighbour distance, against scipy's k-d tree."""
+    from scipy.spatial import cKDTree
+
     d = directions.fibonacci_hemisphere(30)
-    assert 0.0 < rbf_width(d) < 1.0
+    nearest, _ = cKDTree(d.numpy()).query(d.numpy(), k=2)
+    assert rbf_width(d) == pytest.approx(0.75 * float(torch.tensor(nearest[:, 1]).median()))
