@@ -96,6 +96,9 @@ __all__ = [
 CONTENT_HASH_LIMIT = 8 * 2**20
 #: Above this condition number a row gets a note (the codec itself warns at 1e8).
 NOTE_CONDITION = 1e4
+#: A row gets an "overfits" note when held-out PSNR is this many dB below fitted
+#: (3 dB: twice the held-out MSE).
+OVERFIT_DB = 3.0
 
 _NUM = (int, float)
 _OPT_NUM = (int, float, type(None))
@@ -655,7 +658,7 @@ def evaluate_config(
     if (
         held_m["psnr_db"] is not None
         and fit_m["psnr_db"] is not None
-        and held_m["psnr_db"] < fit_m["psnr_db"] - 3.0
+        and held_m["psnr_db"] < fit_m["psnr_db"] - OVERFIT_DB
     ):
         notes.append(
             f"overfits: held-out PSNR {held_m['psnr_db']:.1f} dB is "

@@ -42,6 +42,10 @@ __all__ = ["add_to_document", "figures", "run_stability", "stability_for"]
 RIDGE = 0.1
 #: Texels sampled per dataset (the fits are float64 over every light: this bounds memory).
 MAX_TEXELS = 3000
+#: A texel is "very dark" when its mean stored value over the held-out lights is below
+#: this (about 13 of 255), "saturated" when some light reaches this (254 of 255).
+DARK_LEVEL = 0.05
+SATURATED_LEVEL = 0.995
 #: The highest order of the order sweep.
 MAX_ORDER = 10
 #: ``--quick``: fewer texels and a lower top order, for a smoke run.
@@ -113,12 +117,13 @@ def order_sweep(btf, fit_t, held_t, fit_dirs, held_dirs, *, max_order: int) -> l
     for name in ("legendre-fourier", "hsh"):
         for ridge in (0.0, RIDGE):
             for order in range(1, max_order + 1):
-                model, diag, refused = _fit(_basis(name, order), fit_dirs, fit_t, ridge)
+                basis = _basis(name, order)
+                model, diag, refused = _fit(basis, fit_dirs, fit_t, ridge)
                 row = {
                     "basis": name,
                     "ridge": ridge,
                     "order": order,
-                    "num_coeffs": (order + 1) ** 2,
+                    "num_coeffs": basis.num_coeffs,
                 }
                 if refused:
                     rows.append(
@@ -207,9 +212,9 @@ def extremes(btf, fit_t, held_t, fit_dirs, held_dirs) -> dict[str, Any]:
     elev = elevation_deg(held_dirs)
     kw = {"color_space": btf.color_space, "bit_depth": btf.bit_depth}
     stored = to_stored_scale(_linear(btf, held_t), **kw)
-    dark = stored.mean(dim=(1, 2)) < 0.05
+    dark = stored.mean(dim=(1, 2)) < DARK_LEVEL
     every = _linear(btf, torch.cat([fit_t, held_t], -1))
-    sat = (to_stored_scale(every, **kw) >= 0.995).any(-1).any(-1)
+    sat = (to_stored_scale(every, **kw) >= SATURATED_LEVEL).any(-1).any(-1)
     phis = torch.linspace(-math.pi, math.pi, 17, dtype=torch.float64)[:-1]
     pole = angles_to_dirs(torch.full_like(phis, 1e-7), phis)
     graze = angles_to_dirs(torch.full_like(phis, math.pi / 2), phis)
@@ -512,7 +517,7 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
         "constant is exactly 0 there), next to the data's mean at the lowest held-out light. "
         "Pole spread: max over texels of max - min of the decoded value over 16 azimuths at "
         "theta = 1e-7 rad (a continuous basis gives ~0). Dark: mean stored value < 0.05; "
-        "saturated: some light reaches >= 0.995."
+        f"saturated: some light reaches >= {SATURATED_LEVEL}."
     )
     rows = []
     for name, s in stab["datasets"].items():

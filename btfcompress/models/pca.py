@@ -56,6 +56,7 @@ from typing import Any
 import torch
 
 from ..bases.base import basis_from_config, check_dirs
+from ..bases.legendre_fourier import LegendreFourier
 from ..directions import unit
 from ..errors import BtfError
 from ..fit import FitOperator, check_finite
@@ -67,6 +68,9 @@ __all__ = ["PCAModel", "kmeans", "pca_fit"]
 
 #: Rows per float64 chunk of the Gram accumulation.
 CHUNK_ROWS = 32768
+
+#: The highest order of the automatic extension basis.
+MAX_EXTENSION_ORDER = 8
 
 #: Two directions closer than this are the same light.
 MATCH_TOL = 1e-9
@@ -200,7 +204,12 @@ def auto_extension(num_lights: int) -> dict[str, Any]:
     {'name': 'legendre-fourier', 'order': 4, 'constant': True, 'even': False}
     """
     order = 0
-    while order < 8 and (order + 2) ** 2 + 1 <= num_lights / 2:
+    # the next order's basis (with the constant) must have at most half as many functions
+    # as there are lights
+    while (
+        order < MAX_EXTENSION_ORDER
+        and LegendreFourier(order + 1, constant=True).num_coeffs <= num_lights / 2
+    ):
         order += 1
     return {"name": "legendre-fourier", "order": order, "constant": True, "even": False}
 
