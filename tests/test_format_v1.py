@@ -64,3 +64,25 @@ def test_describe_reads_headers_only(monkeypatch):
     assert d["model"]["counts"] == [9, 4, 4] and d["color"] == "ycbcr"
     assert d["tiles"]["count"] == 1 and d["quant"] == "u8"
     assert sum(d["bytes_by_part"].values()) == size
+
+
+def test_header_round_trip_and_versions():
+    """FileHeader reads the v1 header and writes it back key for key, in file order."""
+    from btfcompress.codec import FileHeader
+    from btfcompress.container import ContainerReader
+    from btfcompress.errors import BtfError
+
+    meta = ContainerReader(FIXTURE).meta
+    header = FileHeader.from_json(meta)
+    assert header.version == 1 and "header_version" not in meta
+    assert header.to_json() == meta and list(header.to_json()) == list(meta)
+    with pytest.raises(BtfError, match="header version 2 needs a newer btfcompress"):
+        FileHeader.from_json({**meta, "header_version": 2})
+    with pytest.raises(BtfError, match="incomplete .btfc header"):
+        FileHeader.from_json({k: v for k, v in meta.items() if k != "quant"})
+    bad_tiles = {**meta, "tiles": [[0, 99]]}
+    with pytest.raises(BtfError, match=r"tile rows \[0, 99\) outside the image"):
+        FileHeader.from_json(bad_tiles)
+    groups = {**meta, "coefficients": {"per_channel": None, "texel_groups": {"map": "g"}}}
+    with pytest.raises(BtfError, match="texel-group"):
+        FileHeader.from_json(groups)
