@@ -757,6 +757,31 @@ def environment_metadata() -> dict[str, Any]:
 # --------------------------------------------------------------------------- sweep
 
 
+def _sweep_one(fitted, held, cfg, tmp, dataset, keep, repeats, encode_repeats, ssim_max):
+    """``(row, None)`` for one configuration on one dataset, or ``(None, skipped entry)``."""
+    name = label(cfg)
+    if cfg["color"] != "rgb" and fitted.channels != 3:
+        reason = f"colour {cfg['color']} needs 3 channels, the data has {fitted.channels}"
+        return None, {"dataset": dataset, "config": name, "reason": reason}
+    try:
+        row = evaluate_config(
+            fitted,
+            held,
+            cfg,
+            tmp,
+            dataset=dataset,
+            repeats=repeats,
+            encode_repeats=encode_repeats,
+            ssim_max_lights=ssim_max,
+            keep=keep,
+        )
+    except BtfError as exc:
+        return None, {"dataset": dataset, "config": name, "reason": str(exc).splitlines()[0]}
+    if keep is not None:
+        row["file"] = str(keep)
+    return row, None
+
+
 def run_sweep(
     spec: dict[str, Any],
     *,
@@ -812,40 +837,11 @@ def run_sweep(
                 fitted, held = btf, None
             t_ds = time.perf_counter()
             for i, cfg in enumerate(progress(configs, desc=dspec.name, quiet=quiet)):
-                name = label(cfg)
-                if cfg["color"] != "rgb" and btf.channels != 3:
-                    skipped.append(
-                        {
-                            "dataset": dspec.name,
-                            "config": name,
-                            "reason": f"colour {cfg['color']} needs 3 channels, "
-                            f"the data has {btf.channels}",
-                        }
-                    )
-                    continue
-                keep = None
-                if keep_dir is not None:
-                    keep = Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc"
-                try:
-                    row = evaluate_config(
-                        fitted,
-                        held,
-                        cfg,
-                        tmp,
-                        dataset=dspec.name,
-                        repeats=repeats,
-                        encode_repeats=encode_repeats,
-                        ssim_max_lights=ssim_max,
-                        keep=keep,
-                    )
-                except BtfError as exc:
-                    skipped.append(
-                        {"dataset": dspec.name, "config": name, "reason": str(exc).splitlines()[0]}
-                    )
-                    continue
-                if keep is not None:
-                    row["file"] = str(keep)
-                results.append(row)
+                keep = None if keep_dir is None else Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc"
+                row, skip = _sweep_one(
+                    fitted, held, cfg, tmp, dspec.name, keep, repeats, encode_repeats, ssim_max
+                )
+                (results if row is not None else skipped).append(row if row is not None else skip)
             datasets_meta.append(
                 {
                     "name": dspec.name,
