@@ -66,7 +66,7 @@ import torch
 from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
-from btfcompress.protocol import HELDOUT_EVERY, HELDOUT_OFFSET
+from btfcompress.protocol import HELDOUT_EVERY, HELDOUT_OFFSET, psnr_from_mse
 
 from .paths import REPO, shared_data_dir
 
@@ -602,6 +602,41 @@ def _median_spread(times: list[float]) -> tuple[float, float]:
     return float(statistics.median(times)), float(max(times) - min(times))
 
 
+def _note_warnings(notes: list[str], caught) -> None:
+    """One note per distinct warning the encoder raised."""
+    for w in caught:
+        msg = str(w.message).splitlines()[0]
+        tag = "ill-conditioned" if issubclass(w.category, IllConditionedWarning) else "warning"
+        if f"{tag}: {msg}" not in notes:
+            notes.append(f"{tag}: {msg}")
+
+
+def _conditioning(model, dirs, notes: list[str]) -> tuple[float | None, int | None]:
+    """``(condition number, rank)`` of the worst channel's fit (None if not a fit); a note
+    above :data:`NOTE_CONDITION`."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IllConditionedWarning)  # noted below instead
+        diags = model.diagnostics(dirs)
+    if not diags:
+        return None, None
+    worst = max(diags, key=lambda d: d.condition_number)
+    cond = worst.condition_number if math.isfinite(worst.condition_number) else None
+    if cond is None or cond > NOTE_CONDITION:
+        shown = "inf" if cond is None else f"{cond:.3g}"
+        notes.append(
+            f"ill-conditioned: condition number {shown} (rank {worst.rank} of "
+            f"{worst.num_coeffs}) over {worst.num_lights} lights"
+        )
+    return cond, worst.rank
+
+
+def _note_overfit(notes: list[str], fitted_db: float | None, held_db: float | None) -> None:
+    if held_db is not None and fitted_db is not None and held_db < fitted_db - OVERFIT_DB:
+        notes.append(
+            f"overfits: held-out PSNR {held_db:.1f} dB is {fitted_db - held_db:.1f} dB below fitted"
+        )
+
+
 def evaluate_config(
     fitted: BTF,
     held: BTF | None,
@@ -620,11 +655,7 @@ def evaluate_config(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         report, enc_times = _timed(lambda: encode_file(fitted, path, cfg), encode_repeats)
-    for w in caught:
-        msg = str(w.message).splitlines()[0]
-        tag = "ill-conditioned" if issubclass(w.category, IllConditionedWarning) else "warning"
-        if f"{tag}: {msg}" not in notes:
-            notes.append(f"{tag}: {msg}")
+    _note_warnings(notes, caught)
 
     def decode_fitted():
         return open_file(path).decode(fitted.light_dirs)
@@ -638,32 +669,9 @@ def evaluate_config(
         held_values = stack.decode(held.light_dirs).values
         held_m = measure(held, held_values, ssim_max_lights=ssim_max_lights)
         n_fit, n_held = fitted.num_lights, held.num_lights
-        from btfcompress.metrics import psnr_from_mse
-
         all_psnr = psnr_from_mse((fit_m["mse"] * n_fit + held_m["mse"] * n_held) / (n_fit + n_held))
-    cond, rank = None, None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", IllConditionedWarning)  # noted below instead
-        diags = stack.model.diagnostics(fitted.light_dirs)
-    if diags:
-        worst = max(diags, key=lambda d: d.condition_number)
-        cond = worst.condition_number if math.isfinite(worst.condition_number) else None
-        rank = worst.rank
-        if cond is None or cond > NOTE_CONDITION:
-            shown = "inf" if cond is None else f"{cond:.3g}"
-            notes.append(
-                f"ill-conditioned: condition number {shown} (rank {worst.rank} of "
-                f"{worst.num_coeffs}) over {worst.num_lights} lights"
-            )
-    if (
-        held_m["psnr_db"] is not None
-        and fit_m["psnr_db"] is not None
-        and held_m["psnr_db"] < fit_m["psnr_db"] - OVERFIT_DB
-    ):
-        notes.append(
-            f"overfits: held-out PSNR {held_m['psnr_db']:.1f} dB is "
-            f"{fit_m['psnr_db'] - held_m['psnr_db']:.1f} dB below fitted"
-        )
+    cond, rank = _conditioning(stack.model, fitted.light_dirs, notes)
+    _note_overfit(notes, fit_m["psnr_db"], held_m["psnr_db"])
     enc_med, enc_spread = _median_spread(enc_times)
     dec_med, dec_spread = _median_spread(dec_times)
     texels = fitted.height * fitted.width
