@@ -66,11 +66,19 @@ import torch
 from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
+from btfcompress.protocol import HELDOUT_EVERY, HELDOUT_OFFSET, psnr_from_mse
+
+from .paths import REPO, shared_data_dir
+
+#: The default held-out split (:func:`btfcompress.protocol.heldout_indices`).
+DEFAULT_HOLDOUT = {"every": HELDOUT_EVERY, "offset": HELDOUT_OFFSET}
 
 __all__ = [
     "ROW_FIELDS",
     "DatasetSpec",
     "config_label",
+    "label",
+    "row_config",
     "dataset_identity",
     "default_sweep",
     "encode_file",
@@ -84,11 +92,13 @@ __all__ = [
     "write_results",
 ]
 
-REPO = Path(__file__).resolve().parent.parent
 #: Hash the file contents when a dataset's files total at most this many bytes.
 CONTENT_HASH_LIMIT = 8 * 2**20
 #: Above this condition number a row gets a note (the codec itself warns at 1e8).
 NOTE_CONDITION = 1e4
+#: A row gets an "overfits" note when held-out PSNR is this many dB below fitted
+#: (3 dB: twice the held-out MSE).
+OVERFIT_DB = 3.0
 
 _NUM = (int, float)
 _OPT_NUM = (int, float, type(None))
@@ -97,6 +107,7 @@ ROW_FIELDS: dict[str, tuple[type, ...]] = {
     "dataset": (str,),
     "basis": (str,),
     "label": (str,),
+    "config": (dict,),
     "order": (int, type(None)),
     "coeffs": (int, type(None)),
     "basis_options": (dict,),
@@ -138,11 +149,6 @@ ROW_FIELDS: dict[str, tuple[type, ...]] = {
 
 
 # --------------------------------------------------------------------------- datasets
-
-
-def shared_data_dir() -> Path:
-    """``../shared/data`` relative to the repository root (may not exist)."""
-    return (REPO.parent / "shared" / "data").resolve()
 
 
 @dataclass
@@ -205,31 +211,19 @@ class DatasetSpec:
 
 
 def _simulate(kind: str, cache_dir: Path) -> Path | BTF:
-    """A simulated texture: ``btfcompress simulate KIND`` if available, else the V-grooves."""
-    if kind != "vgroove":
-        out = cache_dir / f"sim-{kind}.btfd"
-        if out.exists():
-            return out
-        cmd = [
-            str(REPO / ".venv" / "bin" / "btfcompress"),
-            "simulate",
-            kind,
-            "-o",
-            str(out),
-            "--quiet",
-        ]
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            raise BtfError(f"simulate {kind}: could not run btfcompress simulate ({exc})") from None
-        if proc.returncode != 0 or not out.exists():
-            msg = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-            raise BtfError(f"simulate {kind}: btfcompress simulate failed: {msg}")
-        return out
+    """A simulated texture (what ``btfcompress simulate KIND`` writes), else the V-grooves."""
     from btfcompress.directions import fibonacci_hemisphere
     from btfcompress.simulate.ensemble import vgroove_btf
 
-    return vgroove_btf(fibonacci_hemisphere(120), grooves=96, points=48, seed=0)
+    if kind == "vgroove":
+        return vgroove_btf(fibonacci_hemisphere(120), grooves=96, points=48, seed=0)
+    from btfcompress.io import write_native
+    from btfcompress.simulate import simulate
+
+    out = cache_dir / f"sim-{kind}.btfd"
+    if not out.exists():
+        write_native(simulate(kind, quiet=True), out)
+    return out
 
 
 def _file_listing(path: Path) -> list[Path]:
@@ -366,6 +360,47 @@ def config_label(
     return " ".join([basis, size, *extra, *tail])
 
 
+#: The keys of an expanded configuration (:func:`expand_configs`), in order.
+CONFIG_KEYS = (
+    "basis",
+    "order",
+    "coeffs",
+    "chroma_coeffs",
+    "options",
+    "quant",
+    "color",
+    "ridge",
+    "domain",
+)
+
+
+def label(cfg: dict[str, Any]) -> str:
+    """The one label of an expanded configuration (every field that differs from the default)."""
+    return config_label(
+        cfg["basis"],
+        order=cfg["order"],
+        coeffs=cfg["coeffs"],
+        options=cfg["options"],
+        quant=cfg["quant"],
+        color=cfg["color"],
+        chroma_coeffs=cfg.get("chroma_coeffs"),
+        domain=cfg.get("domain", "stored"),
+    )
+
+
+def row_config(row: dict[str, Any]) -> dict[str, Any]:
+    """The expanded configuration a result row was measured with (its ``config`` field).
+
+    Rows written before rows carried ``config`` are rebuilt from their fields.
+    """
+    if "config" in row:
+        return dict(row["config"])
+    cfg = {k: row.get(k) for k in CONFIG_KEYS if k != "options"}
+    cfg["options"] = dict(row.get("basis_options", {}))
+    cfg["domain"] = row.get("domain", "stored")
+    return {k: cfg[k] for k in CONFIG_KEYS}
+
+
 def expand_configs(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """Every (basis, size, options, quant, colour) combination of a sweep, deduplicated."""
     seen, out = set(), []
@@ -427,7 +462,7 @@ SIMULATED = ["vgroove", "gravel", "moss", "sponge", "flat"]
 def default_sweep(
     *, datasets: list[dict[str, Any]] | None = None, crop: int | None = 128, neural: bool = False
 ) -> dict[str, Any]:
-    """The full sweep: DESIGN.md's bases at every size, quant and colour on a few.
+    """The full sweep: every basis of the peer table at every size, quant and colour on a few.
 
     Bases: legendre-fourier orders 1..6 with and without constant, hsh 1..5,
     sh 1..4, ptm, pca 4..16 components, all u8 RGB; u8/f16 x rgb/ycbcr for
@@ -456,7 +491,7 @@ def default_sweep(
         "configs": configs,
         "quant": ["u8"],
         "color": ["rgb"],
-        "holdout": {"every": 5, "offset": 2},
+        "holdout": dict(DEFAULT_HOLDOUT),
         "repeats": 3,
         "encode_repeats": 1,
         "ssim_max_lights": 12,
@@ -488,7 +523,7 @@ def quick_sweep(*, datasets: list[dict[str, Any]] | None = None) -> dict[str, An
         ],
         "quant": ["u8"],
         "color": ["rgb"],
-        "holdout": {"every": 5, "offset": 2},
+        "holdout": dict(DEFAULT_HOLDOUT),
         "repeats": 3,
         "encode_repeats": 2,
         "ssim_max_lights": 8,
@@ -567,6 +602,41 @@ def _median_spread(times: list[float]) -> tuple[float, float]:
     return float(statistics.median(times)), float(max(times) - min(times))
 
 
+def _note_warnings(notes: list[str], caught) -> None:
+    """One note per distinct warning the encoder raised."""
+    for w in caught:
+        msg = str(w.message).splitlines()[0]
+        tag = "ill-conditioned" if issubclass(w.category, IllConditionedWarning) else "warning"
+        if f"{tag}: {msg}" not in notes:
+            notes.append(f"{tag}: {msg}")
+
+
+def _conditioning(model, dirs, notes: list[str]) -> tuple[float | None, int | None]:
+    """``(condition number, rank)`` of the worst channel's fit (None if not a fit); a note
+    above :data:`NOTE_CONDITION`."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IllConditionedWarning)  # noted below instead
+        diags = model.diagnostics(dirs)
+    if not diags:
+        return None, None
+    worst = max(diags, key=lambda d: d.condition_number)
+    cond = worst.condition_number if math.isfinite(worst.condition_number) else None
+    if cond is None or cond > NOTE_CONDITION:
+        shown = "inf" if cond is None else f"{cond:.3g}"
+        notes.append(
+            f"ill-conditioned: condition number {shown} (rank {worst.rank} of "
+            f"{worst.num_coeffs}) over {worst.num_lights} lights"
+        )
+    return cond, worst.rank
+
+
+def _note_overfit(notes: list[str], fitted_db: float | None, held_db: float | None) -> None:
+    if held_db is not None and fitted_db is not None and held_db < fitted_db - OVERFIT_DB:
+        notes.append(
+            f"overfits: held-out PSNR {held_db:.1f} dB is {fitted_db - held_db:.1f} dB below fitted"
+        )
+
+
 def evaluate_config(
     fitted: BTF,
     held: BTF | None,
@@ -580,18 +650,12 @@ def evaluate_config(
     keep: str | Path | None = None,
 ) -> dict[str, Any]:
     """One result row: encode ``fitted``, decode at its lights and at ``held``'s."""
-    from btfcompress.lightmodel import BasisModel
-
     path = Path(keep) if keep is not None else workdir / "sweep.btfc"
     notes: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         report, enc_times = _timed(lambda: encode_file(fitted, path, cfg), encode_repeats)
-    for w in caught:
-        msg = str(w.message).splitlines()[0]
-        tag = "ill-conditioned" if issubclass(w.category, IllConditionedWarning) else "warning"
-        if f"{tag}: {msg}" not in notes:
-            notes.append(f"{tag}: {msg}")
+    _note_warnings(notes, caught)
 
     def decode_fitted():
         return open_file(path).decode(fitted.light_dirs)
@@ -605,32 +669,9 @@ def evaluate_config(
         held_values = stack.decode(held.light_dirs).values
         held_m = measure(held, held_values, ssim_max_lights=ssim_max_lights)
         n_fit, n_held = fitted.num_lights, held.num_lights
-        from btfcompress.metrics import psnr_from_mse
-
         all_psnr = psnr_from_mse((fit_m["mse"] * n_fit + held_m["mse"] * n_held) / (n_fit + n_held))
-    cond, rank = None, None
-    if isinstance(stack.model, BasisModel):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", IllConditionedWarning)  # noted below instead
-            diags = stack.model.diagnostics(fitted.light_dirs)
-        worst = max(diags, key=lambda d: d.condition_number)
-        cond = worst.condition_number if math.isfinite(worst.condition_number) else None
-        rank = worst.rank
-        if cond is None or cond > NOTE_CONDITION:
-            shown = "inf" if cond is None else f"{cond:.3g}"
-            notes.append(
-                f"ill-conditioned: condition number {shown} (rank {worst.rank} of "
-                f"{worst.num_coeffs}) over {worst.num_lights} lights"
-            )
-    if (
-        held_m["psnr_db"] is not None
-        and fit_m["psnr_db"] is not None
-        and held_m["psnr_db"] < fit_m["psnr_db"] - 3.0
-    ):
-        notes.append(
-            f"overfits: held-out PSNR {held_m['psnr_db']:.1f} dB is "
-            f"{fit_m['psnr_db'] - held_m['psnr_db']:.1f} dB below fitted"
-        )
+    cond, rank = _conditioning(stack.model, fitted.light_dirs, notes)
+    _note_overfit(notes, fit_m["psnr_db"], held_m["psnr_db"])
     enc_med, enc_spread = _median_spread(enc_times)
     dec_med, dec_spread = _median_spread(dec_times)
     texels = fitted.height * fitted.width
@@ -638,16 +679,8 @@ def evaluate_config(
     return {
         "dataset": dataset,
         "basis": cfg["basis"],
-        "label": config_label(
-            cfg["basis"],
-            order=cfg["order"],
-            coeffs=cfg["coeffs"],
-            options=cfg["options"],
-            quant=cfg["quant"],
-            color=cfg["color"],
-            chroma_coeffs=cfg.get("chroma_coeffs"),
-            domain=cfg["domain"],
-        ),
+        "label": label(cfg),
+        "config": {k: cfg.get(k) for k in CONFIG_KEYS},
         "order": cfg["order"],
         "coeffs": cfg["coeffs"],
         "basis_options": dict(cfg["options"]),
@@ -732,6 +765,31 @@ def environment_metadata() -> dict[str, Any]:
 # --------------------------------------------------------------------------- sweep
 
 
+def _sweep_one(fitted, held, cfg, tmp, dataset, keep, repeats, encode_repeats, ssim_max):
+    """``(row, None)`` for one configuration on one dataset, or ``(None, skipped entry)``."""
+    name = label(cfg)
+    if cfg["color"] != "rgb" and fitted.channels != 3:
+        reason = f"colour {cfg['color']} needs 3 channels, the data has {fitted.channels}"
+        return None, {"dataset": dataset, "config": name, "reason": reason}
+    try:
+        row = evaluate_config(
+            fitted,
+            held,
+            cfg,
+            tmp,
+            dataset=dataset,
+            repeats=repeats,
+            encode_repeats=encode_repeats,
+            ssim_max_lights=ssim_max,
+            keep=keep,
+        )
+    except BtfError as exc:
+        return None, {"dataset": dataset, "config": name, "reason": str(exc).splitlines()[0]}
+    if keep is not None:
+        row["file"] = str(keep)
+    return row, None
+
+
 def run_sweep(
     spec: dict[str, Any],
     *,
@@ -757,7 +815,7 @@ def run_sweep(
     start = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     configs = expand_configs(spec)
-    holdout = spec.get("holdout", {"every": 5, "offset": 2})
+    holdout = spec.get("holdout", DEFAULT_HOLDOUT)
     repeats = int(spec.get("repeats", 3))
     encode_repeats = int(spec.get("encode_repeats", 1))
     ssim_max = spec.get("ssim_max_lights", 12)
@@ -787,48 +845,11 @@ def run_sweep(
                 fitted, held = btf, None
             t_ds = time.perf_counter()
             for i, cfg in enumerate(progress(configs, desc=dspec.name, quiet=quiet)):
-                label = config_label(
-                    cfg["basis"],
-                    order=cfg["order"],
-                    coeffs=cfg["coeffs"],
-                    options=cfg["options"],
-                    quant=cfg["quant"],
-                    color=cfg["color"],
-                    chroma_coeffs=cfg.get("chroma_coeffs"),
+                keep = None if keep_dir is None else Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc"
+                row, skip = _sweep_one(
+                    fitted, held, cfg, tmp, dspec.name, keep, repeats, encode_repeats, ssim_max
                 )
-                if cfg["color"] != "rgb" and btf.channels != 3:
-                    skipped.append(
-                        {
-                            "dataset": dspec.name,
-                            "config": label,
-                            "reason": f"colour {cfg['color']} needs 3 channels, "
-                            f"the data has {btf.channels}",
-                        }
-                    )
-                    continue
-                keep = None
-                if keep_dir is not None:
-                    keep = Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc"
-                try:
-                    row = evaluate_config(
-                        fitted,
-                        held,
-                        cfg,
-                        tmp,
-                        dataset=dspec.name,
-                        repeats=repeats,
-                        encode_repeats=encode_repeats,
-                        ssim_max_lights=ssim_max,
-                        keep=keep,
-                    )
-                except BtfError as exc:
-                    skipped.append(
-                        {"dataset": dspec.name, "config": label, "reason": str(exc).splitlines()[0]}
-                    )
-                    continue
-                if keep is not None:
-                    row["file"] = str(keep)
-                results.append(row)
+                (results if row is not None else skipped).append(row if row is not None else skip)
             datasets_meta.append(
                 {
                     "name": dspec.name,
