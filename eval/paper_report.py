@@ -2,6 +2,12 @@
 
 Writes PNGs and ``report.md`` (numbers inline). Sections whose real-capture
 reader is not registered yet are skipped with a visible note.
+
+The eigenmode figures and their table weight each light by its solid angle
+(:func:`btfcompress.spectrum.light_weights`), in the SVD and in the correlation
+with ``P_{2m+1}``. The paper does not state a weighting, so the report also
+gives the theta factors' correlations and nodes with every light weighted
+equally (:func:`weighting_comparison`).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from btfcompress.spectrum import (  # noqa: E402
     energy_fractions,
     legendre_correlations,
     loglog_slope,
+    paper_grid_shape,
 )
 from eval.paths import shared_data_dir  # noqa: E402
 
@@ -43,6 +50,13 @@ REAL = {
     "diligent cat": "diligent_cat",
 }
 
+#: The two light weightings compared; the figures use the first.
+WEIGHTINGS = ("solid-angle", "uniform")
+
+#: Singular vectors computed for the uniform-weight comparison (enough for the
+#: first nine modes and the groups of close singular values around them).
+COMPARISON_TOP = 32
+
 
 def _save(fig, path: Path) -> None:
     with atomic_file(path) as tmp:
@@ -50,23 +64,78 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+def theta_nodes(theta_factor, theta) -> list[float]:
+    """Where a theta factor changes sign, in degrees (linear between grid rows).
+
+    >>> th = torch.deg2rad(torch.tensor([10.0, 30.0, 50.0, 70.0], dtype=torch.float64))
+    >>> theta_nodes(torch.tensor([1.0, 1.0, -1.0, -3.0]), th)
+    [40.0]
+    """
+    th = np.degrees(np.asarray(theta, dtype=np.float64))
+    u = np.asarray(theta_factor, dtype=np.float64)
+    order = np.argsort(th)
+    th, u = th[order], u[order]
+    cross = np.nonzero(np.sign(u[:-1]) * np.sign(u[1:]) < 0)[0]
+    return [float(th[i] + (th[i + 1] - th[i]) * u[i] / (u[i] - u[i + 1])) for i in cross]
+
+
+def legendre_nodes(degree: int) -> list[float]:
+    """Zeros of ``P_degree(cos theta)`` for ``0 < theta < 90`` degrees.
+
+    >>> [round(x, 2) for x in legendre_nodes(3)]
+    [39.23]
+    """
+    roots = np.polynomial.legendre.legroots([0] * degree + [1])
+    return sorted(float(np.degrees(np.arccos(x))) for x in roots if 1e-12 < x < 1)
+
+
+def weighting_comparison(
+    btf,
+    *,
+    modes: int = 9,
+    grid_shape: tuple[int, int] | None = None,
+    weights: torch.Tensor | None = None,
+    solid=None,
+    method: str = "auto",
+) -> dict[str, list[dict]]:
+    """:func:`~btfcompress.spectrum.legendre_correlations` under both :data:`WEIGHTINGS`.
+
+    ``"solid-angle"`` uses ``weights`` (default: each light's solid angle) or the
+    already computed spectrum ``solid``; ``"uniform"`` weights every light 1, in
+    the SVD and in the correlation. Each row gains ``nodes``: the theta factor's
+    sign changes in degrees (:func:`theta_nodes`).
+    """
+    if solid is None:
+        solid = compute_spectrum(btf, top=COMPARISON_TOP, method=method, weights=weights)
+    ones = torch.ones(btf.num_lights, dtype=torch.float64)
+    uniform = compute_spectrum(btf, top=COMPARISON_TOP, method=method, weights=ones)
+    theta, _ = dirs_to_angles(btf.light_dirs)
+    shape = grid_shape or paper_grid_shape(btf.light_dirs)
+    theta_rows = theta.reshape(shape)[:, 0]
+    out = {}
+    for name, spec in zip(WEIGHTINGS, (solid, uniform)):
+        rows = legendre_correlations(spec, modes=modes, grid_shape=grid_shape)
+        for r in rows:
+            r["nodes"] = theta_nodes(r["theta_factor"], theta_rows)
+        out[name] = rows
+    return out
+
+
+def mode_row(rows: list[dict], m: int, n: int) -> dict | None:
+    """The first row labelled ``(m, n)``, or None."""
+    return next((r for r in rows if (r["m"], r["n"]) == (m, n)), None)
+
+
+def _parse_args(argv):
     ap = argparse.ArgumentParser(prog="python -m eval.paper_report")
     ap.add_argument("-o", "--output", required=True)
     ap.add_argument("--grooves", type=int, default=300)
     ap.add_argument("--points", type=int, default=40)
     ap.add_argument("--data", default=str(shared_data_dir()))
-    args = ap.parse_args(argv)
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    md = [
-        "# Paper reproduction: A Fourier Theory for Cast Shadows",
-        "",
-        f"Regenerate: `.venv/bin/python -m eval.paper_report -o {out}`",
-        "",
-    ]
+    return ap.parse_args(argv)
 
-    # Fig. 5
+
+def _fig5_section(out: Path) -> list[str]:
     k = np.arange(1, 64)
     h, c = np.abs(heaviside_coefficients(k)), np.abs(clamped_cosine_coefficients(k))
     odd = h > 0
@@ -81,7 +150,7 @@ def main(argv=None) -> int:
     ax[1].set_xlabel("k")
     ax[1].legend()
     _save(fig, out / "fig5_coefficients.png")
-    md += [
+    return [
         "## Fig. 5: Fourier coefficient decay",
         "",
         "![](fig5_coefficients.png)",
@@ -90,7 +159,8 @@ def main(argv=None) -> int:
         "",
     ]
 
-    # 2D singular values
+
+def _svd2d_section(out: Path) -> list[str]:
     span = math.pi / 2 - 0.3
     s2 = step_operator_singular_values(span, samples=1000)[:20]
     n = np.arange(20)
@@ -101,7 +171,7 @@ def main(argv=None) -> int:
     ax.legend()
     _save(fig, out / "svd2d.png")
     err = np.abs(s2[:10] / s2[0] * (2 * n[:10] + 1) - 1).max()
-    md += [
+    return [
         "## 2D singular values",
         "",
         "![](svd2d.png)",
@@ -110,9 +180,8 @@ def main(argv=None) -> int:
         "",
     ]
 
-    # Fig. 7-9
-    b = vgroove_btf(paper_grid(), grooves=args.grooves, points=args.points, seed=0)
-    spec = compute_spectrum(b, top=256, method="lanczos")
+
+def _spectrum3d_section(out: Path, spec, grooves: int, points: int) -> list[str]:
     sig = spec.singular_values.numpy()
     slope = loglog_slope(sig)
     clusters = detect_clusters(sig, max_order=8)
@@ -133,8 +202,8 @@ def main(argv=None) -> int:
     ax[1].set_xlabel("k = sqrt(index)")
     ax[1].legend()
     _save(fig, out / "fig7_spectrum3d.png")
-    md += [
-        f"## Fig. 7: 3D V-groove spectrum ({args.grooves} grooves x {args.points} points, "
+    return [
+        f"## Fig. 7: 3D V-groove spectrum ({grooves} grooves x {points} points, "
         "6,840 paper-grid lights)",
         "",
         "![](fig7_spectrum3d.png)",
@@ -145,8 +214,10 @@ def main(argv=None) -> int:
         f"{clusters['best_group_sizes']} (paper: 1, 3, 5, ...).",
         "",
     ]
-    rows = legendre_correlations(spec, modes=9)
-    theta, phi = dirs_to_angles(paper_grid())
+
+
+def _eigenmode_figures(out: Path, rows: list[dict]) -> None:
+    theta, _ = dirs_to_angles(paper_grid())
     th = theta.reshape(38, 180)[:, 0].numpy()
     fig, ax = plt.subplots(3, 3, figsize=(10, 8))
     fig2, ax2 = plt.subplots(3, 3, figsize=(10, 8))
@@ -171,7 +242,11 @@ def main(argv=None) -> int:
         a2.legend(fontsize=7)
     _save(fig, out / "fig8_eigenmodes.png")
     _save(fig2, out / "fig9_factors.png")
-    md += [
+
+
+def _eigenmode_section(out: Path, rows: list[dict]) -> list[str]:
+    _eigenmode_figures(out, rows)
+    md = [
         "## Figs. 8-9: eigenmodes and their theta factors",
         "",
         "![](fig8_eigenmodes.png)",
@@ -190,18 +265,70 @@ def main(argv=None) -> int:
         f"{r['separability_resolved']:.3f} | {r['correlation']:.3f} |"
         for r in rows
     ]
-    az = azimuthal_spectrum(b)
+    return md
+
+
+def _fmt_nodes(nodes: list[float]) -> str:
+    return ", ".join(f"{x:.1f}" for x in nodes) or "none"
+
+
+def _weighting_section(compared: dict[str, list[dict]]) -> list[str]:
+    labels = list(dict.fromkeys((r["m"], r["n"]) for r in compared[WEIGHTINGS[0]]))
+    md = [
+        "",
+        "### Light weighting: solid-angle (the figures) and uniform",
+        "",
+        "The figures and the table above weight each light by its solid angle, in the "
+        "SVD and in the correlation with P_2m+1. The paper does not state a weighting; "
+        "with every light weighted 1 (in both), the theta factors are:",
+        "",
+        "| (m, n) | P | corr solid-angle | nodes solid-angle (deg) | corr uniform "
+        "| nodes uniform (deg) | nodes of P (deg) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for m, n in labels:
+        cells = []
+        for name in WEIGHTINGS:
+            hits = [r for r in compared[name] if (r["m"], r["n"]) == (m, n)]
+            cells.append(" / ".join(f"{r['correlation']:.3f}" for r in hits) or "-")
+            cells.append(" / ".join(_fmt_nodes(r["nodes"]) for r in hits) or "-")
+        md.append(
+            f"| ({m}, {n}) | P_{2 * m + 1} | {' | '.join(cells)} "
+            f"| {_fmt_nodes(legendre_nodes(2 * m + 1))} |"
+        )
     md += [
+        "",
+        "Modes with n != 0 must vanish at the pole, so their theta factors cannot follow "
+        "P_1 = cos(theta), whatever the weighting.",
+    ]
+    return md
+
+
+def _u1_summary(compared: dict[str, list[dict]]) -> str:
+    parts = []
+    for name in WEIGHTINGS:
+        r = mode_row(compared[name], 1, 0)
+        if r is not None:
+            parts.append(
+                f"{name}: corr {r['correlation']:.3f}, node(s) {_fmt_nodes(r['nodes'])} deg"
+            )
+    return "U_1 vs P_3 (node 39.2 deg): " + "; ".join(parts)
+
+
+def _azimuthal_section(b) -> list[str]:
+    az = azimuthal_spectrum(b)
+    return [
         "",
         "Rotation-averaged (exact +-n degeneracy) spectrum of the same ensemble, "
         "sigma / sigma_1 with (m, n): "
         + ", ".join(f"({a['m']},{a['n']}) {a['sigma'] / az[0]['sigma']:.3f}" for a in az[:12])
         + ". The |n| = 2 pair sits with order 1 and |n| = 4 with order 2, so the groups "
         "are not 2k+1 in this model (see tests/test_spectrum.py).",
+        "",
     ]
-    md.append("")
 
-    # Figs. 6c / 10
+
+def _texture_curves(data: Path) -> tuple[dict, list[str]]:
     from btfcompress.io import read
 
     curves = {}
@@ -214,11 +341,16 @@ def main(argv=None) -> int:
         ).singular_values
     for name, rel in REAL.items():
         try:
-            curves[name] = compute_spectrum(read(Path(args.data) / rel), top=None).singular_values
+            curves[name] = compute_spectrum(read(data / rel), top=None).singular_values
         except Exception as exc:  # a reader not registered yet: a visible skip
             notes.append(f"- {name}: skipped ({str(exc).splitlines()[0]})")
+    return curves, notes
+
+
+def _texture_section(out: Path, data: Path) -> list[str]:
+    curves, notes = _texture_curves(data)
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    md += [
+    md = [
         "## Figs. 6c/10: spectra of textures and captures",
         "",
         "![](fig10_real.png)",
@@ -235,9 +367,32 @@ def main(argv=None) -> int:
     ax.set_ylabel("sigma / sigma_1")
     ax.legend(fontsize=7)
     _save(fig, out / "fig10_real.png")
-    md += [""] + notes + [""]
+    return md + [""] + notes + [""]
+
+
+def main(argv=None) -> int:
+    args = _parse_args(argv)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    md = [
+        "# Paper reproduction: A Fourier Theory for Cast Shadows",
+        "",
+        f"Regenerate: `.venv/bin/python -m eval.paper_report -o {out}`",
+        "",
+    ]
+    md += _fig5_section(out)
+    md += _svd2d_section(out)
+    b = vgroove_btf(paper_grid(), grooves=args.grooves, points=args.points, seed=0)
+    spec = compute_spectrum(b, top=256, method="lanczos")
+    md += _spectrum3d_section(out, spec, args.grooves, args.points)
+    compared = weighting_comparison(b, solid=spec, method="lanczos")
+    md += _eigenmode_section(out, compared[WEIGHTINGS[0]])
+    md += _weighting_section(compared)
+    md += _azimuthal_section(b)
+    md += _texture_section(out, Path(args.data))
     with atomic_file(out / "report.md") as tmp:
         tmp.write_text("\n".join(md) + "\n")
+    print(_u1_summary(compared))
     print(out / "report.md")
     return 0
 
