@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -213,14 +213,25 @@ def train_neural(
         torch.set_num_threads(threads_before)
 
 
-def _train(
-    dirs: torch.Tensor,
-    values: torch.Tensor,
-    k: int,
-    weights_dtype: torch.dtype,
-    cfg: NeuralTrainConfig,
-) -> TrainResult:
-    t_start, cpu_start = time.perf_counter(), time.process_time()
+@dataclass
+class _Run:
+    """The mutable state of one training run (what a checkpoint holds)."""
+
+    decoder: NeuralDecoder
+    latents: torch.nn.Embedding
+    opt: torch.optim.Optimizer
+    opt_latents: torch.optim.Optimizer
+    lo: torch.Tensor
+    hi: torch.Tensor
+    step: int = 0
+    log: list[dict] = field(default_factory=list)
+    resumed_from: int | None = None
+
+
+def _initial_run(
+    dirs: torch.Tensor, values: torch.Tensor, k: int, cfg: NeuralTrainConfig
+) -> tuple[_Run, float]:
+    """Seeded PCA initialisation of decoder and latents, its u8 MSE, the optimisers."""
     torch.manual_seed(cfg.seed)
     num_texels, channels, _ = values.shape
     mean, eigvecs, pca_latents = joint_pca(values, k)
@@ -243,7 +254,6 @@ def _train(
     pca_mse = _mse_clipped(
         decoder, u8_grid(latents.weight.detach(), init_lo, init_hi), dirs, values
     )
-
     dec_params = [p for n, p in decoder.named_parameters() if n != "lin_coeffs"]
     opt = torch.optim.Adam(
         [
@@ -252,69 +262,94 @@ def _train(
         ]
     )
     opt_latents = torch.optim.SparseAdam(list(latents.parameters()), lr=cfg.lr_latents)
-    base_lrs = [cfg.lr, cfg.lr_tables]
-    lo, hi = init_lo.clone(), init_hi.clone()
-    step, log, resumed_from = 0, [], None
-    ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
-    if ckpt_dir is not None:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        path = ckpt_dir / CHECKPOINT
-        if path.exists():
-            ck = torch.load(path, weights_only=False)
-            if ck["identity"] != cfg.identity() or ck["shape"] != list(values.shape):
-                raise BtfError(
-                    f"{path}: checkpoint of another configuration or data; "
-                    f"use another checkpoint_dir or delete it"
-                )
-            decoder.load_state_dict(ck["decoder"])
-            latents.load_state_dict(ck["latents"])
-            opt.load_state_dict(ck["opt"])
-            opt_latents.load_state_dict(ck["opt_latents"])
-            lo, hi, step, log = ck["lo"], ck["hi"], ck["step"], ck["log"]
-            resumed_from = step
+    run = _Run(decoder, latents, opt, opt_latents, init_lo.clone(), init_hi.clone())
+    return run, pca_mse
 
+
+def _resume(run: _Run, ckpt_dir: Path, cfg: NeuralTrainConfig, shape) -> None:
+    """Load ``ckpt_dir``'s checkpoint into ``run`` if there is one (same config and data)."""
+    path = ckpt_dir / CHECKPOINT
+    if not path.exists():
+        return
+    ck = torch.load(path, weights_only=False)
+    if ck["identity"] != cfg.identity() or ck["shape"] != list(shape):
+        raise BtfError(
+            f"{path}: checkpoint of another configuration or data; "
+            f"use another checkpoint_dir or delete it"
+        )
+    run.decoder.load_state_dict(ck["decoder"])
+    run.latents.load_state_dict(ck["latents"])
+    run.opt.load_state_dict(ck["opt"])
+    run.opt_latents.load_state_dict(ck["opt_latents"])
+    run.lo, run.hi, run.step, run.log = ck["lo"], ck["hi"], ck["step"], ck["log"]
+    run.resumed_from = run.step
+
+
+def _enter_final_grid(run: _Run, s: int) -> None:
+    """Phase 3 starts: the final grid spans the learned latents exactly, so the codec's
+    own per-plane min/max quantiser reproduces it."""
+    w = run.latents.weight.detach()
+    run.lo, run.hi = w.min(dim=0).values.clone(), w.max(dim=0).values.clone()
+    with torch.no_grad():
+        run.latents.weight.copy_(u8_grid(w, run.lo, run.hi))
+    run.log.append({"step": s, "event": "final_grid"})
+
+
+def _phase(s: int, cfg: NeuralTrainConfig) -> tuple[int, int, int]:
+    """``(phase, start, length)`` of step ``s``: 0 residual, 1 joint, 2 quantized."""
     r_end = cfg.residual_steps
     j_end = r_end + cfg.joint_steps
+    phase = 0 if s < r_end else (1 if s < j_end else 2)
+    start, length = ((0, r_end), (r_end, cfg.joint_steps), (j_end, cfg.quantized_steps))[phase]
+    return phase, start, length
+
+
+def _optimise_step(
+    run: _Run, cfg: NeuralTrainConfig, s: int, dirs: torch.Tensor, target_all: torch.Tensor
+) -> tuple[int, float]:
+    """One optimiser step at step ``s``; returns its phase and batch loss."""
+    phase, start, length = _phase(s, cfg)
+    factor = _lr_factor(s, start, length)
+    for group, base in zip(run.opt.param_groups, (cfg.lr, cfg.lr_tables)):
+        group["lr"] = base * factor
+    run.opt_latents.param_groups[0]["lr"] = cfg.lr_latents * factor
+    idx = _batch(cfg.seed, s, target_all.shape[0], cfg.batch_texels)
+    z = run.latents(idx)
+    z = _fake_quant(z, run.lo, run.hi) if phase == 1 else z.detach()
+    pred = run.decoder.forward_lights_last(z, dirs)
+    loss = (pred - target_all[idx]).square().mean()
+    run.opt.zero_grad(set_to_none=True)
+    run.opt_latents.zero_grad(set_to_none=True)
+    loss.backward()
+    run.opt.step()
+    if phase == 1:
+        run.opt_latents.step()
+    return phase, float(loss.detach())
+
+
+def _optimise(
+    run: _Run,
+    cfg: NeuralTrainConfig,
+    dirs: torch.Tensor,
+    values: torch.Tensor,
+    ckpt_dir: Path | None,
+    t_start: float,
+) -> None:
+    """The three phases from ``run.step`` to ``cfg.total_steps``, logging and checkpointing."""
+    j_end = cfg.residual_steps + cfg.joint_steps
     total = cfg.total_steps
     target_all = values.permute(0, 2, 1).contiguous()  # (T, L, C): the MLP's layout
     running, count = 0.0, 0
-    bar = progress(range(step, total), desc="training neural", total=total - step, quiet=cfg.quiet)
-    for s in bar:
-        if s == j_end and cfg.quantized_steps and not _is_final_grid(log):
-            # Phase 3 starts: the final grid spans the learned latents exactly, so the
-            # codec's own per-plane min/max quantiser reproduces it.
-            w = latents.weight.detach()
-            lo, hi = w.min(dim=0).values.clone(), w.max(dim=0).values.clone()
-            with torch.no_grad():
-                latents.weight.copy_(u8_grid(w, lo, hi))
-            log.append({"step": s, "event": "final_grid"})
-        phase = 0 if s < r_end else (1 if s < j_end else 2)
-        start, length = ((0, r_end), (r_end, cfg.joint_steps), (j_end, cfg.quantized_steps))[phase]
-        factor = _lr_factor(s, start, length)
-        for group, base in zip(opt.param_groups, base_lrs):
-            group["lr"] = base * factor
-        opt_latents.param_groups[0]["lr"] = cfg.lr_latents * factor
-        idx = _batch(cfg.seed, s, num_texels, cfg.batch_texels)
-        z = latents(idx)
-        if phase == 0:
-            z = z.detach()
-        elif phase == 1:
-            z = _fake_quant(z, lo, hi)
-        else:
-            z = z.detach()
-        pred = decoder.forward_lights_last(z, dirs)
-        loss = (pred - target_all[idx]).square().mean()
-        opt.zero_grad(set_to_none=True)
-        opt_latents.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if phase == 1:
-            opt_latents.step()
-        running += float(loss.detach())
+    steps = range(run.step, total)
+    for s in progress(steps, desc="training neural", total=total - run.step, quiet=cfg.quiet):
+        if s == j_end and cfg.quantized_steps and not _is_final_grid(run.log):
+            _enter_final_grid(run, s)
+        phase, loss = _optimise_step(run, cfg, s, dirs, target_all)
+        running += loss
         count += 1
         done = s + 1
         if done % cfg.log_every == 0 or done == total:
-            log.append(
+            run.log.append(
                 {
                     "step": done,
                     "phase": ("residual", "joint", "quantized")[phase],
@@ -326,30 +361,55 @@ def _train(
             running, count = 0.0, 0
         if ckpt_dir is not None and (done % cfg.checkpoint_every == 0 or done == total):
             _save(
-                ckpt_dir, cfg, values.shape, decoder, latents, opt, opt_latents, lo, hi, done, log
+                ckpt_dir,
+                cfg,
+                values.shape,
+                run.decoder,
+                run.latents,
+                run.opt,
+                run.opt_latents,
+                run.lo,
+                run.hi,
+                done,
+                run.log,
             )
-    if not cfg.quantized_steps or total == 0:
-        w = latents.weight.detach()
-        if not _is_final_grid(log):
-            lo, hi = w.min(dim=0).values.clone(), w.max(dim=0).values.clone()
-    final_latents = u8_grid(latents.weight.detach(), lo, hi)
-    _round_to(decoder, weights_dtype)
-    decoder.eval()
-    mse = _mse_clipped(decoder, final_latents, dirs, values)
-    seconds = time.perf_counter() - t_start
+
+
+def _train(
+    dirs: torch.Tensor,
+    values: torch.Tensor,
+    k: int,
+    weights_dtype: torch.dtype,
+    cfg: NeuralTrainConfig,
+) -> TrainResult:
+    t_start, cpu_start = time.perf_counter(), time.process_time()
+    run, pca_mse = _initial_run(dirs, values, k, cfg)
+    ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
+    if ckpt_dir is not None:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        _resume(run, ckpt_dir, cfg, values.shape)
+    _optimise(run, cfg, dirs, values, ckpt_dir, t_start)
+    total = cfg.total_steps
+    if (not cfg.quantized_steps or total == 0) and not _is_final_grid(run.log):
+        w = run.latents.weight.detach()
+        run.lo, run.hi = w.min(dim=0).values.clone(), w.max(dim=0).values.clone()
+    final_latents = u8_grid(run.latents.weight.detach(), run.lo, run.hi)
+    _round_to(run.decoder, weights_dtype)
+    run.decoder.eval()
+    mse = _mse_clipped(run.decoder, final_latents, dirs, values)
     report = {
-        "train_seconds": seconds,
+        "train_seconds": time.perf_counter() - t_start,
         "train_cpu_seconds": time.process_time() - cpu_start,
         "steps": total,
         "psnr_db": _psnr(mse),
         "pca_psnr_db": _psnr(pca_mse),
-        "resumed_from_step": resumed_from,
+        "resumed_from_step": run.resumed_from,
         "config": cfg.identity(),
     }
     if ckpt_dir is not None:
         with atomic_file(ckpt_dir / "report.json") as tmp:
             tmp.write_text(json.dumps(report, indent=1))
-    return TrainResult(decoder, final_latents, lo, hi, report)
+    return TrainResult(run.decoder, final_latents, run.lo, run.hi, report)
 
 
 def _is_final_grid(log: list[dict]) -> bool:
