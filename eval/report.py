@@ -392,19 +392,7 @@ def dataset_images(
     return out
 
 
-def build_document(
-    doc: dict[str, Any],
-    figures: dict[str, dict[str, str]],
-    stability: dict[str, Any] | None,
-    stability_figs: list[tuple[str, str]],
-    *,
-    command: str,
-    wall_seconds: float,
-) -> Document:
-    meta = doc["metadata"]
-    rows = doc["results"]
-    holdout = meta["configuration"]["holdout"]
-    d = Document("btfcompress: speed against accuracy")
+def _preamble(d: Document, meta: dict[str, Any], command: str, wall_seconds: float) -> None:
     dirty = " (uncommitted changes)" if meta["git"]["dirty"] else ""
     d.para(
         f"Generated {meta['started']} by `{command}` in {wall_seconds / 60:.1f} min on "
@@ -412,6 +400,10 @@ def build_document(
         f"{(meta['git']['commit'] or 'unknown')[:12]}{dirty}, "
         f"torch {meta['versions']['torch']}. Raw numbers: `results.json`."
     )
+
+
+def _how_to_read(d: Document, meta: dict[str, Any]) -> None:
+    holdout = meta["configuration"]["holdout"]
     d.heading("How to read this report")
     d.bullets(
         [
@@ -440,7 +432,9 @@ def build_document(
             "(`chroma=4`: 4 coefficients for each chroma channel).",
         ]
     )
-    crops = [(ds["name"], ds["identity"]) for ds in meta["datasets"]]
+
+
+def _datasets_section(d: Document, crops: list[tuple[str, dict[str, Any]]]) -> None:
     d.heading("Datasets")
     d.table(
         ["dataset", "full size (L x H x W x C)", "evaluated", "scale", "hash (method)"],
@@ -463,6 +457,11 @@ def build_document(
             "light function is as captured); this bounds the run time. Pass `--crop 0` to "
             "evaluate every texel."
         )
+
+
+def _headline_section(
+    d: Document, rows: list[dict], crops: list[tuple[str, dict]], figures: dict[str, dict]
+) -> None:
     d.heading("Headline: best configuration per dataset")
     head = []
     for name, _ in crops:
@@ -481,76 +480,104 @@ def build_document(
     d.table(["dataset", "best held-out PSNR", "best fitted PSNR", "max ratio"], head)
     if "best" in figures:
         d.image(figures["best"]["file"], "Best held-out PSNR per dataset and basis family.")
-    for name, _ in crops:
-        rs = [r for r in rows if r["dataset"] == name]
-        if not rs:
-            continue
-        d.heading(f"Dataset {name}")
-        figs = figures.get(name, {})
-        if "overview" in figs:
-            d.image(
-                figs["overview"],
-                f"{name}: rate-distortion (PSNR against bits per sample and against "
-                f"ratio), accuracy against coefficient count, and throughput.",
-            )
-        d.heading("Pareto table", 3)
-        d.para(
-            "For each target PSNR: the fastest configuration (lowest median decode time) "
-            "and the smallest file that reach it."
+
+
+#: Columns of a dataset's "All configurations" table.
+_ALL_CONFIG_COLUMNS = [
+    "config",
+    "values",
+    "KiB",
+    "ratio",
+    "bits/sample",
+    "fitted dB",
+    "fitted SSIM",
+    "held-out dB",
+    "held-out SSIM",
+    "encode s",
+    "decode ms",
+    "condition",
+]
+
+
+def _config_row(r: dict[str, Any]) -> list[Any]:
+    return [
+        r["label"],
+        r["num_coeffs"],
+        r["bytes"] / 1024,
+        r["ratio"],
+        r["bits_per_sample"],
+        r["psnr_db"],
+        r["ssim"],
+        r["heldout_psnr_db"],
+        r["heldout_ssim"],
+        r["encode_seconds"],
+        r["decode_seconds"] * 1e3,
+        "-" if r["condition_number"] is None else f"{r['condition_number']:.3g}",
+    ]
+
+
+def _dataset_section(d: Document, name: str, rs: list[dict], figs: dict[str, str]) -> None:
+    d.heading(f"Dataset {name}")
+    if "overview" in figs:
+        d.image(
+            figs["overview"],
+            f"{name}: rate-distortion (PSNR against bits per sample and against "
+            f"ratio), accuracy against coefficient count, and throughput.",
         )
-        d.table(
-            ["lights", "target", "fastest", "decode time, size", "smallest", "size, ratio"],
-            pareto_rows(rs),
+    d.heading("Pareto table", 3)
+    d.para(
+        "For each target PSNR: the fastest configuration (lowest median decode time) "
+        "and the smallest file that reach it."
+    )
+    d.table(
+        ["lights", "target", "fastest", "decode time, size", "smallest", "size, ratio"],
+        pareto_rows(rs),
+    )
+    if "images" in figs:
+        d.image(
+            figs["images"],
+            f"{name}: ground truth, reconstruction and error map at a grazing and a head-on light.",
         )
-        if "images" in figs:
-            d.image(
-                figs["images"],
-                f"{name}: ground truth, reconstruction and error map at "
-                f"a grazing and a head-on light.",
-            )
-        d.heading("All configurations", 3)
-        d.table(
-            [
-                "config",
-                "values",
-                "KiB",
-                "ratio",
-                "bits/sample",
-                "fitted dB",
-                "fitted SSIM",
-                "held-out dB",
-                "held-out SSIM",
-                "encode s",
-                "decode ms",
-                "condition",
-            ],
-            [
-                [
-                    r["label"],
-                    r["num_coeffs"],
-                    r["bytes"] / 1024,
-                    r["ratio"],
-                    r["bits_per_sample"],
-                    r["psnr_db"],
-                    r["ssim"],
-                    r["heldout_psnr_db"],
-                    r["heldout_ssim"],
-                    r["encode_seconds"],
-                    r["decode_seconds"] * 1e3,
-                    "-" if r["condition_number"] is None else f"{r['condition_number']:.3g}",
-                ]
-                for r in sorted(rs, key=lambda r: (family(r), r["num_coeffs"]))
-            ],
-        )
+    d.heading("All configurations", 3)
+    d.table(
+        _ALL_CONFIG_COLUMNS,
+        [_config_row(r) for r in sorted(rs, key=lambda r: (family(r), r["num_coeffs"]))],
+    )
+
+
+def _notes_section(d: Document, rows: list[dict], skipped: list[dict]) -> None:
     d.heading("Notes: ill-conditioned fits, overfitting, skipped configurations")
     notes = [f"{r['dataset']} / {r['label']}: {n}" for r in rows for n in r["notes"]]
     d.bullets(notes or ["No row carried a note."])
-    skipped = meta["skipped"]
     if skipped:
         d.para("Configurations that were not measured, and why:")
         d.bullets(
             [f"{s['dataset']} / {s['config'] or '(dataset)'}: {s['reason']}" for s in skipped]
         )
+
+
+def build_document(
+    doc: dict[str, Any],
+    figures: dict[str, dict[str, str]],
+    stability: dict[str, Any] | None,
+    stability_figs: list[tuple[str, str]],
+    *,
+    command: str,
+    wall_seconds: float,
+) -> Document:
+    meta = doc["metadata"]
+    rows = doc["results"]
+    d = Document("btfcompress: speed against accuracy")
+    _preamble(d, meta, command, wall_seconds)
+    _how_to_read(d, meta)
+    crops = [(ds["name"], ds["identity"]) for ds in meta["datasets"]]
+    _datasets_section(d, crops)
+    _headline_section(d, rows, crops, figures)
+    for name, _ in crops:
+        rs = [r for r in rows if r["dataset"] == name]
+        if rs:
+            _dataset_section(d, name, rs, figures.get(name, {}))
+    _notes_section(d, rows, meta["skipped"])
     if stability is not None:
         from . import stability as stab
 

@@ -344,11 +344,7 @@ def run_stability(
 PSNR_AXIS_MAX = 60.0
 
 
-def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
-    """PNG figures; ``[(relative path, caption)]``."""
-    plt = pyplot()
-    names = list(stab["datasets"])
-    out = []
+def _order_figure(plt, stab: dict[str, Any], names: list[str], figdir) -> tuple[str, str]:
     cmap = plt.get_cmap("tab20")
     fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
     for j, basis in enumerate(("legendre-fourier", "hsh")):
@@ -380,15 +376,16 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     fig.tight_layout()
     fig.savefig(figdir / "stability-order.png", dpi=85)
     plt.close(fig)
-    out.append(
-        (
-            "figures/stability-order.png",
-            "Condition number and held-out PSNR against order; a line stops where the "
-            "unridged fit is refused (rank-deficient design). PSNR above "
-            f"{PSNR_AXIS_MAX:g} dB (the flat control) is off the plot.",
-        )
+    return (
+        "figures/stability-order.png",
+        "Condition number and held-out PSNR against order; a line stops where the "
+        "unridged fit is refused (rank-deficient design). PSNR above "
+        f"{PSNR_AXIS_MAX:g} dB (the flat control) is off the plot.",
     )
 
+
+def _few_lights_figure(plt, stab: dict[str, Any], names: list[str], figdir) -> tuple[str, str]:
+    cmap = plt.get_cmap("tab20")
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for i, name in enumerate(names):
         rows = stab["datasets"][name]["few_lights"]
@@ -410,13 +407,13 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     fig.tight_layout()
     fig.savefig(figdir / "stability-few-lights.png", dpi=85)
     plt.close(fig)
-    out.append(
-        (
-            "figures/stability-few-lights.png",
-            "Held-out PSNR when the fit sees only 12, 16, 24, 36, 48 or all fitted lights.",
-        )
+    return (
+        "figures/stability-few-lights.png",
+        "Held-out PSNR when the fit sees only 12, 16, 24, 36, 48 or all fitted lights.",
     )
 
+
+def _elevation_figure(plt, stab: dict[str, Any], names: list[str], figdir) -> tuple[str, str]:
     cols = min(4, len(names))
     nrows = -(-len(names) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 3 * nrows), squeeze=False)
@@ -436,13 +433,18 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     fig.tight_layout()
     fig.savefig(figdir / "stability-elevation.png", dpi=85)
     plt.close(fig)
-    out.append(
-        (
-            "figures/stability-elevation.png",
-            "Held-out PSNR per light against its elevation: grazing lights on the left.",
-        )
+    return (
+        "figures/stability-elevation.png",
+        "Held-out PSNR per light against its elevation: grazing lights on the left.",
     )
-    return out
+
+
+def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
+    """PNG figures; ``[(relative path, caption)]``."""
+    plt = pyplot()
+    names = list(stab["datasets"])
+    steps = (_order_figure, _few_lights_figure, _elevation_figure)
+    return [step(plt, stab, names, figdir) for step in steps]
 
 
 def _split_text(stab: dict[str, Any]) -> str:
@@ -453,44 +455,36 @@ def _split_text(stab: dict[str, Any]) -> str:
     return f"{rule} (the default split; the sweep held out none)"
 
 
-def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> None:
-    """The "Stability at the extremes" section of a :class:`eval.report.Document`."""
-    d.heading("Stability at the extremes")
-    d.para(
-        f"Fits in float64 through the light models on at most {stab['max_texels']} sampled "
-        f"texels per dataset, no quantisation, in the codec's default fitting domain "
-        f"(sRGB values for sRGB captures); {_split_text(stab)}; ridge "
-        f"{stab['ridge']:g} where a ridge is used."
-    )
-    for path, caption in figs:
-        d.image(path, caption)
+def _breakdown_row(name: str, s: dict[str, Any], basis: str) -> list[Any]:
+    """One row of "Where unridged fits break": ``s`` is one dataset's stability."""
+    sweep = [r for r in s["order_sweep"] if r["basis"] == basis and r["ridge"] == 0.0]
+    ok = [r for r in sweep if r["heldout_psnr_db"] is not None]
+    broke = [r for r in sweep if r["refused"]]
+    best = max(ok, key=lambda r: r["heldout_psnr_db"]) if ok else None
+    ridged = [
+        r
+        for r in s["order_sweep"]
+        if r["basis"] == basis and r["ridge"] > 0 and r["heldout_psnr_db"] is not None
+    ]
+    bridge = max(ridged, key=lambda r: r["heldout_psnr_db"]) if ridged else None
+    worst = max((r["condition_number"] or 0 for r in ok), default=None)
+    return [
+        name,
+        basis,
+        f"order {broke[0]['order']}" if broke else f"not up to {sweep[-1]['order']}",
+        f"{worst:.3g}" if worst else "-",
+        f"{best['heldout_psnr_db']:.2f} dB at order {best['order']}" if best else "-",
+        f"{bridge['heldout_psnr_db']:.2f} dB at order {bridge['order']}" if bridge else "-",
+    ]
+
+
+def _breakdown_table(d, stab: dict[str, Any]) -> None:
     d.heading("Where unridged fits break", 3)
-    rows = []
-    for name, s in stab["datasets"].items():
-        for basis in ("legendre-fourier", "hsh"):
-            sweep = [r for r in s["order_sweep"] if r["basis"] == basis and r["ridge"] == 0.0]
-            ok = [r for r in sweep if r["heldout_psnr_db"] is not None]
-            broke = [r for r in sweep if r["refused"]]
-            best = max(ok, key=lambda r: r["heldout_psnr_db"]) if ok else None
-            ridged = [
-                r
-                for r in s["order_sweep"]
-                if r["basis"] == basis and r["ridge"] > 0 and r["heldout_psnr_db"] is not None
-            ]
-            bridge = max(ridged, key=lambda r: r["heldout_psnr_db"]) if ridged else None
-            worst = max((r["condition_number"] or 0 for r in ok), default=None)
-            rows.append(
-                [
-                    name,
-                    basis,
-                    f"order {broke[0]['order']}" if broke else f"not up to {sweep[-1]['order']}",
-                    f"{worst:.3g}" if worst else "-",
-                    f"{best['heldout_psnr_db']:.2f} dB at order {best['order']}" if best else "-",
-                    f"{bridge['heldout_psnr_db']:.2f} dB at order {bridge['order']}"
-                    if bridge
-                    else "-",
-                ]
-            )
+    rows = [
+        _breakdown_row(name, s, basis)
+        for name, s in stab["datasets"].items()
+        for basis in ("legendre-fourier", "hsh")
+    ]
     d.table(
         [
             "dataset",
@@ -502,6 +496,9 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
         ],
         rows,
     )
+
+
+def _dtype_table(d, stab: dict[str, Any]) -> None:
     d.heading("float32 against float64 decode", 3)
     d.table(
         ["dataset", "order", "max |f32 - f64|", "rms", "max |value|"],
@@ -511,6 +508,29 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
             for r in s["dtype"]
         ],
     )
+
+
+def _extremes_row(name: str, label: str, m: dict[str, Any], ext: dict[str, Any]) -> list[Any]:
+    """One model's row of the extremes table (``m``: its numbers, ``ext``: the dataset's)."""
+    if "error" in m:
+        return [name, label, m["error"], "", "", "", "", ""]
+    return [
+        name,
+        label,
+        m["heldout_psnr_db"],
+        f"{m['grazing_mean_value']:.3g} vs {m['lowest_heldout_light_mean_value']:.3g}"
+        f" at {m['lowest_heldout_light_elevation_deg']:.0f} deg",
+        f"{m['pole_azimuth_spread_max']:.3g}",
+        f"{m['dark_psnr_db']:.2f} ({100 * ext['dark_fraction']:.0f} %)"
+        if m["dark_psnr_db"] is not None
+        else "none",
+        f"{m['saturated_psnr_db']:.2f} ({100 * ext['saturated_fraction']:.0f} %)"
+        if m["saturated_psnr_db"] is not None
+        else "none",
+    ]
+
+
+def _extremes_table(d, stab: dict[str, Any]) -> None:
     d.heading("Grazing light, the pole, dark and saturated texels", 3)
     d.para(
         "Grazing value: the mean decoded value at elevation 0 (legendre-fourier without a "
@@ -519,29 +539,11 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
         "theta = 1e-7 rad (a continuous basis gives ~0). Dark: mean stored value < 0.05; "
         f"saturated: some light reaches >= {SATURATED_LEVEL}."
     )
-    rows = []
-    for name, s in stab["datasets"].items():
-        ext = s["extremes"]
-        for label, m in ext["models"].items():
-            if "error" in m:
-                rows.append([name, label, m["error"], "", "", "", "", ""])
-                continue
-            rows.append(
-                [
-                    name,
-                    label,
-                    m["heldout_psnr_db"],
-                    f"{m['grazing_mean_value']:.3g} vs {m['lowest_heldout_light_mean_value']:.3g}"
-                    f" at {m['lowest_heldout_light_elevation_deg']:.0f} deg",
-                    f"{m['pole_azimuth_spread_max']:.3g}",
-                    f"{m['dark_psnr_db']:.2f} ({100 * ext['dark_fraction']:.0f} %)"
-                    if m["dark_psnr_db"] is not None
-                    else "none",
-                    f"{m['saturated_psnr_db']:.2f} ({100 * ext['saturated_fraction']:.0f} %)"
-                    if m["saturated_psnr_db"] is not None
-                    else "none",
-                ]
-            )
+    rows = [
+        _extremes_row(name, label, m, s["extremes"])
+        for name, s in stab["datasets"].items()
+        for label, m in s["extremes"]["models"].items()
+    ]
     d.table(
         [
             "dataset",
@@ -554,6 +556,9 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
         ],
         rows,
     )
+
+
+def _few_lights_table(d, stab: dict[str, Any]) -> None:
     d.heading("Very few lights", 3)
     rows = []
     for name, s in stab["datasets"].items():
@@ -569,3 +574,18 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
                     ]
                 )
     d.table(["dataset", "config", "fitted lights", "held-out PSNR", "condition number"], rows)
+
+
+def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> None:
+    """The "Stability at the extremes" section of a :class:`eval.report.Document`."""
+    d.heading("Stability at the extremes")
+    d.para(
+        f"Fits in float64 through the light models on at most {stab['max_texels']} sampled "
+        f"texels per dataset, no quantisation, in the codec's default fitting domain "
+        f"(sRGB values for sRGB captures); {_split_text(stab)}; ridge "
+        f"{stab['ridge']:g} where a ridge is used."
+    )
+    for path, caption in figs:
+        d.image(path, caption)
+    for table in (_breakdown_table, _dtype_table, _extremes_table, _few_lights_table):
+        table(d, stab)
