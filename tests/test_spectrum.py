@@ -84,8 +84,9 @@ def test_eigenmode_labels_and_legendre_factors(ensemble_spectrum):
     # U_1 (m=1, n=0) vs P_3: 0.757, 0.761, 0.758 (seeds 0..2), NOT the 0.95.
     # Not noise or mixing: the exact rotation-averaged operator gives 0.740 on the paper
     # grid and 0.793 on a full Gauss-Legendre hemisphere (uniform-alpha point sampling:
-    # 0.72 / 0.77). The ensemble's modes crowd toward grazing light (U_1 changes sign
-    # near 53 deg, P_3 at 39 deg), so "close to P_3" holds in shape only.
+    # 0.72 / 0.77). With these solid-angle weights the modes crowd toward grazing light
+    # (U_1 changes sign near 53 deg, P_3 at 39 deg); most of that shift comes from the
+    # weighting (uniform weights: 0.87, node near 45 deg; tests/test_paper_report.py).
     assert 0.70 < rows[1]["correlation"] < 0.82
 
 
