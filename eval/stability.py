@@ -513,7 +513,7 @@ def _dtype_table(d, stab: dict[str, Any]) -> None:
 def _extremes_row(name: str, label: str, m: dict[str, Any], ext: dict[str, Any]) -> list[Any]:
     """One model's row of the extremes table (``m``: its numbers, ``ext``: the dataset's)."""
     if "error" in m:
-        return [name, label, m["error"], "", "", "", "", ""]
+        return [name, label, m["error"], "", "", "", ""]
     return [
         name,
         label,
