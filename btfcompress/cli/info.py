@@ -27,6 +27,9 @@ def register(subparsers) -> None:
         "--format", dest="format", default=None, help="skip detection and read as this format"
     )
     p.add_argument("--view", default=None, help="UBO2003: the view to describe, e.g. tv000_pv000")
+    p.add_argument(
+        "--views", action="store_true", help="describe every view (multi-view BTFs; headers only)"
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -42,6 +45,10 @@ def run(args) -> dict:
         from ..container import describe
 
         return describe(path)
+    if path.suffix.lower() in (".btf", ".btfm") or args.views:
+        from ..io.multiview import describe_btf  # UBO2014 .btf, .btfm, every UBO2003 view
+
+        return describe_btf(path, **({"format": args.format} if args.format else {}))
     from ..io.describe import describe_stack
 
     options = {"assume_linear": args.assume_linear}
