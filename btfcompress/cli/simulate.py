@@ -32,6 +32,13 @@ def register(subparsers) -> None:
         default=None,
         help="paper | fibonacci | NUMBER (default: paper for vgroove3d, fibonacci = 150 otherwise)",
     )
+    p.add_argument(
+        "--views",
+        type=int,
+        default=None,
+        help="render N view directions (textures): a .btfm directory, or with a .zip "
+        "output a UBO2003-named archive whose lights are the same N directions",
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -39,6 +46,11 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> dict:
     from ..io import write_native
     from ..simulate import simulate
+
+    if args.views is not None:
+        from .multiview import simulate_views_command
+
+        return simulate_views_command(args)
 
     btf = simulate(
         args.kind,

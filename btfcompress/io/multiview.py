@@ -41,7 +41,13 @@ __all__ = ["describe_btf", "is_btfm", "open_btf", "write_btfm", "write_ubo2003_z
 
 
 def is_btfm(path: Path) -> bool:
-    return path.is_dir() and (path / "header.json").is_file() and (path / "values.npy").is_file()
+    """A directory with ``values.npy`` and a ``header.json`` of format ``btfm``."""
+    if not (path.is_dir() and (path / "header.json").is_file() and (path / "values.npy").is_file()):
+        return False
+    try:
+        return json.loads((path / "header.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 class NativeViewsSource(MultiViewSource):
