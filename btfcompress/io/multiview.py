@@ -221,11 +221,13 @@ def open_btf(path: str | Path, **options) -> MultiViewSource:
         return open_btfm(path)
     fmt = detect_format(path)
     if fmt == "ubo2003":
-        return open_ubo2003_views(path, **options)
-    src = open_stack(path, format=fmt, **options)
-    vd = src.metadata.get("view_dir", [0.0, 0.0, 1.0])
-    view = torch.tensor([vd], dtype=torch.float64)
-    return _from_sources(path, fmt, [src], view, {})
+        src = open_ubo2003_views(path, **options)
+    else:
+        one = open_stack(path, format=fmt, **options)
+        vd = one.metadata.get("view_dir", [0.0, 0.0, 1.0])
+        src = _from_sources(path, fmt, [one], torch.tensor([vd], dtype=torch.float64), {})
+    src.metadata["open_options"] = dict(options)  # how a worker opens it again
+    return src
 
 
 def describe_btf(path: str | Path, **options) -> dict:
