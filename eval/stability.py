@@ -31,13 +31,26 @@ from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
 from btfcompress.progress import progress
 
+from .harness import DEFAULT_HOLDOUT
+from .plotting import pyplot
+
 __all__ = ["add_to_document", "figures", "run_stability", "stability_for"]
 
 #: The ridge of the "with ridge" fits. 1e-3 changes nothing measurable; 0.1 is where it
 #: pays on domes with holes (RealRTI item3 crop, legendre-fourier order 6: held-out
 #: 26.2 dB without, 28.7 dB with), while order 5 is unchanged (31.3 dB).
 RIDGE = 0.1
+#: Texels sampled per dataset (the fits are float64 over every light: this bounds memory).
 MAX_TEXELS = 3000
+#: A texel is "very dark" when its mean stored value over the held-out lights is below
+#: this (about 13 of 255), "saturated" when some light reaches this (254 of 255).
+DARK_LEVEL = 0.05
+SATURATED_LEVEL = 0.995
+#: The highest order of the order sweep.
+MAX_ORDER = 10
+#: ``--quick``: fewer texels and a lower top order, for a smoke run.
+QUICK_TEXELS = 800
+QUICK_MAX_ORDER = 6
 
 
 def _basis(name: str, order: int, constant: bool = False):
@@ -83,7 +96,7 @@ def _psnr(btf: BTF, ref: torch.Tensor, test: torch.Tensor) -> float | None:
 
 def _fit(basis, dirs, values, ridge):
     """``(model, diagnostics, refusal)``: a BasisModel fitted at ``dirs`` or why it was refused."""
-    from btfcompress.lightmodel import BasisModel
+    from btfcompress.models import BasisModel
 
     model = BasisModel(basis, [basis.num_coeffs] * values.shape[1], ridge=ridge)
     with warnings.catch_warnings():
@@ -104,12 +117,13 @@ def order_sweep(btf, fit_t, held_t, fit_dirs, held_dirs, *, max_order: int) -> l
     for name in ("legendre-fourier", "hsh"):
         for ridge in (0.0, RIDGE):
             for order in range(1, max_order + 1):
-                model, diag, refused = _fit(_basis(name, order), fit_dirs, fit_t, ridge)
+                basis = _basis(name, order)
+                model, diag, refused = _fit(basis, fit_dirs, fit_t, ridge)
                 row = {
                     "basis": name,
                     "ridge": ridge,
                     "order": order,
-                    "num_coeffs": (order + 1) ** 2,
+                    "num_coeffs": basis.num_coeffs,
                 }
                 if refused:
                     rows.append(
@@ -165,7 +179,7 @@ def dtype_error(fit_t, fit_dirs, held_dirs, orders=(2, 4, 8, 12)) -> list[dict]:
 
 def _models_for_extremes(fit_t, fit_dirs):
     """Fitted models (name -> (fitted model, latents)) for the per-light studies."""
-    from btfcompress.lightmodel import DATA_DRIVEN
+    from btfcompress.models import get_model
 
     out = {}
     for label, basis in (
@@ -176,13 +190,12 @@ def _models_for_extremes(fit_t, fit_dirs):
         model, _, refused = _fit(basis, fit_dirs, fit_t, 0.0)
         if model is not None:
             out[label] = (model, model.encode(fit_dirs, fit_t))
-    if "pca" in DATA_DRIVEN:
-        try:
-            pca = DATA_DRIVEN["pca"](channels=fit_t.shape[1], num_coeffs=8)
-            pca.learn(fit_dirs, fit_t.to(torch.float32))
-            out["pca k=8"] = (pca, pca.encode(fit_dirs, fit_t.to(torch.float32)))
-        except (BtfError, TypeError) as exc:
-            out["pca k=8 (failed)"] = (None, str(exc).splitlines()[0])
+    try:
+        pca = get_model("pca").build(channels=fit_t.shape[1], num_coeffs=8)
+        pca.learn(fit_dirs, fit_t.to(torch.float32))
+        out["pca k=8"] = (pca, pca.encode(fit_dirs, fit_t.to(torch.float32)))
+    except (BtfError, TypeError) as exc:
+        out["pca k=8 (failed)"] = (None, str(exc).splitlines()[0])
     return out
 
 
@@ -199,9 +212,9 @@ def extremes(btf, fit_t, held_t, fit_dirs, held_dirs) -> dict[str, Any]:
     elev = elevation_deg(held_dirs)
     kw = {"color_space": btf.color_space, "bit_depth": btf.bit_depth}
     stored = to_stored_scale(_linear(btf, held_t), **kw)
-    dark = stored.mean(dim=(1, 2)) < 0.05
+    dark = stored.mean(dim=(1, 2)) < DARK_LEVEL
     every = _linear(btf, torch.cat([fit_t, held_t], -1))
-    sat = (to_stored_scale(every, **kw) >= 0.995).any(-1).any(-1)
+    sat = (to_stored_scale(every, **kw) >= SATURATED_LEVEL).any(-1).any(-1)
     phis = torch.linspace(-math.pi, math.pi, 17, dtype=torch.float64)[:-1]
     pole = angles_to_dirs(torch.full_like(phis, 1e-7), phis)
     graze = angles_to_dirs(torch.full_like(phis, math.pi / 2), phis)
@@ -271,9 +284,16 @@ def few_lights(btf, fit_t, held_t, fit_dirs, held_dirs, counts=(12, 16, 24, 36, 
     return rows
 
 
-def stability_for(btf: BTF, *, max_order: int = 10, max_texels: int = MAX_TEXELS) -> dict[str, Any]:
-    """Every stability study on one dataset (held-out protocol of :meth:`BTF.split_lights`)."""
-    fitted, held = btf.split_lights()
+def stability_for(
+    btf: BTF,
+    *,
+    max_order: int = 10,
+    max_texels: int = MAX_TEXELS,
+    holdout: dict[str, int] | None = None,
+) -> dict[str, Any]:
+    """Every stability study on one dataset, held out as ``holdout`` (every, offset)."""
+    split = holdout or DEFAULT_HOLDOUT
+    fitted, held = btf.split_lights(every=int(split["every"]), offset=int(split["offset"]))
     fit_t, held_t = _texels(fitted, max_texels), _texels(held, max_texels)
     fd, hd = fitted.light_dirs, held.light_dirs
     return {
@@ -288,13 +308,31 @@ def stability_for(btf: BTF, *, max_order: int = 10, max_texels: int = MAX_TEXELS
 
 
 def run_stability(
-    btfs: dict[str, BTF], *, quick: bool = False, quiet: bool | None = None
+    btfs: dict[str, BTF],
+    *,
+    quick: bool = False,
+    quiet: bool | None = None,
+    holdout: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """:func:`stability_for` on every dataset; JSON-able."""
-    out = {"ridge": RIDGE, "max_texels": 800 if quick else MAX_TEXELS, "datasets": {}}
+    """:func:`stability_for` on every dataset with the sweep's ``holdout``; JSON-able.
+
+    ``holdout=None`` (a sweep without held-out lights) uses the default split;
+    the result's ``holdout`` and ``holdout_from_sweep`` say which.
+    """
+    split = dict(holdout) if holdout else dict(DEFAULT_HOLDOUT)
+    out = {
+        "ridge": RIDGE,
+        "max_texels": QUICK_TEXELS if quick else MAX_TEXELS,
+        "holdout": split,
+        "holdout_from_sweep": bool(holdout),
+        "datasets": {},
+    }
     for name, btf in progress(list(btfs.items()), desc="stability", quiet=quiet):
         out["datasets"][name] = stability_for(
-            btf, max_order=6 if quick else 10, max_texels=out["max_texels"]
+            btf,
+            max_order=QUICK_MAX_ORDER if quick else MAX_ORDER,
+            max_texels=out["max_texels"],
+            holdout=split,
         )
     return out
 
@@ -308,9 +346,7 @@ PSNR_AXIS_MAX = 60.0
 
 def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     """PNG figures; ``[(relative path, caption)]``."""
-    from .report import _plt
-
-    plt = _plt()
+    plt = pyplot()
     names = list(stab["datasets"])
     out = []
     cmap = plt.get_cmap("tab20")
@@ -409,13 +445,21 @@ def figures(stab: dict[str, Any], figdir) -> list[tuple[str, str]]:
     return out
 
 
+def _split_text(stab: dict[str, Any]) -> str:
+    split = stab.get("holdout", DEFAULT_HOLDOUT)
+    rule = f"lights with index % {split['every']} == {split['offset']} held out"
+    if stab.get("holdout_from_sweep", True):
+        return f"{rule} (the sweep's split)"
+    return f"{rule} (the default split; the sweep held out none)"
+
+
 def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> None:
     """The "Stability at the extremes" section of a :class:`eval.report.Document`."""
     d.heading("Stability at the extremes")
     d.para(
         f"Fits in float64 through the light models on at most {stab['max_texels']} sampled "
         f"texels per dataset, no quantisation, in the codec's default fitting domain "
-        f"(sRGB values for sRGB captures); held-out protocol as above; ridge "
+        f"(sRGB values for sRGB captures); {_split_text(stab)}; ridge "
         f"{stab['ridge']:g} where a ridge is used."
     )
     for path, caption in figs:
@@ -473,7 +517,7 @@ def add_to_document(d, stab: dict[str, Any], figs: list[tuple[str, str]]) -> Non
         "constant is exactly 0 there), next to the data's mean at the lowest held-out light. "
         "Pole spread: max over texels of max - min of the decoded value over 16 azimuths at "
         "theta = 1e-7 rad (a continuous basis gives ~0). Dark: mean stored value < 0.05; "
-        "saturated: some light reaches >= 0.995."
+        f"saturated: some light reaches >= {SATURATED_LEVEL}."
     )
     rows = []
     for name, s in stab["datasets"].items():
