@@ -58,6 +58,17 @@ def _digest(data: bytes) -> str:
     return hashlib.blake2b(data, digest_size=16).hexdigest()
 
 
+def encoded_tensor(
+    array: np.ndarray, *, compress: bool = True, data: bytes | None = None
+) -> tuple[str, list[int], str, bytes]:
+    """``(dtype, shape, codec, bytes)`` of one tensor as :class:`ContainerWriter` stores it."""
+    array = np.ascontiguousarray(array)
+    if data is None:
+        raw = array.tobytes()
+        data = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(raw) if compress else raw
+    return array.dtype.str, list(array.shape), "zstd" if compress else "raw", data
+
+
 class ContainerWriter:
     """Write a ``.btfc`` atomically: tensors as they come, the header at :meth:`close`.
 
@@ -91,19 +102,24 @@ class ContainerWriter:
 
     def add(self, name: str, array: np.ndarray, *, compress: bool = True) -> None:
         """Append one tensor (any numpy dtype with a fixed size, C order)."""
-        if name in self.tensors:
-            raise ValueError(f"tensor {name!r} written twice")
         array = np.ascontiguousarray(array)
         raw = array.tobytes()
         data = self._compressor.compress(raw) if compress else raw
+        self.add_encoded(name, encoded_tensor(array, compress=compress, data=data))
+
+    def add_encoded(self, name: str, encoded: tuple[str, list[int], str, bytes]) -> None:
+        """Append a tensor already encoded by :func:`encoded_tensor` (e.g. in another process)."""
+        if name in self.tensors:
+            raise ValueError(f"tensor {name!r} written twice")
+        dtype, shape, codec, data = encoded
         offset = self._file.tell()
         self._file.write(data)
         self.tensors[name] = {
-            "dtype": array.dtype.str,
-            "shape": list(array.shape),
+            "dtype": dtype,
+            "shape": shape,
             "offset": offset,
             "nbytes": len(data),
-            "codec": "zstd" if compress else "raw",
+            "codec": codec,
             "blake2b": _digest(data),
         }
 

@@ -36,6 +36,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--region", metavar="Y0,Y1,X0,X1", default=None, help="decode only this texel region"
     )
+    p.add_argument(
+        "--view",
+        metavar="THETA,PHI",
+        default=None,
+        help="multi-view .btfc: the view to decode (degrees; between measured views it "
+        "is interpolated)",
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -71,8 +78,19 @@ def run(args) -> dict:
     from ..codec import open_compressed
     from ..directions import normalize_lights
     from ..io.writers import write_stack
+    from .multiview import is_multiview_file
 
-    stack = open_compressed(args.file)
+    view = None if args.view is None else tuple(_ints(args.view, 2, "--view"))
+    if is_multiview_file(args.file):
+        from ..codec.multiview import open_multiview
+
+        if view is None:
+            raise BtfError(f"{args.file}: a multi-view .btfc; give --view THETA,PHI (degrees)")
+        stack = open_multiview(args.file)
+    else:
+        if view is not None:
+            raise BtfError(f"--view: {args.file} holds one view; drop --view")
+        stack = open_compressed(args.file)
     dirs = None
     if args.lights:
         dirs = read_lights(args.lights)
@@ -81,7 +99,7 @@ def run(args) -> dict:
     region = None
     if args.region:
         region = tuple(int(v) for v in _ints(args.region, 4, "--region"))
-    btf = stack.decode(dirs, region=region)
+    btf = stack.decode(view, dirs, region=region) if view else stack.decode(dirs, region=region)
     out = write_stack(btf, args.output, format=FORMATS[args.format], quiet=args.quiet or None)
     return {
         "path": str(out),

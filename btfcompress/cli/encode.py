@@ -83,6 +83,33 @@ def register(subparsers) -> None:
         default=None,
         help="rows per random-access tile (default: ~32 MB of input, at most 64)",
     )
+    p.add_argument(
+        "--all-views",
+        action="store_true",
+        help="encode every view into one multi-view .btfc (automatic for .btf and .btfm input)",
+    )
+    p.add_argument(
+        "--view-rank", type=int, default=None, help="multi-view: components of the cross-view PCA"
+    )
+    p.add_argument(
+        "--view-energy",
+        type=float,
+        default=None,
+        help="multi-view: smallest cross-view rank keeping this variance fraction (default 0.995)",
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        default=None,
+        help="multi-view: spread the views over this dask.distributed scheduler (tcp://host:port)",
+    )
+    where.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="multi-view: spread the views over a local Dask cluster of N worker processes",
+    )
     linear_option(p)
     common_options(p)
     p.set_defaults(func=run)
@@ -96,6 +123,10 @@ def run(args) -> dict:
     model_options = parse_options(args.option)
     if args.constant:
         model_options["constant"] = True
+    from .multiview import encode_views_command, wants_all_views
+
+    if wants_all_views(args):
+        return encode_views_command(args, options, model_options)
     source = open_stack(args.input, **options)
     return encode(
         source,

@@ -35,9 +35,9 @@ def register(subparsers) -> None:
 def run(args) -> dict:
     path = Path(args.path)
     if path.suffix.lower() == ".btfc":
-        from ..codec import describe
+        from .multiview import describe_btfc
 
-        return describe(path)
+        return describe_btfc(path)
     if path.suffix.lower() in (".btf", ".btfm") or args.views:
         from ..io.multiview import describe_btf  # UBO2014 .btf, .btfm, every UBO2003 view
 

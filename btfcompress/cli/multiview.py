@@ -48,3 +48,77 @@ def simulate_views_command(args: argparse.Namespace) -> dict:
         "views": btf.num_views,
         "lights": btf.num_lights,
     }
+
+
+def is_multiview_file(path) -> bool:
+    """A multi-view ``.btfc``."""
+    from ..codec.multiview import is_multiview_file as check
+
+    return check(path)
+
+
+def wants_all_views(args: argparse.Namespace) -> bool:
+    """``encode``: every view for ``--all-views``, a ``.btf`` / ``.btfm`` input, or view options."""
+    suffix = Path(args.input).suffix.lower()
+    multi = bool(
+        args.all_views
+        or suffix in (".btf", ".btfm")
+        or args.view_rank is not None
+        or args.view_energy is not None
+    )
+    if not multi and (args.dask is not None or args.workers is not None):
+        raise BtfError(
+            "--dask/--workers: spread the views of a multi-view encode (a .btf or .btfm "
+            "input, or --all-views); this input is encoded as one light stack"
+        )
+    return multi
+
+
+def encode_views_command(args: argparse.Namespace, options: dict, model_options: dict) -> dict:
+    """``encode --all-views``: one multi-view ``.btfc``, on a Dask cluster with --dask/--workers."""
+    import contextlib
+
+    from ..codec.distributed import dask_mapper
+    from ..io.multiview import open_btf
+
+    if args.spatial_rank is not None or args.spatial_energy is not None:
+        raise BtfError("--spatial-rank/--spatial-energy: not available with multi-view encoding")
+
+    source = open_btf(args.input, **options)
+    remote = args.dask is not None or args.workers is not None
+    with (
+        dask_mapper(address=args.dask, workers=args.workers) if remote else contextlib.nullcontext()
+    ) as mapper:
+        return _encode(source, args, model_options, mapper)
+
+
+def _encode(source, args, model_options, mapper) -> dict:
+    from ..codec.multiview import encode_multiview
+
+    return encode_multiview(
+        source,
+        args.output,
+        mapper=mapper,
+        basis=args.basis,
+        order=args.order,
+        coeffs=args.coeffs,
+        chroma_coeffs=args.chroma_coeffs,
+        quant=args.quant,
+        color=args.color,
+        domain=args.domain,
+        ridge=args.ridge,
+        view_rank=args.view_rank,
+        view_energy=args.view_energy,
+        tile_rows=args.tile_rows or 64,
+        model_options=model_options or None,
+        quiet=args.quiet or None,
+    )
+
+
+def describe_btfc(path) -> dict:
+    """``info`` of a ``.btfc``: single-view (the codec's ``describe``) or multi-view."""
+    from ..codec import describe
+    from ..codec.multiview import describe_multiview
+    from ..codec.multiview import is_multiview_file as check
+
+    return describe_multiview(path) if check(path) else describe(path)

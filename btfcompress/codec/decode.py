@@ -66,6 +66,11 @@ class CompressedStack:
     def __init__(self, path: str | Path):
         self.reader = ContainerReader(path)
         self.path = self.reader.path
+        if self.reader.meta.get("kind") == "btfc-multiview":  # codec.multiview
+            raise BtfError(
+                f"{self.path}: a multi-view .btfc; open it with codec.multiview.open_multiview "
+                f"(CLI: decode --view THETA,PHI)"
+            )
         self.header = h = FileHeader.from_json(self.reader.meta, str(self.path))
         src = h.source
         self.height, self.width = src.height, src.width
