@@ -172,3 +172,12 @@ def test_cli_multiview_round_trip(tmp_path):
         [*run, "decode", str(out), "-o", str(tmp_path / "e")], capture_output=True, text=True
     )
     assert r.returncode == 2 and "--view" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+def test_data_driven_model_learns_once_across_views(tmp_path, mv):
+    p = tmp_path / "pca.btfc"
+    rep = encode_multiview(mv, p, basis="pca", coeffs=6, quant="f32", view_rank=4)
+    assert rep["num_coeffs"] == 6  # joint RGB latents
+    s = open_multiview(p)
+    assert s.decode(1).values.shape == (24, 12, 12, 3)
+    assert rep["psnr_db"] > 40  # 6 learned latents, f32, every view exact (rank V - 1)

@@ -217,3 +217,15 @@ def test_cli_simulate_views(tmp_path):
     info = json.loads(r.stdout)
     assert (info["views"], info["lights"], info["format"]) == (4, 4, "ubo2003")
     np.testing.assert_equal(info["raw_bytes"], 4 * 4 * 8 * 8 * 3 * 2)
+
+
+@pytest.mark.shared
+def test_shared_ubo2003_folder_is_one_view_of_the_same_stack(shared_data):
+    from btfcompress.io import open_stack
+
+    folder = shared_data / "ubo2003_wallpaper_tv000_pv000"
+    src = open_btf(folder)
+    assert src.format == "ubo2003" and (src.num_views, src.num_lights) == (1, 81)
+    torch.testing.assert_close(src.view_dirs[0], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    one = open_stack(folder)
+    assert torch.equal(src.read_view_values(0)[:, :4], one.read_rows(0, 4))
