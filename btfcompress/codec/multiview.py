@@ -75,6 +75,8 @@ __all__ = [
 KIND = "btfc-multiview"
 VERSION = 1
 _LEVELS = {"u8": 255, "u16": 65535}
+#: Float64 elements per chunk of the cross-view PCA (bounds its working memory).
+_CHUNK = 1 << 24
 #: Views within this angle (radians) of a measured view decode as that view.
 SNAP_RADIANS = math.radians(0.01)
 DEFAULT_VIEW_ENERGY = 0.995
@@ -257,11 +259,20 @@ def encode_multiview(
         jobs = [(_remote_spec(src, v), dirs[v], state, stages) for v in range(nv)]
         planes = torch.stack(mapper(_project_remote, jobs))
     p = model.num_latents
-    x = planes.reshape(nv, -1).to(torch.float64)
-    # 2. cross-view PCA through the V x V Gram matrix
-    mu = x.mean(0)
-    xc = x - mu
-    gram = xc @ xc.T
+    # 2. cross-view PCA through the V x V Gram matrix, float64 in column chunks
+    h, w = src.height, src.width
+    low = planes.amin(dim=(0, 2, 3)).to(torch.float64)
+    high = planes.amax(dim=(0, 2, 3)).to(torch.float64)
+    flat = planes.reshape(nv, -1)
+    cols = flat.shape[1]
+    chunk = max(1, _CHUNK // nv)
+    mu = torch.empty(cols, dtype=torch.float64)
+    gram = torch.zeros(nv, nv, dtype=torch.float64)
+    for s0 in range(0, cols, chunk):
+        xs = flat[:, s0 : s0 + chunk].to(torch.float64)
+        mu[s0 : s0 + chunk] = xs.mean(0)
+        xs -= mu[s0 : s0 + chunk]
+        gram += xs @ xs.T
     lam, u = torch.linalg.eigh(gram)
     lam, u = lam.flip(0).clamp(min=0), u.flip(1)
     u = u * torch.where(u.sum(0) < 0, -1.0, 1.0)  # a fixed sign per component
@@ -273,28 +284,30 @@ def encode_multiview(
         view_rank = min(view_rank + 1, max(0, nv - 1)) if total > 0 else 0
     rank = view_rank
     scores = u[:, :rank].contiguous()  # (V, R)
-    comps = scores.T @ xc  # (R, D)
+    comps = torch.empty(rank, cols, dtype=torch.float32)  # B = U_R^T (X - mu), float32
+    for s0 in range(0, cols, chunk):
+        xs = flat[:, s0 : s0 + chunk].to(torch.float64) - mu[s0 : s0 + chunk]
+        comps[:, s0 : s0 + chunk] = (scores.T @ xs).to(torch.float32)
+    del planes, flat
     kept_energy = float(lam[:rank].sum()) / total if total > 0 else 1.0
     # 3. quantise: mean and components, per latent plane
-    h, w = src.height, src.width
     mu_p = mu.reshape(p, h, w)
     comps_p = comps.reshape(rank, p, h, w)
-    low = planes.amin(dim=(0, 2, 3)).to(torch.float64)
-    high = planes.amax(dim=(0, 2, 3)).to(torch.float64)
+    comp_max = comps_p.abs().amax(dim=(0, 2, 3)).double() if rank else torch.zeros(p)
     if quant in _LEVELS:
         mstep, cstep = _steps(quant, low, high, rank, nv)
         q_mean = torch.round(mu_p / mstep[:, None, None])
-        q_comp = torch.round(comps_p / cstep[None, :, None, None])
+        q_comp = comps_p.div_(cstep.to(torch.float32)[None, :, None, None]).round_()
         deq_mean = q_mean * mstep[:, None, None]
-        deq_comp = q_comp * cstep[None, :, None, None]
     else:
         mstep = cstep = torch.zeros(p, dtype=torch.float64)
         ftype = torch.float16 if quant == "f16" else torch.float32
-        biggest = max(float(mu_p.abs().max()), float(comps_p.abs().max()) if rank else 0.0)
+        biggest = max(float(mu_p.abs().max()), float(comp_max.max()))
         if quant == "f16" and biggest > 65504:
             raise BtfError("--quant f16: latents exceed the float16 range; use f32 or u16")
         q_mean, q_comp = mu_p.to(ftype), comps_p.to(ftype)
-        deq_mean, deq_comp = q_mean.to(torch.float64), q_comp.to(torch.float64)
+        deq_mean = q_mean.to(torch.float64)
+    del comps, comps_p
     tiles = [[y0, min(h, y0 + tile_rows)] for y0 in range(0, h, tile_rows)]
     config, tensors = model.state()
     with ContainerWriter(path) as writer:
@@ -337,7 +350,7 @@ def encode_multiview(
                 "low": low.tolist(),
                 "high": high.tolist(),
                 "mean_max": mu_p.abs().amax(dim=(1, 2)).tolist(),
-                "comp_max": comps_p.abs().amax(dim=(0, 2, 3)).tolist() if rank else [0.0] * p,
+                "comp_max": comp_max.tolist(),
             },
             tiles=tiles,
             encoder={
@@ -352,10 +365,8 @@ def encode_multiview(
         writer.meta.update(header.to_json())
     # what decoding will return, against the source
     kw = {"color_space": src.color_space, "bit_depth": src.bit_depth}
-    lats = [
-        (deq_mean + torch.einsum("r,rphw->phw", scores[v], deq_comp)).to(torch.float32)
-        for v in range(nv)
-    ]
+    step = cstep if quant in _LEVELS else torch.ones(p, dtype=torch.float64)
+    lats = [_view_latents(deq_mean, q_comp, step, scores[v]) for v in range(nv)]
     if mapper is None:
         errs = [
             _measure(src.read_view_values(v), lats[v], dirs[v], state, stages, kw)
@@ -384,6 +395,15 @@ def encode_multiview(
         "encode_seconds": time.perf_counter() - start,
         "path": str(path),
     }
+
+
+def _view_latents(mean, comp, step, score) -> torch.Tensor:
+    """``mean + sum_r score[r] comp[r] step`` ``(P, H, W)`` float32, a plane at a time."""
+    out = mean.clone()
+    for p in range(out.shape[0]):
+        if comp.shape[0]:
+            out[p] += torch.einsum("r,rhw->hw", score, comp[:, p].to(torch.float64)) * step[p]
+    return out.to(torch.float32)
 
 
 def _map_local(fn, items) -> list:
@@ -589,12 +609,13 @@ def multiview_bound(stack: CompressedBTF, view, light_dirs=None) -> torch.Tensor
     a = sum(wt * stack.scores[i] for i, wt in zip(idx, wts))
     low = torch.tensor(stack.header.quant["low"], dtype=torch.float64)
     high = torch.tensor(stack.header.quant["high"], dtype=torch.float64)
+    comp_max = torch.tensor(stack.header.quant["comp_max"], dtype=torch.float64)
     rounding = torch.maximum(low.abs(), high.abs()) * 2.0**-23
+    rounding = rounding + float(a.abs().sum()) * comp_max * 2.0**-23  # float32 components
     if stack.quant in _LEVELS:
         err = stack.mean_step / 2 + float(a.abs().sum()) * stack.comp_step / 2 + rounding
     elif stack.quant == "f16":
         mean_max = torch.tensor(stack.header.quant["mean_max"], dtype=torch.float64)
-        comp_max = torch.tensor(stack.header.quant["comp_max"], dtype=torch.float64)
         err = (mean_max + float(a.abs().sum()) * comp_max) * 2.0**-11 + rounding
     else:
         err = rounding
