@@ -41,3 +41,45 @@ def test_unreachable_scheduler_is_one_line():
     with pytest.raises(BtfError, match="cannot reach the scheduler"):
         with dask_mapper(address="tcp://127.0.0.1:9"):
             pass
+
+
+def test_cli_dask_errors_are_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    m = simulate_views("flat", views=2, size=8, lights=6, quiet=True)
+    write_btfm(m, tmp_path / "f.btfm")
+    from btfcompress.io import write_native
+
+    write_native(m.view(0), tmp_path / "f.btfd")
+    base = [
+        sys.executable,
+        "-m",
+        "btfcompress",
+        "encode",
+        "--basis",
+        "legendre-fourier",
+        "--order",
+        "1",
+    ]
+    cases = [
+        (
+            [
+                str(tmp_path / "f.btfm"),
+                "-o",
+                str(tmp_path / "a.btfc"),
+                "--dask",
+                "tcp://127.0.0.1:9",
+            ],
+            "cannot reach the scheduler",
+        ),
+        (
+            [str(tmp_path / "f.btfd"), "-o", str(tmp_path / "b.btfc"), "--workers", "2"],
+            "multi-view",
+        ),
+    ]
+    for extra, needle in cases:
+        r = subprocess.run(base + extra, capture_output=True, text=True)
+        assert r.returncode == 2, r.stderr
+        assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "a.btfc").exists() and not (tmp_path / "b.btfc").exists()
