@@ -256,3 +256,23 @@ def test_views_as_torch(tmp_path):
     write_dfmf(p)
     src = open_ubo2014(p)
     assert src.view_dirs.dtype == torch.float64 and src.light_dirs.shape == (3, 4, 3)
+
+
+def test_dfmf_transposed_layout(tmp_path):
+    """btflib also reads DFMF whose U rows are texels and SxV rows (view, light)."""
+    g = np.random.default_rng(7)
+    nv, nl, w, h, k = 2, 3, 4, 2, 2
+    va, la = angles(nv, nl, 7)
+    out = b"!DFMF08FC" + meta_block(4) + sampling(va, la) + struct.pack("<II", w, h)
+    out += struct.pack("<Ii", k, 0) + struct.pack("<3f", 0, 0, 0) + np.eye(3, dtype="<f4").tobytes()
+    want = []
+    for _ in range(3):
+        u = g.normal(size=(w * h, k)).astype("<f4")
+        sxv = g.normal(size=(nv * nl, k)).astype("<f4")
+        out += struct.pack("<BIII", 4, k, w * h, nv * nl) + np.ones(k, "<f4").tobytes()
+        out += u.tobytes() + sxv.tobytes()
+        want.append((sxv.astype(np.float64) @ u.astype(np.float64).T).reshape(nv, nl, h, w))
+    p = tmp_path / "t.btf"
+    p.write_bytes(out)
+    got = open_ubo2014(p).read().values.numpy()
+    np.testing.assert_allclose(got, np.stack(want, -1), rtol=1e-5, atol=1e-6)
