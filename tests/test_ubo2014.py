@@ -101,7 +101,13 @@ def sph(a):
 
 @pytest.mark.parametrize(
     "dtype,model,version,rotations",
-    [("<f4", 0, 4, True), ("<f2", 0, 3, True), ("<f4", 11, 4, False), ("<f8", 1, 2, True)],
+    [
+        ("<f4", 0, 4, True),
+        ("<f2", 0, 3, True),
+        ("<f4", 11, 4, True),
+        ("<f8", 1, 2, True),
+        ("<f4", 11, 4, False),
+    ],
 )
 def test_dfmf_agrees_with_pysmtb(tmp_path, dtype, model, version, rotations):
     pysmtb_btf = pytest.importorskip("pysmtb.btf")
