@@ -1,0 +1,163 @@
+"""GLSL decoders: one function per analytic basis, generated from the sidecar's ``basis``.
+
+:func:`glsl_source` returns GLSL (ES 3.00 and desktop 3.30 alike) defining::
+
+    const int BTFC_NUM_COEFFS = K;
+    void btfc_basis(vec3 light, out float b[BTFC_NUM_COEFFS]);   // B_k(light)
+    vec3 btfc_transfer(vec3 fitted);                               // clamp, then to linear
+
+``light`` is in the capture frame (+z normal, +x image right, +y image up) and
+need not be unit. A shader then computes ``btfc_transfer(sum_k coeff_k * b[k])``
+with the coefficients from the EXR textures; the web viewer does exactly that.
+The constants are printed with 9 significant digits (float32 exact).
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["glsl_source"]
+
+
+def _f(x: float) -> str:
+    text = f"{x:.9g}"
+    return text if any(c in text for c in ".en") else text + ".0"
+
+
+def _azimuth(n: int) -> str:
+    if n > 0:
+        return f"cos({_f(n)} * phi)"
+    if n < 0:
+        return f"sin({_f(-n)} * phi)"
+    return _f(1 / math.sqrt(2))
+
+
+_HEAD = """\
+// btfcompress basis decoder: {desc}
+// light: capture frame (+z normal toward the camera, +x image right, +y image up).
+const int BTFC_NUM_COEFFS = {k};
+
+vec3 btfc_transfer(vec3 fitted) {{
+{transfer}
+}}
+
+void btfc_basis(vec3 light, out float b[BTFC_NUM_COEFFS]) {{
+    float len = length(light);
+    float x = clamp(light.z / len, -1.0, 1.0);
+    float phi = (light.x == 0.0 && light.y == 0.0) ? 0.0 : atan(light.y, light.x);
+"""
+
+def _transfer(transfer: str, clamp) -> str:
+    pre = ""
+    if clamp is not None:
+        pre = f"    fitted = clamp(fitted, vec3({_f(clamp[0])}), vec3({_f(clamp[1])}));\n"
+    if transfer == "srgb":
+        return pre + (
+            "    vec3 f = max(fitted, vec3(0.0));\n"
+            "    return mix(f / 12.92, pow((f + 0.055) / 1.055, vec3(2.4)), "
+            "vec3(greaterThan(f, vec3(0.04045))));"
+        )
+    return pre + "    return fitted;"
+
+
+def _lf(spec: dict) -> list[str]:
+    order = spec["order"]
+    degree = 2 * order + 1
+    lines = [
+        f"    float P[{degree + 1}];",
+        "    P[0] = 1.0;",
+        "    P[1] = x;",
+        f"    for (int l = 1; l < {degree}; l++) {{",
+        "        P[l + 1] = (float(2 * l + 1) * x * P[l] - float(l) * P[l - 1]) / float(l + 1);",
+        "    }",
+    ]
+    i = 0
+    for k in range(order + 1):
+        for n in range(-k, k + 1):
+            m = k - abs(n)
+            if i < spec["num_coeffs"]:
+                scale = math.sqrt((4 * m + 3) / math.pi)
+                lines.append(f"    b[{i}] = {_f(scale)} * P[{2 * m + 1}] * {_azimuth(n)};")
+            i += 1
+    extra = spec.get("extra_terms", [])
+    if extra and i < spec["num_coeffs"]:
+        lines += [
+            f"    float S[{degree + 1}];",
+            "    float t = 2.0 * x - 1.0;",
+            "    S[0] = 1.0;",
+            "    S[1] = t;",
+            f"    for (int l = 1; l < {degree}; l++) {{",
+            "        S[l + 1] = (float(2 * l + 1) * t * S[l] - float(l) * S[l - 1]) / float(l + 1);",
+            "    }",
+        ]
+        for term in extra:
+            if i >= spec["num_coeffs"]:
+                break
+            poly = " + ".join(
+                f"{_f(c * math.sqrt(2 * j + 1))} * S[{j}]"
+                for j, c in enumerate(term["shifted_legendre"])
+            )
+            lines.append(f"    b[{i}] = ({poly}) * {_azimuth(term['n'])};")
+            i += 1
+    return lines
+
+
+def _ptm(spec: dict) -> list[str]:
+    lines = ["    float u = light.x / len;", "    float v = light.y / len;"]
+    for i, (pu, pv) in enumerate(spec["exponents"][: spec["num_coeffs"]]):
+        factors = ["u"] * pu + ["v"] * pv
+        lines.append(f"    b[{i}] = {' * '.join(factors) or '1.0'};")
+    return lines
+
+
+def _harmonic(spec: dict) -> list[str]:
+    order = spec["order"]
+    if spec["id"] == "sh":
+        lines = [
+            "    float ax = x;",
+            "    float s = length(light.xy) / len;",
+        ]
+        az = 1 / math.sqrt(math.pi)
+    else:
+        lines = [
+            "    float c = clamp(x, 0.0, 1.0);",
+            "    float ax = 2.0 * c - 1.0;",
+            "    float s = 2.0 * sqrt(c * (1.0 - c));",
+        ]
+        az = math.sqrt(2 / math.pi)
+    lines.append(f"    float L[{(order + 1) * (order + 1)}];  // P_l^m(ax), index l * {order + 1} + m")
+    width = order + 1
+    for m in range(order + 1):
+        # P_m^m = (2m - 1)!! s^m, P_{m+1}^m = ax (2m + 1) P_m^m, then the recurrence
+        if m == 0:
+            lines.append("    L[0] = 1.0;")
+        else:
+            prev = (m - 1) * width + (m - 1)
+            lines.append(f"    L[{m * width + m}] = {_f(2 * m - 1)} * s * L[{prev}];")
+        if m + 1 <= order:
+            lines.append(
+                f"    L[{(m + 1) * width + m}] = ax * {_f(2 * m + 1)} * L[{m * width + m}];"
+            )
+        for l in range(m + 2, order + 1):
+            lines.append(
+                f"    L[{l * width + m}] = ({_f(2 * l - 1)} * ax * L[{(l - 1) * width + m}]"
+                f" - {_f(l + m - 1)} * L[{(l - 2) * width + m}]) / {_f(l - m)};"
+            )
+    i = 0
+    for l in range(order + 1):
+        for m in range(-l, l + 1):
+            if i < spec["num_coeffs"]:
+                a = abs(m)
+                norm = math.sqrt((2 * l + 1) / 2 * math.factorial(l - a) / math.factorial(l + a))
+                lines.append(f"    b[{i}] = {_f(norm * az)} * L[{l * width + a}] * {_azimuth(m)};")
+            i += 1
+    return lines
+
+
+def glsl_source(spec: dict, transfer: str = "linear", clamp=None) -> str:
+    """GLSL of the basis ``spec`` (a sidecar's ``basis``), ``transfer`` and ``clamp``."""
+    kind = spec["id"]
+    body = {"legendre-fourier": _lf, "ptm": _ptm, "sh": _harmonic, "hsh": _harmonic}[kind](spec)
+    desc = f"{kind} order {spec['order']}, {spec['num_coeffs']} functions"
+    head = _HEAD.format(desc=desc, k=spec["num_coeffs"], transfer=_transfer(transfer, clamp))
+    return head + "\n".join(body) + "\n}\n"
