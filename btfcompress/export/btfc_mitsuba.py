@@ -1,0 +1,207 @@
+"""Mitsuba 3 BSDF plugin ``btfc`` for a btfcompress export (copied next to it as ``btfc_mitsuba.py``).
+
+Standalone: it needs ``mitsuba`` (variant ``scalar_rgb`` or another RGB variant),
+NumPy and ``btfc_decode.py`` from the same directory, not btfcompress or torch.
+
+The BSDF evaluates, at the light direction ``wo`` in the local shading frame,
+
+    fitted = sum_k coeff_k(uv) * B_k(wo),   value = T(C(fitted)),   returned max(value, 0)
+
+with the coefficient textures ``coeff_XX.exr`` (Mitsuba ``bitmap`` textures,
+``raw``, so no colour conversion) and the basis, clamp ``C`` and transfer ``T``
+of ``btfc.json``. The returned value is Mitsuba's "BSDF times cosine" (the capture
+already contains the foreshortening): under a ``directional`` emitter of
+irradiance 1, a pixel seeing texel ``t`` is exactly the decoded value of ``t``
+at that light.
+
+Frame convention: the capture frame (+z normal, +x image right, +y image up) is
+Mitsuba's local shading frame ``(s, t, n)`` of the surface: ``s`` = dp/du
+(direction of increasing u), ``t`` = dp/dv, ``n`` the normal. The textures are
+looked up with v flipped (``to_uv`` maps v to 1 - v) because image row 0 is the
+top while v = 0 is the bottom of a Mitsuba ``rectangle``: so the image's top row
+lies at v = 1 (toward +t = +y) and its left column at u = 0. On the
+``rectangle`` of :func:`scene_dict`, seen from +z with up +y, image right is
+world +x and image up world +y, as in the capture.
+
+Usage::
+
+    import mitsuba as mi; mi.set_variant("scalar_rgb")
+    import btfc_mitsuba
+    btfc_mitsuba.register()
+    image = btfc_mitsuba.render("EXPORT_DIR", light=[0.5, 0.0, 0.87])   # (H, W, 3) linear
+
+or ``python btfc_mitsuba.py EXPORT_DIR X,Y,Z out.exr``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["BtfcBSDF", "register", "render", "scene_dict"]
+
+_HERE = Path(__file__).resolve().parent
+if str(_HERE) not in sys.path:
+    sys.path.insert(0, str(_HERE))
+
+
+def _mi():
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        mi.set_variant("scalar_rgb")
+    return mi
+
+
+def _plugin_class():
+    mi = _mi()
+    from btfc_decode import evaluate_basis, srgb_to_linear
+
+    class BtfcBSDF(mi.BSDF):
+        """The ``btfc`` BSDF: properties ``path`` (export directory), ``filter_type``."""
+
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.directory = Path(str(props["path"]))
+            self.meta = json.loads((self.directory / "btfc.json").read_text())
+            filt = str(props["filter_type"]) if props.has_property("filter_type") else "bilinear"
+            flip = mi.ScalarTransform3f().translate([0.0, 1.0]) @ mi.ScalarTransform3f().scale(
+                [1.0, -1.0]
+            )
+            self.textures = [
+                mi.load_dict(
+                    {
+                        "type": "bitmap",
+                        "filename": str(self.directory / entry["file"]),
+                        "raw": True,
+                        "filter_type": filt,
+                        "to_uv": flip,
+                    }
+                )
+                for entry in self.meta["coefficients"]
+            ]
+            self.scale = [e["scale"] for e in self.meta["coefficients"]]
+            self.offset = [e["offset"] for e in self.meta["coefficients"]]
+            self.evaluate_basis, self.srgb_to_linear = evaluate_basis, srgb_to_linear
+            flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
+            self.m_components = [flags]
+            self.m_flags = flags
+
+        def _value(self, si, wo) -> np.ndarray:
+            if wo[2] <= 0 or si.wi[2] <= 0:
+                return np.zeros(3)
+            b = self.evaluate_basis(self.meta["basis"], [[wo[0], wo[1], wo[2]]])[0]
+            fitted = np.zeros(3)
+            for k, tex in enumerate(self.textures):
+                c = tex.eval(si)
+                stored = np.array([c[0], c[1], c[2]], dtype=np.float64)
+                fitted += b[k] * (stored * self.scale[k] + self.offset[k])
+            if self.meta.get("clamp") is not None:
+                fitted = np.clip(fitted, *self.meta["clamp"])
+            if self.meta["transfer"] == "srgb":
+                fitted = self.srgb_to_linear(np.maximum(fitted, 0.0))
+            return np.maximum(fitted, 0.0)
+
+        def eval(self, ctx, si, wo, active=True):
+            v = self._value(si, wo)
+            return mi.Color3f(float(v[0]), float(v[1]), float(v[2]))
+
+        def pdf(self, ctx, si, wo, active=True):
+            if wo[2] <= 0 or si.wi[2] <= 0:
+                return 0.0
+            return float(wo[2]) / math.pi
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            bs = mi.BSDFSample3f()
+            wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            pdf = self.pdf(ctx, si, wo)
+            bs.wo, bs.pdf, bs.eta = wo, pdf, 1.0
+            bs.sampled_type = int(mi.BSDFFlags.DiffuseReflection)
+            bs.sampled_component = 0
+            if pdf <= 0:
+                return bs, mi.Color3f(0.0)
+            v = self._value(si, wo) / pdf
+            return bs, mi.Color3f(float(v[0]), float(v[1]), float(v[2]))
+
+        def traverse(self, callback):
+            pass
+
+        def to_string(self):
+            return f"BtfcBSDF[path={self.directory}]"
+
+    return BtfcBSDF
+
+
+def register() -> None:
+    """Register the ``btfc`` BSDF with Mitsuba (sets ``scalar_rgb`` if no variant is set)."""
+    mi = _mi()
+    cls = _plugin_class()
+    globals()["BtfcBSDF"] = cls
+    mi.register_bsdf("btfc", lambda props: cls(props))
+
+
+def scene_dict(directory, light, *, spp: int = 1, filter_type: str = "nearest") -> dict:
+    """A head-on scene: the texture on a rectangle, one pixel per texel, a directional light.
+
+    ``light`` is the direction toward the light in the capture frame (world frame
+    here); the orthographic camera sits on +z looking down with up +y.
+    """
+    mi = _mi()
+    meta = json.loads((Path(directory) / "btfc.json").read_text())
+    w, h = meta["width"], meta["height"]
+    light = np.asarray(light, dtype=np.float64)
+    light = light / np.linalg.norm(light)
+    # The orthographic camera sees x in [-1, 1] and y in [-h/w, h/w] (w >= h), or
+    # x in [-w/h, w/h] and y in [-1, 1] (h > w): the rectangle fills it exactly.
+    sx, sy = (1.0, h / w) if w >= h else (w / h, 1.0)
+    return {
+        "type": "scene",
+        "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
+        "sensor": {
+            "type": "orthographic",
+            "to_world": mi.ScalarTransform4f().look_at(
+                origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]
+            ),
+            "film": {
+                "type": "hdrfilm",
+                "width": w,
+                "height": h,
+                "rfilter": {"type": "box"},
+                "pixel_format": "rgb",
+            },
+            "sampler": {"type": "independent", "sample_count": spp},
+        },
+        "surface": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().scale([sx, sy, 1.0]),
+            "bsdf": {"type": "btfc", "path": str(directory), "filter_type": filter_type},
+        },
+        "light": {
+            "type": "directional",
+            "direction": (-light).tolist(),
+            "irradiance": {"type": "rgb", "value": 1.0},
+        },
+    }
+
+
+def render(directory, light, *, spp: int = 1) -> np.ndarray:
+    """Render :func:`scene_dict`: ``(H, W, 3)`` float32 linear RGB."""
+    mi = _mi()
+    register()
+    scene = mi.load_dict(scene_dict(directory, light, spp=spp))
+    return np.array(mi.render(scene), dtype=np.float32)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4:
+        print("usage: python btfc_mitsuba.py EXPORT_DIR X,Y,Z OUT.exr", file=sys.stderr)
+        sys.exit(2)
+    image = render(sys.argv[1], [float(v) for v in sys.argv[2].split(",")])
+    _mi().Bitmap(image).write(sys.argv[3])

@@ -1,0 +1,29 @@
+"""``--target mitsuba``: the EXR export plus a Mitsuba 3 BSDF plugin (``btfc_mitsuba.py``).
+
+The directory holds everything of ``--target exr`` (``coeff_XX.exr`` textures,
+``btfc.json``, ``btfc_decode.py``) and ``btfc_mitsuba.py``, which registers the
+BSDF ``btfc`` (property ``path`` = the export directory) and renders a head-on
+scene. The frame convention (capture +x, +y, +z = Mitsuba's local ``s``, ``t``,
+``n``) is in that file's docstring and in the README.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from . import exr, require
+from .coefficients import Export
+
+__all__ = ["check_available", "write"]
+
+
+def check_available() -> None:
+    """One-line error naming the package when ``mitsuba`` is not installed."""
+    require("mitsuba", "mitsuba", "mitsuba")
+
+
+def write(export: Export, out: Path) -> dict:
+    summary = exr.write(export, out)
+    shutil.copyfile(Path(__file__).with_name("btfc_mitsuba.py"), out / "btfc_mitsuba.py")
+    return {**summary, "files": summary["files"] + 1, "plugin": "btfc_mitsuba.py"}
