@@ -1,0 +1,39 @@
+"""``btfcompress view FILE.btfc [--port N]``: serve the WebGL2 viewer on 127.0.0.1."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from . import common_options
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "view",
+        help="relight a .btfc in the browser (WebGL2 viewer on localhost)",
+        description="Export FILE.btfc for the web viewer into a temporary directory, "
+        "serve it on 127.0.0.1 and print the URL; Ctrl-C stops.",
+    )
+    p.add_argument("file", metavar="FILE.btfc")
+    p.add_argument("--port", type=int, default=0, help="TCP port (default: a free one)")
+    common_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> None:
+    from ..export import export
+    from ..export.web import serve
+
+    with tempfile.TemporaryDirectory(prefix="btfc-view-") as tmp:
+        out = Path(tmp) / "web"
+        export(args.file, out, "web")
+        server, url = serve(out, args.port)
+        print(f"btfcompress view: {url}  (Ctrl-C stops)", flush=True)
+        try:
+            while True:
+                time.sleep(3600)
+        finally:
+            server.shutdown()
+            server.server_close()
