@@ -1,4 +1,4 @@
-"""Mitsuba 3 BSDF plugin ``btfc`` for a btfcompress export (copied next to it as ``btfc_mitsuba.py``).
+"""Mitsuba 3 BSDF plugin ``btfc`` for a btfcompress export (copied next to it).
 
 Standalone: it needs ``mitsuba`` (variant ``scalar_rgb`` or another RGB variant),
 NumPy and ``btfc_decode.py`` from the same directory, not btfcompress or torch.
@@ -42,11 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["BtfcBSDF", "register", "render", "scene_dict"]
-
-_HERE = Path(__file__).resolve().parent
-if str(_HERE) not in sys.path:
-    sys.path.insert(0, str(_HERE))
+__all__ = ["register", "render", "scene_dict"]
 
 
 def _mi():
@@ -59,6 +55,9 @@ def _mi():
 
 def _plugin_class():
     mi = _mi()
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:  # btfc_decode.py sits next to this file in an export
+        sys.path.insert(0, here)
     from btfc_decode import evaluate_basis, srgb_to_linear
 
     class BtfcBSDF(mi.BSDF):

@@ -124,7 +124,9 @@ def basis_spec(basis, num_coeffs: int) -> dict:
         from ..bases.ptm import ptm_terms
 
         spec["exponents"] = [list(t) for t in ptm_terms(basis.order)]
-        spec["coefficient_order"] = "by total degree, then decreasing power of u: 1, u, v, uu, uv, vv"
+        spec["coefficient_order"] = (
+            "by total degree, then decreasing power of u: 1, u, v, uu, uv, vv"
+        )
     else:
         spec["coefficient_order"] = "by l, then m = -l..l (column l^2 + l + m)"
     return spec

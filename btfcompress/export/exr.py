@@ -37,9 +37,7 @@ MULTILAYER = "coefficients.exr"
 
 def channel_names(spec: dict) -> list[list[str]]:
     """``[[R, G, B] names]`` per coefficient, in coefficient order."""
-    return [
-        [f"c{i:02d}_{label}.{c}" for c in "RGB"] for i, label in enumerate(spec["labels"])
-    ]
+    return [[f"c{i:02d}_{label}.{c}" for c in "RGB"] for i, label in enumerate(spec["labels"])]
 
 
 def _write_exr(path: Path, channels: dict[str, np.ndarray]) -> None:
@@ -95,4 +93,8 @@ def write(export: Export, out: Path, *, half: bool = False) -> dict:
     write_sidecar(out, meta)
     copy_decoder(out)
     (out / "basis.glsl").write_text(glsl_source(export.spec, export.transfer, export.clamp))
-    return {"files": len(entries) + 4, "coefficients": len(entries), "sample_type": meta["sample_type"]}
+    return {
+        "files": len(entries) + 4,
+        "coefficients": len(entries),
+        "sample_type": meta["sample_type"],
+    }

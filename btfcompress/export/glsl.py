@@ -47,6 +47,7 @@ void btfc_basis(vec3 light, out float b[BTFC_NUM_COEFFS]) {{
     float phi = (light.x == 0.0 && light.y == 0.0) ? 0.0 : atan(light.y, light.x);
 """
 
+
 def _transfer(transfer: str, clamp) -> str:
     pre = ""
     if clamp is not None:
@@ -87,7 +88,8 @@ def _lf(spec: dict) -> list[str]:
             "    S[0] = 1.0;",
             "    S[1] = t;",
             f"    for (int l = 1; l < {degree}; l++) {{",
-            "        S[l + 1] = (float(2 * l + 1) * t * S[l] - float(l) * S[l - 1]) / float(l + 1);",
+            "        S[l + 1] = (float(2 * l + 1) * t * S[l] - float(l) * S[l - 1])"
+            " / float(l + 1);",
             "    }",
         ]
         for term in extra:
@@ -125,7 +127,9 @@ def _harmonic(spec: dict) -> list[str]:
             "    float s = 2.0 * sqrt(c * (1.0 - c));",
         ]
         az = math.sqrt(2 / math.pi)
-    lines.append(f"    float L[{(order + 1) * (order + 1)}];  // P_l^m(ax), index l * {order + 1} + m")
+    lines.append(
+        f"    float L[{(order + 1) * (order + 1)}];  // P_l^m(ax), index l * {order + 1} + m"
+    )
     width = order + 1
     for m in range(order + 1):
         # P_m^m = (2m - 1)!! s^m, P_{m+1}^m = ax (2m + 1) P_m^m, then the recurrence

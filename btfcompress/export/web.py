@@ -61,4 +61,3 @@ def serve(directory: str | Path, port: int = 0) -> tuple[http.server.ThreadingHT
     server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     return server, f"http://127.0.0.1:{server.server_address[1]}/index.html"
-
