@@ -12,6 +12,9 @@ import json
 import shutil
 import subprocess
 import sys
+import tempfile
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,3 +183,39 @@ def test_web_viewer_in_chromium(tmp_path, basis, order, options, color):
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_view_command_serves_the_viewer(tmp_path):
+    """``btfcompress view`` prints a 127.0.0.1 URL that serves the page and its data."""
+    import os
+    import urllib.request
+
+    start = time.time() - 1
+    src = make_btfc(tmp_path / "t.btfc", "ptm")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    with subprocess.Popen(
+        [sys.executable, "-m", "btfcompress", "view", str(src)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=env,
+    ) as proc:
+        try:
+            line = proc.stdout.readline()
+            url = line.split()[2]
+            assert url.startswith("http://127.0.0.1:") and url.endswith("/index.html"), line
+            with urllib.request.urlopen(url, timeout=30) as r:
+                assert b"viewer.js" in r.read()
+            base = url.rsplit("/", 1)[0]
+            with urllib.request.urlopen(base + "/btfc.json", timeout=30) as r:
+                meta = json.loads(r.read())
+            assert meta["basis"]["id"] == "ptm" and meta["width"] == 16
+            with urllib.request.urlopen(base + "/coeffs.f32", timeout=30) as r:
+                assert len(r.read()) == 6 * 12 * 16 * 3 * 4
+        finally:
+            proc.terminate()
+            assert proc.wait(timeout=30) == 0  # SIGTERM stops it cleanly
+    served = [
+        p for p in Path(tempfile.gettempdir()).glob("btfc-view-*") if p.stat().st_mtime > start
+    ]
+    assert not served  # its temporary export is removed

@@ -23,9 +23,13 @@ def register(subparsers) -> None:
 
 
 def run(args) -> None:
+    import signal
+    import sys
+
     from ..export import export
     from ..export.web import serve
 
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # clean up on kill, too
     with tempfile.TemporaryDirectory(prefix="btfc-view-") as tmp:
         out = Path(tmp) / "web"
         export(args.file, out, "web")

@@ -175,7 +175,10 @@ def scene_dict(directory, light, *, spp: int = 1, filter_type: str = "nearest") 
                 "rfilter": {"type": "box"},
                 "pixel_format": "rgb",
             },
-            "sampler": {"type": "independent", "sample_count": spp},
+            # one unjittered sample per stratum: spp = 1 samples the pixel centre, so
+            # every sample sees its own texel (a random position may land within
+            # float32 rounding of a texel edge and read the neighbour)
+            "sampler": {"type": "stratified", "sample_count": spp, "jitter": False},
         },
         "surface": {
             "type": "rectangle",
