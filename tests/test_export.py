@@ -109,6 +109,34 @@ def test_exr_reference_decoder_matches_library(tmp_path, basis, kw, options, col
     np.testing.assert_allclose(dec.decode(meta, coeffs, fitted), library(src, fitted), atol=2e-6)
 
 
+def test_grey_and_spatial_pca_files(tmp_path):
+    """A one-channel stack exports as grey RGB; spatial-PCA planes are expanded first."""
+    stack = make_stack()
+    grey = BTF(stack.values[..., :1].contiguous(), stack.light_dirs, "srgb", 8)
+    src = tmp_path / "g.btfc"
+    codec.encode(grey, src, basis="sh", order=2, quant="f16", quiet=True)
+    out = tmp_path / "g"
+    export(src, out, "exr")
+    dec = load_decoder(out)
+    got = dec.decode(*dec.load(out), LIGHTS)
+    np.testing.assert_allclose(got, np.repeat(library(src), 3, axis=-1), atol=2e-6)
+    src = tmp_path / "s.btfc"
+    codec.encode(
+        stack,
+        src,
+        basis="legendre-fourier",
+        order=2,
+        quant="u8",
+        spatial_rank=6,
+        spatial_block=2,
+        quiet=True,
+    )
+    export(src, tmp_path / "s", "exr")
+    dec = load_decoder(tmp_path / "s")
+    got = dec.decode(*dec.load(tmp_path / "s"), LIGHTS)
+    np.testing.assert_allclose(got, library(src), atol=2e-6)
+
+
 def test_reference_decoder_needs_neither_torch_nor_btfcompress(tmp_path):
     src = encode(tmp_path, "legendre-fourier", {"order": 3}, {"constant": True}, "ycbcr")
     out = tmp_path / "exr"

@@ -9,6 +9,7 @@ scene. The frame convention (capture +x, +y, +z = Mitsuba's local ``s``, ``t``,
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -25,5 +26,9 @@ def check_available() -> None:
 
 def write(export: Export, out: Path) -> dict:
     summary = exr.write(export, out)
+    meta = json.loads((out / "btfc.json").read_text())
+    meta["target"] = "mitsuba"
+    meta["files"]["plugin"] = "btfc_mitsuba.py"
+    exr.write_sidecar(out, meta)
     shutil.copyfile(Path(__file__).with_name("btfc_mitsuba.py"), out / "btfc_mitsuba.py")
     return {**summary, "files": summary["files"] + 1, "plugin": "btfc_mitsuba.py"}
