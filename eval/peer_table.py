@@ -3,14 +3,17 @@
 ``python -m eval.peer_table [--item DIR] [--json]``
 
 Every fit is directly on the **stored** values (8-bit / 255, i.e. sRGB as
-stored; ``BTF.stored_values()``), to compare with DESIGN.md section 7. PSNR
+stored; ``BTF.stored_values()``), to compare with independent numpy fits made
+while planning (item3: PTM 19.96 / 25.51 dB fitted / held-out, HSH order 2 23.10 /
+27.29, legendre-fourier order 2 25.44 / 28.22, order 3 + constant 29.14 / 30.20). PSNR
 (peak 1) over all pixels, channels and the lights named: "fitted" fits and
-evaluates all lights; "held-out" fits the lights with ``index % 5 != 2``
+evaluates all lights; "held-out" fits the lights kept by the default split
+(:func:`btfcompress.protocol.heldout_indices`)
 (``BTF.split_lights()``) and evaluates the others; the last column is that
 same held-out fit evaluated on its own fitting lights. No clipping. Analytic bases
 are per-channel least squares (float64, no ridge); PCA-9 is joint RGB, its
 eigenvectors extended to the held-out lights as
-:mod:`btfcompress.bases.pca` states (default: legendre-fourier order 4 +
+:mod:`btfcompress.models.pca` states (default: legendre-fourier order 4 +
 constant, ridge 1e-3).
 """
 
@@ -25,10 +28,10 @@ import time
 import torch
 
 from btfcompress import get_basis
-from btfcompress.bases.pca import PCAModel
-from btfcompress.bases.ptm import PTMLRGBModel
-from btfcompress.btf import heldout_indices
-from btfcompress.lightmodel import BasisModel, LightModel
+from btfcompress.models import BasisModel, LightModel
+from btfcompress.models.pca import PCAModel
+from btfcompress.models.ptm_lrgb import PTMLRGBModel
+from btfcompress.protocol import heldout_indices, psnr_from_mse
 
 from .bench_pca import DEFAULT_ITEM, load_rti_stored
 
@@ -61,8 +64,8 @@ ROWS = [
 
 
 def psnr(pred: torch.Tensor, true: torch.Tensor) -> float:
-    mse = float((pred.double() - true.double()).square().mean())
-    return -10 * math.log10(mse) if mse > 0 else math.inf
+    db = psnr_from_mse(float((pred.double() - true.double()).square().mean()))
+    return math.inf if db is None else db
 
 
 def evaluate(
@@ -83,7 +86,8 @@ def evaluate(
         true = values[start : start + 32768][:, :, eval_idx]
         total += float((pred - true.double()).square().sum())
         count += pred.numel()
-    return -10 * math.log10(total / count)
+    db = psnr_from_mse(total / count)
+    return math.inf if db is None else db
 
 
 def run(item: str) -> dict:
