@@ -223,7 +223,7 @@ def load_export(path: str | Path) -> Export:
     Refuses data-driven files (PCA, neural): they have no analytic basis.
     """
     from ..codec import open_compressed
-    from ..lightmodel import BasisModel
+    from ..models import BasisModel
 
     path = Path(path)
     stack = open_compressed(path)
@@ -238,7 +238,7 @@ def load_export(path: str | Path) -> Export:
         path=path,
         transfer=stack.transfer,
         color_space=stack.color_space,
-        source_name=str(stack.reader.meta.get("source", {}).get("name", path.stem)),
+        source_name=stack.header.source.name or path.stem,
         light_dirs=stack.light_dirs.numpy(),
         clamp=color_clamp(stack.color),
     )
