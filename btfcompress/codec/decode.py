@@ -119,6 +119,18 @@ class CompressedStack:
         y1 = self.height if y1 is None else y1
         if not 0 <= y0 < y1 <= self.height:
             raise BtfError(f"rows [{y0}, {y1}): expected 0 <= y0 < y1 <= {self.height}")
+        if self.spatial is None:  # dequantise each tile straight into the result
+            out = torch.empty(self.num_latents, y1 - y0, self.width, dtype=torch.float32)
+            for i, (t0, t1) in enumerate(self.tiles):
+                if t1 <= y0 or t0 >= y1:
+                    continue
+                a, b = max(y0, t0), min(y1, t1)
+                stored = self.reader.read(f"tile/{i:06d}")
+                if (a, b) == (t0, t1):
+                    self.quantizer.inverse(stored, out=out[:, a - y0 : b - y0])
+                else:
+                    out[:, a - y0 : b - y0] = self.quantizer.inverse(stored[:, a - t0 : b - t0])
+            return out
         parts = []
         for i, (t0, t1) in enumerate(self.tiles):
             if t1 <= y0 or t0 >= y1:

@@ -314,14 +314,18 @@ class Quantizer:
             return q.astype(_NP_DTYPES[self.mode])
         return planes.to(torch.float32).numpy().astype(_NP_DTYPES[self.mode])
 
-    def inverse(self, stored: np.ndarray) -> torch.Tensor:
-        """Stored planes -> float32 planes."""
-        x = torch.from_numpy(np.asarray(stored).astype(np.float32))
-        if self.mode in _LEVELS:
-            x64 = x.to(torch.float64)
-            x = x64 * self._shape(self.scale, x.ndim) + self._shape(self.offset, x.ndim)
-            x = x.to(torch.float32)
-        return x
+    def inverse(self, stored: np.ndarray, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Stored planes -> float32 planes (written into ``out`` if given, e.g. a row slice)."""
+        stored = np.asarray(stored)
+        if self.mode in _LEVELS:  # offset + q * scale in float64, in one pass
+            q = torch.from_numpy(stored).to(torch.float64)
+            scale, offset = self._shape(self.scale, q.ndim), self._shape(self.offset, q.ndim)
+            x = torch.addcmul(offset, q, scale)
+        else:
+            x = torch.from_numpy(stored)
+        if out is None:
+            return x.to(torch.float32)
+        return out.copy_(x)
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
         """Bound ``(Q,)`` float64 on ``|inverse(forward(x)) - x|`` per plane.

@@ -123,8 +123,16 @@ class BasisModel(LightModel):
 
     def decode_planes(self, flat: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         design = self.basis.evaluate(dirs.to(torch.float64)).to(torch.float32)
+        c, k = len(self.counts), max(self.counts)
+        if all(n == k for n in self.counts):
+            # One product (N, K) @ (K, T C) that writes the output in its final (N, T, C)
+            # layout: the coefficients are interleaved by channel first (a copy K / N the
+            # size of the output) instead of interleaving the output afterwards.
+            t = flat.shape[1]
+            coeffs = flat.reshape(c, k, t).permute(1, 2, 0).reshape(k, t * c)
+            return torch.matmul(design[:, :k], coeffs).view(-1, t, c)
         parts = [
-            torch.matmul(design[:, :k], flat[o : o + k]) for o, k in zip(self.offsets, self.counts)
+            torch.matmul(design[:, :n], flat[o : o + n]) for o, n in zip(self.offsets, self.counts)
         ]
         return torch.stack(parts, dim=-1)  # (N, T, C)
 
