@@ -135,8 +135,20 @@ class Colour:
         return from_decorrelated(values + self._zero(values.dtype), self.mode)
 
     def matrix(self) -> torch.Tensor:
-        """``M`` (3, 3) float64 with ``inverse(y) = M y``."""
-        return self.inverse(torch.eye(3, dtype=torch.float64)).T
+        """``M`` (3, 3) float64 with ``inverse(y) = M y`` (inside the unit RGB cube).
+
+        Taken by differences around mid-grey: the YCbCr inverse (kornia) clips its
+        RGB result to ``[0, 1]``, so the images of the unit vectors would not do.
+
+        >>> m = Colour("ycbcr").matrix()
+        >>> y = Colour("ycbcr").forward(torch.tensor([[0.2, 0.5, 0.7]], dtype=torch.float64))
+        >>> [round(float(v), 6) for v in (y @ m.T)[0]]
+        [0.2, 0.5, 0.7]
+        """
+        grey = self.forward(torch.full((1, 3), 0.5, dtype=torch.float64))
+        step = 1e-3
+        probes = grey + step * torch.eye(3, dtype=torch.float64)
+        return ((self.inverse(probes) - self.inverse(grey)) / step).T
 
     def state(self) -> str:
         return self.mode

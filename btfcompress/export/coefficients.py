@@ -194,18 +194,10 @@ class Export:
 
 
 def _color_matrix(color: str) -> np.ndarray:
-    """``M`` with ``color_inverse(y) = M y``, by differences around mid-grey.
+    """``M`` with ``color_inverse(y) = M y`` (:meth:`btfcompress.codec.Colour.matrix`)."""
+    from ..codec import Colour
 
-    Taken inside the unit cube because the YCbCr inverse clamps its RGB result
-    to ``[0, 1]`` (kornia); see :func:`color_clamp`.
-    """
-    from ..codec import color_forward, color_inverse
-
-    grey = torch.full((1, 3), 0.5, dtype=torch.float64)
-    y0 = color_forward(grey, color)
-    step = 1e-3
-    probes = y0 + step * torch.eye(3, dtype=torch.float64)
-    return ((color_inverse(probes, color) - color_inverse(y0, color)) / step).T.numpy()
+    return Colour(color).matrix().numpy()
 
 
 def color_clamp(color: str) -> list[float] | None:
