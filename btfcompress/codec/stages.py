@@ -135,8 +135,20 @@ class Colour:
         return from_decorrelated(values + self._zero(values.dtype), self.mode)
 
     def matrix(self) -> torch.Tensor:
-        """``M`` (3, 3) float64 with ``inverse(y) = M y``."""
-        return self.inverse(torch.eye(3, dtype=torch.float64)).T
+        """``M`` (3, 3) float64 with ``inverse(y) = M y`` (inside the unit RGB cube).
+
+        Taken by differences around mid-grey: the YCbCr inverse (kornia) clips its
+        RGB result to ``[0, 1]``, so the images of the unit vectors would not do.
+
+        >>> m = Colour("ycbcr").matrix()
+        >>> y = Colour("ycbcr").forward(torch.tensor([[0.2, 0.5, 0.7]], dtype=torch.float64))
+        >>> [round(float(v), 6) for v in (y @ m.T)[0]]
+        [0.2, 0.5, 0.7]
+        """
+        grey = self.forward(torch.full((1, 3), 0.5, dtype=torch.float64))
+        step = 1e-3
+        probes = grey + step * torch.eye(3, dtype=torch.float64)
+        return ((self.inverse(probes) - self.inverse(grey)) / step).T
 
     def state(self) -> str:
         return self.mode
@@ -314,14 +326,18 @@ class Quantizer:
             return q.astype(_NP_DTYPES[self.mode])
         return planes.to(torch.float32).numpy().astype(_NP_DTYPES[self.mode])
 
-    def inverse(self, stored: np.ndarray) -> torch.Tensor:
-        """Stored planes -> float32 planes."""
-        x = torch.from_numpy(np.asarray(stored).astype(np.float32))
-        if self.mode in _LEVELS:
-            x64 = x.to(torch.float64)
-            x = x64 * self._shape(self.scale, x.ndim) + self._shape(self.offset, x.ndim)
-            x = x.to(torch.float32)
-        return x
+    def inverse(self, stored: np.ndarray, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Stored planes -> float32 planes (written into ``out`` if given, e.g. a row slice)."""
+        stored = np.asarray(stored)
+        if self.mode in _LEVELS:  # offset + q * scale in float64, in one pass
+            q = torch.from_numpy(stored).to(torch.float64)
+            scale, offset = self._shape(self.scale, q.ndim), self._shape(self.offset, q.ndim)
+            x = torch.addcmul(offset, q, scale)
+        else:
+            x = torch.from_numpy(stored)
+        if out is None:
+            return x.to(torch.float32)
+        return out.copy_(x)
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
         """Bound ``(Q,)`` float64 on ``|inverse(forward(x)) - x|`` per plane.
