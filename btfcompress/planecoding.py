@@ -1,0 +1,577 @@
+"""Coding coefficient planes with image codecs, with the bits allocated by rate and distortion.
+
+The spatial coding stage. It takes float coefficient planes ``(P, H, W)`` (in
+row tiles) and stores each plane of each tile as one image codestream, so a
+texel region still decodes from the tiles that cover its rows.
+
+1. **Where the error is measured.** :class:`LatentRotation` rotates the
+   coefficients of an analytic basis into coordinates that are orthonormal over
+   the captured lights: per channel, with ``A = Q R`` the QR factorisation of the
+   design matrix at the fitted lights (in the fitting domain), it stores
+   ``z = R c``. The reconstruction at the captured lights is ``A c = Q z``, so
+   an error ``dz`` in the stored planes costs exactly ``|dz|^2`` summed over the
+   lights. PCA eigenvectors are orthonormal already. :func:`plane_gains` gives,
+   per stored plane, the reconstruction MSE (mean over lights, texels and
+   channels, on the RGB side of the colour stage) per unit of plane MSE, so the
+   coding error of a file is predicted as ``sum_p gain_p * mse_p``
+   (:func:`predicted_mse`).
+2. **Mapping to integers.** Every plane is mapped to 16 bits over its own range
+   (``offset = min``, ``scale = (max - min) / 65535`` over the whole image, so
+   every tile of a plane uses the same map). In the rotated coordinates the
+   16-bit step costs ``gain * scale^2 / 12``, far below any coding error chosen
+   here, and since the codec's quality is searched in absolute error (3.), a
+   few extreme texels do not set the error of the rest of the plane.
+3. **Measured rate and distortion.** :func:`measure_tile` codes each plane of a
+   tile at every quality level of the codec and keeps the codestreams, their
+   bytes and their squared error against the float plane; plus the point
+   "drop" (the plane replaced by its mean: 0 bytes, error = its variance).
+4. **Allocation.** :func:`allocate` picks one level per plane minimising
+   ``D + lambda R`` (the Lagrangian of the measured curves, equivalent to reverse
+   water-filling when the curves are exponential) and bisects ``lambda`` to meet
+   ``max_bytes`` or ``target_mse``. The chosen codestreams are the ones
+   measured, so the bytes and the coding error of the file are exact, not
+   modelled.
+
+Codecs (:data:`CODECS`), from ``imagecodecs``: ``jpegxl`` (JPEG XL, 16-bit,
+lossy by butteraugli distance, or lossless), ``jpeg2k`` (OpenJPEG, 16-bit,
+lossy by a target PSNR, or lossless) and ``zstd`` (the 16-bit plane bytes,
+lossless, as the reference). ``lossless=True`` codes every plane losslessly
+(the only error left is the 16-bit step).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import BtfError
+
+__all__ = [
+    "CODECS",
+    "DEFAULT_CODEC",
+    "Allocation",
+    "LatentRotation",
+    "PlaneCodec",
+    "TileMeasure",
+    "allocate",
+    "decode_tile",
+    "get_codec",
+    "measure_tile",
+    "merge_measures",
+    "plane_gains",
+    "plane_map",
+    "predicted_mse",
+    "rd_frontier",
+]
+
+BITS = 16
+LEVELS_16 = 2**BITS - 1
+#: Level index meaning "plane replaced by its mean".
+DROP = -1
+
+
+# --------------------------------------------------------------------------- codecs
+
+
+@dataclass(frozen=True)
+class PlaneCodec:
+    """One image codec for single-channel uint16 planes.
+
+    ``levels`` run from the coarsest to the finest lossy setting (``None``
+    means lossless); ``knob`` names what a level is.
+    """
+
+    name: str
+    knob: str
+    levels: tuple[float | None, ...]
+    effort: int | None = None
+
+    def encode(self, image: np.ndarray, level: float | None) -> bytes:
+        import imagecodecs as ic
+
+        image = np.ascontiguousarray(image, dtype=np.uint16)
+        if self.name == "jpegxl":
+            if level is None:
+                return ic.jpegxl_encode(image, lossless=True, effort=self.effort, numthreads=1)
+            return ic.jpegxl_encode(image, distance=level, effort=self.effort, numthreads=1)
+        if self.name == "jpeg2k":
+            if level is None:
+                return ic.jpeg2k_encode(image, reversible=True, numthreads=1)
+            return ic.jpeg2k_encode(image, level=level, numthreads=1)
+        if self.name == "zstd":
+            import zstandard
+
+            return zstandard.ZstdCompressor(level=9).compress(image.astype("<u2").tobytes())
+        raise BtfError(f"plane codec {self.name!r}: unknown")
+
+    def decode(self, data: bytes, shape: tuple[int, int]) -> np.ndarray:
+        import imagecodecs as ic
+
+        if self.name == "jpegxl":
+            out = ic.jpegxl_decode(data, numthreads=1)
+        elif self.name == "jpeg2k":
+            out = ic.jpeg2k_decode(data, numthreads=1)
+        elif self.name == "zstd":
+            import zstandard
+
+            out = np.frombuffer(zstandard.ZstdDecompressor().decompress(data), dtype="<u2")
+            out = out.reshape(shape)
+        else:
+            raise BtfError(f"plane codec {self.name!r}: unknown")
+        out = np.asarray(out)
+        if out.shape != tuple(shape):
+            raise BtfError(f"plane codestream: decoded {out.shape}, expected {tuple(shape)}")
+        return out.astype(np.uint16, copy=False)
+
+
+#: JPEG XL distances (butteraugli units relative to the plane's 16-bit range).
+_JXL_DISTANCES = (25.0, 15.0, 10.0, 6.0, 4.0, 2.5, 1.5, 1.0, 0.6, 0.35, 0.2, 0.1, 0.05)
+#: OpenJPEG target PSNRs (dB against the 16-bit peak).
+_J2K_PSNRS = (30.0, 36.0, 42.0, 48.0, 54.0, 60.0, 66.0, 72.0, 78.0, 84.0)
+
+CODECS: dict[str, PlaneCodec] = {
+    "jpegxl": PlaneCodec("jpegxl", "distance", (*_JXL_DISTANCES, None), effort=3),
+    "jpeg2k": PlaneCodec("jpeg2k", "psnr_db", (*_J2K_PSNRS, None)),
+    "zstd": PlaneCodec("zstd", "lossless", (None,)),
+}
+DEFAULT_CODEC = "jpegxl"
+
+
+def get_codec(name: str, *, effort: int | None = None) -> PlaneCodec:
+    """The codec ``name`` of :data:`CODECS` (``effort`` overrides JPEG XL's, 1..9).
+
+    >>> get_codec("jpegxl").knob
+    'distance'
+    """
+    if name not in CODECS:
+        raise BtfError(f"--codec: expected one of {', '.join(CODECS)}, got {name!r}")
+    codec = CODECS[name]
+    if effort is not None:
+        if name != "jpegxl" or not 1 <= int(effort) <= 9:
+            raise BtfError(f"--codec-effort {effort}: only jpegxl has an effort, 1..9")
+        codec = PlaneCodec(codec.name, codec.knob, codec.levels, effort=int(effort))
+    return codec
+
+
+# --------------------------------------------------------------------------- rotation
+
+
+@dataclass
+class LatentRotation:
+    """Per-channel upper-triangular ``R`` blocks: stored planes ``z = R c``.
+
+    ``blocks[c]`` is ``(k_c, k_c)`` float64 (rounded through float32, the
+    precision it is stored in, so encoder and decoder use the same matrix);
+    latents of channel ``c`` occupy ``offsets[c] : offsets[c] + k_c``.
+    """
+
+    blocks: list[torch.Tensor]
+
+    @classmethod
+    def for_design(cls, design: torch.Tensor, counts: Sequence[int]) -> LatentRotation:
+        """From the design matrix ``(L, K)`` at the fitted lights and the per-channel counts.
+
+        The QR of the first ``k`` columns is the leading ``k x k`` block of the
+        full QR, so one factorisation serves every count.
+
+        >>> a = torch.randn(30, 4, dtype=torch.float64)
+        >>> r = LatentRotation.for_design(a, [4]).blocks[0]
+        >>> q = a @ torch.linalg.inv(r)  # reconstruction A c = q z: q is orthonormal
+        >>> bool(torch.allclose(q.T @ q, torch.eye(4, dtype=torch.float64), atol=1e-5))
+        True
+        """
+        r = torch.linalg.qr(design.to(torch.float64), mode="r").R
+        return cls([r[:k, :k].to(torch.float32).to(torch.float64) for k in counts])
+
+    @property
+    def counts(self) -> list[int]:
+        return [int(b.shape[0]) for b in self.blocks]
+
+    def _split(self, planes: torch.Tensor):
+        o = 0
+        for b in self.blocks:
+            k = b.shape[0]
+            yield b, planes[o : o + k]
+            o += k
+
+    def forward(self, planes: torch.Tensor) -> torch.Tensor:
+        """Coefficient planes ``(P, H, W)`` -> rotated planes, same shape, float32."""
+        p, h, w = planes.shape
+        out = [
+            (b @ x.reshape(b.shape[0], -1).to(torch.float64)).reshape(-1, h, w)
+            for b, x in self._split(planes)
+        ]
+        return torch.cat(out).to(torch.float32)
+
+    def inverse(self, planes: torch.Tensor) -> torch.Tensor:
+        """Rotated planes -> coefficient planes (a triangular solve), float32."""
+        p, h, w = planes.shape
+        out = [
+            torch.linalg.solve_triangular(
+                b, x.reshape(b.shape[0], -1).to(torch.float64), upper=True
+            ).reshape(-1, h, w)
+            for b, x in self._split(planes)
+        ]
+        return torch.cat(out).to(torch.float32)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {f"r{c}": b.to(torch.float32).numpy() for c, b in enumerate(self.blocks)}
+
+    @classmethod
+    def from_state(cls, tensors: dict[str, np.ndarray], channels: int) -> LatentRotation:
+        return cls(
+            [
+                torch.from_numpy(np.asarray(tensors[f"r{c}"])).to(torch.float64)
+                for c in range(channels)
+            ]
+        )
+
+
+def plane_gains(
+    num_planes: int,
+    *,
+    num_lights: int,
+    channels: int,
+    plane_channels: Sequence[int] | None = None,
+    color_matrix: torch.Tensor | None = None,
+) -> np.ndarray:
+    """Reconstruction MSE per unit plane MSE, ``(P,)`` float64, for orthonormal planes.
+
+    The reconstruction MSE is the mean over ``num_lights x channels`` values
+    per texel. A plane of decorrelated channel ``c`` reaches RGB through
+    column ``c`` of the inverse colour matrix ``M`` (``rgb = M y``), so its
+    gain is ``|M[:, c]|^2 / (L C)``; without a colour matrix (RGB, or joint PCA)
+    the gain is ``1 / (L C)``.
+
+    >>> plane_gains(2, num_lights=10, channels=3).tolist()
+    [0.03333333333333333, 0.03333333333333333]
+    """
+    base = 1.0 / (num_lights * channels)
+    gains = np.full(num_planes, base)
+    if color_matrix is not None and plane_channels is not None:
+        col = color_matrix.to(torch.float64).square().sum(dim=0).numpy()
+        for p, c in enumerate(plane_channels):
+            if c is not None and c >= 0:
+                gains[p] = base * col[c]
+    return gains
+
+
+# --------------------------------------------------------------------------- 16-bit map
+
+
+def plane_map(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(offset, scale)`` float64 per plane so that ``x = q * scale + offset``, q in 0..65535.
+
+    >>> offset, scale = plane_map(np.array([-1.0, 2.0]), np.array([1.0, 2.0]))
+    >>> [round(float(s) * 65535, 9) for s in scale]
+    [2.0, 65535.0]
+    """
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    span = high - low
+    scale = np.where(span > 0, span / LEVELS_16, 1.0)
+    return low.copy(), scale
+
+
+def _to_uint(x: np.ndarray, offset: float, scale: float) -> np.ndarray:
+    q = np.rint((x.astype(np.float64) - offset) / scale)
+    return np.clip(q, 0, LEVELS_16).astype(np.uint16)
+
+
+def _from_uint(q: np.ndarray, offset: float, scale: float) -> np.ndarray:
+    return q.astype(np.float64) * scale + offset
+
+
+# --------------------------------------------------------------------------- measure
+
+
+@dataclass
+class TileMeasure:
+    """Measured coding of one tile: per plane and level, bytes, squared error, codestreams.
+
+    ``bytes[p][i]``, ``sse[p][i]`` for level ``i`` of the codec; ``drop_sse[p]``
+    is the squared error of replacing plane ``p`` by ``fill[p]``; ``texels``
+    per plane; ``blobs[p][i]`` the codestreams (kept to be written).
+    """
+
+    bytes: np.ndarray  # (P, N) int64
+    sse: np.ndarray  # (P, N) float64
+    drop_sse: np.ndarray  # (P,)
+    texels: int
+    blobs: list[list[bytes]] = field(repr=False, default_factory=list)
+
+
+def measure_tile(
+    planes: torch.Tensor | np.ndarray,
+    codec: PlaneCodec,
+    offset: np.ndarray,
+    scale: np.ndarray,
+    fill: np.ndarray,
+    *,
+    levels: Sequence[int] | None = None,
+    keep_blobs: bool = True,
+) -> TileMeasure:
+    """Code every plane of a tile ``(P, h, w)`` at every level (or ``levels`` indices).
+
+    Levels not in ``levels`` get ``bytes = -1`` (not measured).
+    """
+    x = planes.numpy() if isinstance(planes, torch.Tensor) else np.asarray(planes)
+    p, h, w = x.shape
+    n = len(codec.levels)
+    chosen = range(n) if levels is None else levels
+    nbytes = np.full((p, n), -1, dtype=np.int64)
+    sse = np.full((p, n), np.inf)
+    blobs: list[list[bytes]] = [[b""] * n for _ in range(p)]
+    drop = np.empty(p)
+    for i in range(p):
+        xi = x[i].astype(np.float64)
+        drop[i] = float(np.square(xi - fill[i]).sum())
+        q = _to_uint(xi, offset[i], scale[i])
+        for j in chosen:
+            blob = codec.encode(q, codec.levels[j])
+            rec = _from_uint(codec.decode(blob, (h, w)), offset[i], scale[i])
+            nbytes[i, j] = len(blob)
+            sse[i, j] = float(np.square(rec - xi).sum())
+            if keep_blobs:
+                blobs[i][j] = blob
+    return TileMeasure(nbytes, sse, drop, h * w, blobs if keep_blobs else [])
+
+
+def merge_measures(measures: Sequence[TileMeasure]) -> TileMeasure:
+    """Sum over tiles (bytes, squared errors, texels); the blobs stay per tile."""
+    return TileMeasure(
+        bytes=np.sum([m.bytes for m in measures], axis=0),
+        sse=np.sum([m.sse for m in measures], axis=0),
+        drop_sse=np.sum([m.drop_sse for m in measures], axis=0),
+        texels=sum(m.texels for m in measures),
+    )
+
+
+# --------------------------------------------------------------------------- allocate
+
+
+@dataclass
+class Allocation:
+    """One level index per plane (:data:`DROP` = the plane's mean), and what it costs.
+
+    ``bytes``: codestream bytes of all tiles; ``mse``: predicted coding MSE of
+    the reconstruction (gains applied, mean over texels), exact for the
+    measured codestreams when the planes are orthonormal.
+    """
+
+    levels: list[int]
+    bytes: int
+    mse: float
+    plane_mse: list[float]
+
+    def to_json(self, codec: PlaneCodec) -> dict[str, Any]:
+        return {
+            "codec": codec.name,
+            "knob": codec.knob,
+            "levels": [None if i == DROP else codec.levels[i] for i in self.levels],
+            "dropped": [p for p, i in enumerate(self.levels) if i == DROP],
+            "lossless": [
+                p for p, i in enumerate(self.levels) if i != DROP and codec.levels[i] is None
+            ],
+            "bytes": int(self.bytes),
+            "coding_mse": self.mse,
+        }
+
+
+def _options(m: TileMeasure, gains: np.ndarray, exact: Sequence[int]):
+    """Per plane: arrays (level index, bytes, weighted mse) of its choices, drop included."""
+    out = []
+    for p in range(m.bytes.shape[0]):
+        ok = np.nonzero(m.bytes[p] >= 0)[0]
+        idx = list(ok)
+        nb = list(m.bytes[p, ok])
+        d = list(m.sse[p, ok] / m.texels * gains[p])
+        if p not in exact:
+            idx.append(DROP)
+            nb.append(0)
+            d.append(m.drop_sse[p] / m.texels * gains[p])
+        elif not idx:
+            raise BtfError(f"plane {p} must be exact but no level was measured")
+        out.append((np.array(idx), np.array(nb, dtype=np.float64), np.array(d)))
+    return out
+
+
+def _pick(options, lam: float) -> list[int]:
+    return [int(np.argmin(d + lam * nb)) for _, nb, d in options]
+
+
+def _totals(options, picks):
+    nb = sum(float(o[1][k]) for o, k in zip(options, picks))
+    d = [float(o[2][k]) for o, k in zip(options, picks)]
+    return nb, sum(d), d
+
+
+def _bisect(pred, *, true_when_large: bool) -> float:
+    """The boundary lambda of a monotone predicate on a log scale (1e-30 .. 1e30)."""
+    lo, hi = 1e-30, 1e30
+    for _ in range(240):
+        mid = math.sqrt(lo * hi)
+        if pred(mid) == true_when_large:
+            hi = mid
+        else:
+            lo = mid
+        if hi / lo < 1 + 1e-9:
+            break
+    return hi if true_when_large else lo
+
+
+def allocate(
+    measure: TileMeasure,
+    gains: np.ndarray,
+    *,
+    max_bytes: float | None = None,
+    target_mse: float | None = None,
+    exact: Sequence[int] = (),
+) -> Allocation:
+    """Levels per plane on the measured curves.
+
+    ``target_mse``: the fewest bytes with predicted coding MSE ``<= target_mse``.
+    ``max_bytes``: the least MSE within that many codestream bytes (if both, the
+    cheaper of the two). Neither: every plane at its finest level (lossless).
+    ``exact`` planes (integers such as a cluster index) are never dropped and are
+    coded at their finest level.
+
+    >>> m = TileMeasure(np.array([[10, 100]]), np.array([[4.0, 0.0]]), np.array([9.0]), 1)
+    >>> allocate(m, np.ones(1), target_mse=5.0).levels, allocate(m, np.ones(1), max_bytes=5).levels
+    ([0], [-1])
+    """
+    options = _options(measure, gains, exact)
+    for p in exact:  # keep only the finest level
+        idx, nb, d = options[p]
+        options[p] = (idx[-1:], nb[-1:], d[-1:])
+    if max_bytes is None and target_mse is None:
+        picks = [int(np.nonzero(o[0] != DROP)[0][-1]) for o in options]
+    else:
+        lam = 0.0
+        if target_mse is not None:  # largest lambda still within the target
+            lam = _bisect(
+                lambda x: _totals(options, _pick(options, x))[1] <= target_mse,
+                true_when_large=False,
+            )
+        if max_bytes is not None:  # smallest lambda within the budget
+            lam = max(
+                lam,
+                _bisect(
+                    lambda x: _totals(options, _pick(options, x))[0] <= max_bytes,
+                    true_when_large=True,
+                ),
+            )
+        picks = _pick(options, lam)
+    nb, d, per = _totals(options, picks)
+    levels = [int(o[0][k]) for o, k in zip(options, picks)]
+    return Allocation(levels=levels, bytes=int(nb), mse=d, plane_mse=per)
+
+
+def rd_frontier(measure: TileMeasure, gains: np.ndarray, *, points: int = 60) -> np.ndarray:
+    """``(N, 2)`` (bytes, coding MSE) of the allocations along the Lagrangian sweep.
+
+    The operational R-D curve of a model's planes; [scene] compares model orders
+    at equal bytes with it (add each model's unquantised MSE to the coding MSE).
+    """
+    options = _options(measure, gains, ())
+    out = []
+    for lam in np.logspace(-16, 2, points):
+        nb, d, _ = _totals(options, _pick(options, float(lam)))
+        out.append((nb, d))
+    return np.unique(np.array(out), axis=0)
+
+
+def predicted_mse(plane_mse: np.ndarray, gains: np.ndarray) -> float:
+    """Reconstruction MSE from per-plane MSEs of orthonormal planes: ``sum gains * mse``."""
+    return float(np.dot(np.asarray(plane_mse, np.float64), gains))
+
+
+# --------------------------------------------------------------------------- decode
+
+
+def decode_tile(
+    blob: bytes | np.ndarray,
+    lengths: Sequence[int],
+    levels: Sequence[int],
+    codec: PlaneCodec,
+    offset: np.ndarray,
+    scale: np.ndarray,
+    fill: np.ndarray,
+    shape: tuple[int, int],
+) -> torch.Tensor:
+    """Planes ``(P, h, w)`` float32 from a tile's concatenated codestreams."""
+    data = memoryview(blob if isinstance(blob, bytes) else np.asarray(blob, np.uint8).tobytes())
+    if sum(lengths) != len(data):
+        raise BtfError(f"coded tile: {len(data)} bytes, the header lists {sum(lengths)}")
+    out = np.empty((len(lengths), *shape), dtype=np.float32)
+    pos = 0
+    for p, (n, lv) in enumerate(zip(lengths, levels)):
+        if lv == DROP:
+            out[p] = fill[p]
+            continue
+        q = codec.decode(bytes(data[pos : pos + n]), shape)
+        out[p] = _from_uint(q, offset[p], scale[p])
+        pos += n
+    return torch.from_numpy(out)
+
+
+# --------------------------------------------------------------------------- models
+
+
+@dataclass
+class PlaneSetup:
+    """How a light model's planes are coded: the rotation (or None), gains, exact planes."""
+
+    rotation: LatentRotation | None
+    gains: np.ndarray
+    exact: list[int]
+
+
+def setup_for_model(
+    model: Any,
+    dirs: torch.Tensor,
+    *,
+    color_matrix: torch.Tensor | None = None,
+) -> PlaneSetup:
+    """The rotation and gains for ``model`` (a :class:`~btfcompress.lightmodel.LightModel`).
+
+    * analytic (``BasisModel``): rotated by the design's ``R`` at ``dirs``; gains
+      exact (colour included);
+    * PCA: already orthonormal, no rotation; the cluster index (if any) is exact;
+    * any other (neural): no rotation, gains ``1 / (L C)`` (an approximation; the
+      encoder measures the real error afterwards).
+
+    ``color_matrix`` ``M`` (3, 3) maps decorrelated channels to RGB (None: RGB).
+    """
+    from .lightmodel import BasisModel
+
+    num_lights, channels, p = int(dirs.shape[0]), model.channels, model.num_latents
+    if isinstance(model, BasisModel):
+        rotation = LatentRotation.for_design(model.basis.evaluate(dirs), model.counts)
+        plane_channels = [c for c, k in enumerate(model.counts) for _ in range(k)]
+        gains = plane_gains(
+            p,
+            num_lights=num_lights,
+            channels=channels,
+            plane_channels=plane_channels,
+            color_matrix=color_matrix,
+        )
+        return PlaneSetup(rotation, gains, [])
+    exact = [int(i) for i in getattr(model, "index_columns", [])]
+    plane_channels = None
+    if getattr(model, "kind", "") == "pca" and not model.joint:
+        plane_channels = [c for c in range(channels) for _ in range(model.k)] + [-1] * len(exact)
+    gains = plane_gains(
+        p,
+        num_lights=num_lights,
+        channels=channels,
+        plane_channels=plane_channels,
+        color_matrix=color_matrix,
+    )
+    for i in exact:
+        gains[i] = 0.0
+    return PlaneSetup(None, gains, exact)
