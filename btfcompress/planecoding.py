@@ -232,6 +232,26 @@ class LatentRotation:
         )
 
 
+def color_matrix(color: str) -> torch.Tensor | None:
+    """``M`` (3, 3) float64 with ``rgb = M y`` for the decorrelated channels ``y`` (None: RGB).
+
+    The inverse of the linear part of :func:`btfcompress.color.to_decorrelated`
+    (taken at RGB inputs in ``[0, 1]``, where no transform clamps).
+
+    >>> m = color_matrix("ycbcr")
+    >>> round(float(m[0, 2]), 3)  # R = Y + 1.403 (Cr - 0.5)
+    1.403
+    """
+    from .color import to_decorrelated
+
+    if color == "rgb":
+        return None
+    eye = torch.eye(3, dtype=torch.float64)
+    zero = to_decorrelated(torch.zeros(1, 3, dtype=torch.float64), color)[0]
+    forward = (to_decorrelated(eye, color) - zero).T  # y = T rgb
+    return torch.linalg.inv(forward)
+
+
 def plane_gains(
     num_planes: int,
     *,
