@@ -595,3 +595,162 @@ def setup_for_model(
     for i in exact:
         gains[i] = 0.0
     return PlaneSetup(None, gains, exact)
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+#: Above this many plane texels (planes x texels) the measured codestreams are not
+#: kept in memory; the chosen level is coded again when the tile is written.
+KEEP_BLOBS_TEXELS = 64 * 2**20
+
+
+@dataclass
+class PlaneCoder:
+    """What a decoder needs to turn a tile's codestreams back into coefficient planes.
+
+    ``levels[p]``: level index of plane ``p`` in ``codec.levels`` (:data:`DROP`:
+    the constant ``fill[p]``); ``offset``/``scale``: the 16-bit map of the
+    stored (rotated) planes; ``rotation``: None or the per-channel ``R`` blocks.
+    """
+
+    codec: PlaneCodec
+    levels: list[int]
+    offset: np.ndarray
+    scale: np.ndarray
+    fill: np.ndarray
+    rotation: LatentRotation | None = None
+
+    def to_meta(self) -> dict[str, Any]:
+        return {
+            "codec": self.codec.name,
+            "effort": self.codec.effort,
+            "levels": [None if i == DROP else self.codec.levels[i] for i in self.levels],
+            "level_index": list(self.levels),
+            "offset": self.offset.tolist(),
+            "scale": self.scale.tolist(),
+            "fill": self.fill.tolist(),
+            "rotation": None if self.rotation is None else self.rotation.counts,
+        }
+
+    def tensors(self) -> dict[str, np.ndarray]:
+        return {} if self.rotation is None else self.rotation.state()
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any], tensors: dict[str, np.ndarray]) -> PlaneCoder:
+        codec = get_codec(meta["codec"], effort=meta.get("effort"))
+        rot = meta.get("rotation")
+        return cls(
+            codec=codec,
+            levels=[int(i) for i in meta["level_index"]],
+            offset=np.asarray(meta["offset"], np.float64),
+            scale=np.asarray(meta["scale"], np.float64),
+            fill=np.asarray(meta["fill"], np.float64),
+            rotation=None if rot is None else LatentRotation.from_state(tensors, len(rot)),
+        )
+
+    def encode_tile(self, stored: torch.Tensor) -> list[bytes]:
+        """Codestreams of a tile's stored planes at the allocated levels (empty if dropped)."""
+        x = stored.numpy()
+        out = []
+        for p, lv in enumerate(self.levels):
+            if lv == DROP:
+                out.append(b"")
+            else:
+                q = _to_uint(x[p], self.offset[p], self.scale[p])
+                out.append(self.codec.encode(q, self.codec.levels[lv]))
+        return out
+
+    def decode_tile(self, blob: bytes | np.ndarray, lengths: Sequence[int], shape) -> torch.Tensor:
+        """Coefficient planes ``(P, h, w)`` float32 (rotation undone) of one tile."""
+        stored = decode_tile(
+            blob, lengths, self.levels, self.codec, self.offset, self.scale, self.fill, shape
+        )
+        return stored if self.rotation is None else self.rotation.inverse(stored)
+
+
+@dataclass
+class CodingPlan:
+    """The outcome of :func:`plan_coding`: the coder, its allocation, per-tile codestreams."""
+
+    coder: PlaneCoder
+    allocation: Allocation
+    measure: TileMeasure
+    _tiles: Any = field(repr=False, default=None)
+    _blobs: list | None = field(repr=False, default=None)
+
+    def tile_blobs(self, i: int) -> list[bytes]:
+        """Codestreams of tile ``i`` (the measured ones when kept, else coded again)."""
+        if self._blobs is not None:
+            return [
+                b"" if lv == DROP else self._blobs[i][p][lv]
+                for p, lv in enumerate(self.coder.levels)
+            ]
+        return self.coder.encode_tile(self._stored(i))
+
+    def _stored(self, i: int) -> torch.Tensor:
+        planes = self._tiles[i]
+        rot = self.coder.rotation
+        return planes if rot is None else rot.forward(planes)
+
+
+def plan_coding(
+    tiles: Any,
+    num_tiles: int,
+    setup: PlaneSetup,
+    codec: PlaneCodec,
+    *,
+    target_mse: float | None = None,
+    max_bytes: float | None = None,
+    lossless: bool = False,
+    progress_fn=None,
+) -> CodingPlan:
+    """Rotate, map, measure and allocate the planes of ``tiles[0..num_tiles)``.
+
+    ``tiles[i]`` is the float32 ``(P, h, W)`` coefficient planes of tile ``i`` (a
+    spill file or a list). Two passes: ranges and means of the stored planes, then
+    every level of every plane of every tile coded and measured. ``lossless``
+    keeps every plane at its finest level (lossless).
+    """
+    rot = setup.rotation
+
+    def stored(i):
+        x = tiles[i]
+        return x if rot is None else rot.forward(x)
+
+    low = high = total = None
+    count = 0
+    for i in range(num_tiles):
+        x = stored(i)
+        x = x.reshape(x.shape[0], -1).to(torch.float64)
+        lo, hi, s = x.amin(1).numpy(), x.amax(1).numpy(), x.sum(1).numpy()
+        low = lo if low is None else np.minimum(low, lo)
+        high = hi if high is None else np.maximum(high, hi)
+        total = s if total is None else total + s
+        count += x.shape[1]
+    offset, scale = plane_map(low, high)
+    fill = total / max(count, 1)
+    for p in setup.exact:  # integers: the map must be the identity
+        offset[p], scale[p] = 0.0, 1.0
+    p_count = len(offset)
+    keep = p_count * count <= KEEP_BLOBS_TEXELS
+    all_levels = list(range(len(codec.levels)))
+    measures, blobs = [], [] if keep else None
+    rng = range(num_tiles) if progress_fn is None else progress_fn(range(num_tiles))
+    for i in rng:
+        levels = [all_levels[-1]] if lossless else all_levels
+        m = measure_tile(stored(i), codec, offset, scale, fill, levels=levels, keep_blobs=keep)
+        measures.append(m)
+        if keep:
+            blobs.append(m.blobs)
+            m.blobs = []
+    merged = merge_measures(measures)
+    alloc = allocate(
+        merged,
+        setup.gains,
+        max_bytes=None if lossless else max_bytes,
+        target_mse=None if lossless else target_mse,
+        exact=setup.exact,
+    )
+    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot)
+    return CodingPlan(coder, alloc, merged, _tiles=tiles, _blobs=blobs)

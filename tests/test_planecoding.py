@@ -150,3 +150,36 @@ def test_unknown_codec_is_a_one_line_error():
 
     with pytest.raises(BtfError, match="--codec: expected one of"):
         pc.get_codec("gif")
+
+
+def test_plan_codes_tiles_and_the_header_decodes_them():
+    """The coding plan's predicted error is the error of the written codestreams."""
+    dirs = directions.fibonacci_hemisphere(40)
+    model = BasisModel(get_basis("legendre-fourier", order=2), [9])
+    setup = pc.setup_for_model(model, dirs)
+    x = torch.from_numpy(np.concatenate([_smooth_planes(3, 50, 40, seed=s) for s in range(3)]))
+    tiles = [x[:, :32], x[:, 32:]]
+    codec = pc.get_codec("jpegxl")
+    plan = pc.plan_coding(tiles, 2, setup, codec, target_mse=1e-6)
+    assert plan.allocation.mse <= 1e-6
+    coder = pc.PlaneCoder.from_meta(plan.coder.to_meta(), plan.coder.tensors())
+    sse = 0.0
+    nbytes = 0
+    for i, t in enumerate(tiles):
+        blobs = plan.tile_blobs(i)
+        nbytes += sum(map(len, blobs))
+        back = coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], t.shape[1:])
+        dz = setup.rotation.forward(back) - setup.rotation.forward(t)
+        sse += float((dz.to(torch.float64).square().sum(dim=(1, 2)).numpy() * setup.gains).sum())
+    assert nbytes == plan.allocation.bytes
+    assert sse / (50 * 40) == pytest.approx(plan.allocation.mse, rel=1e-3)
+    lossless = pc.plan_coding(tiles, 2, setup, codec, lossless=True)
+    assert all(codec.levels[lv] is None for lv in lossless.coder.levels)
+
+
+def test_files_bytes_counts_the_images_on_disk(shared_data):
+    import btfcompress
+
+    root = shared_data / "realrti" / "item3"
+    want = sum(p.stat().st_size for p in root.glob("*.jpg"))
+    assert btfcompress.io.open_stack(root).files_bytes() == want

@@ -51,6 +51,13 @@ class StackSource:
             * BYTES_PER_SAMPLE[self.bit_depth]
         )
 
+    def files_bytes(self) -> int | None:
+        """Bytes on disk of the input files (the image files of a stack), None if unknown."""
+        from pathlib import Path
+
+        path = Path(self.path)
+        return path.stat().st_size if path.is_file() else None
+
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         """Linear float32 values of image rows ``[y0, y1)``: ``(L, y1 - y0, W, C)``."""
         raise NotImplementedError

@@ -74,6 +74,11 @@ class ImageStackSource(StackSource):
     divisors: np.ndarray | None = None  # (L, C) float32, applied after normalisation
     workers: int = 1  # decoding threads; 0: one per CPU
 
+    def files_bytes(self) -> int | None:
+        """Bytes on disk of the image files (a zip holding them counted once)."""
+        paths = {Path(ref.path) for ref in self.images}
+        return sum(p.stat().st_size for p in paths if p.is_file()) if paths else None
+
     def _pool_size(self) -> int:
         return self.workers if self.workers > 0 else max(1, os.cpu_count() or 1)
 
