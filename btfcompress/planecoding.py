@@ -59,6 +59,7 @@ __all__ = [
     "PlaneCodec",
     "TileMeasure",
     "allocate",
+    "best_under_budget",
     "decode_tile",
     "get_codec",
     "measure_tile",
@@ -332,17 +333,26 @@ def measure_tile(
     scale: np.ndarray,
     fill: np.ndarray,
     *,
-    levels: Sequence[int] | None = None,
+    levels: Sequence[int] | Sequence[Sequence[int]] | None = None,
+    stop_mse: np.ndarray | None = None,
     keep_blobs: bool = True,
 ) -> TileMeasure:
-    """Code every plane of a tile ``(P, h, w)`` at every level (or ``levels`` indices).
+    """Code every plane of a tile ``(P, h, w)`` at every level, coarse to fine.
 
-    Levels not in ``levels`` get ``bytes = -1`` (not measured).
+    ``levels``: the level indices to measure, for all planes or one list per
+    plane (default all). ``stop_mse`` ``(P,)``: stop measuring a plane at the first
+    level whose MSE (per texel, plane units) is at most that. Levels not measured
+    get ``bytes = -1``.
     """
     x = planes.numpy() if isinstance(planes, torch.Tensor) else np.asarray(planes)
     p, h, w = x.shape
     n = len(codec.levels)
-    chosen = range(n) if levels is None else levels
+    if levels is None:
+        per_plane = [list(range(n))] * p
+    elif len(levels) and not isinstance(levels[0], int | np.integer):
+        per_plane = [list(lv) for lv in levels]
+    else:
+        per_plane = [list(levels)] * p
     nbytes = np.full((p, n), -1, dtype=np.int64)
     sse = np.full((p, n), np.inf)
     blobs: list[list[bytes]] = [[b""] * n for _ in range(p)]
@@ -351,20 +361,26 @@ def measure_tile(
         xi = x[i].astype(np.float64)
         drop[i] = float(np.square(xi - fill[i]).sum())
         q = _to_uint(xi, offset[i], scale[i])
-        for j in chosen:
+        for j in sorted(per_plane[i]):
             blob = codec.encode(q, codec.levels[j])
             rec = _from_uint(codec.decode(blob, (h, w)), offset[i], scale[i])
             nbytes[i, j] = len(blob)
             sse[i, j] = float(np.square(rec - xi).sum())
             if keep_blobs:
                 blobs[i][j] = blob
+            if stop_mse is not None and sse[i, j] <= stop_mse[i] * h * w:
+                break
     return TileMeasure(nbytes, sse, drop, h * w, blobs if keep_blobs else [])
 
 
 def merge_measures(measures: Sequence[TileMeasure]) -> TileMeasure:
-    """Sum over tiles (bytes, squared errors, texels); the blobs stay per tile."""
+    """Sum over tiles (bytes, squared errors, texels); the blobs stay per tile.
+
+    A level counts as measured only if every tile measured it.
+    """
+    nbytes = np.stack([m.bytes for m in measures])
     return TileMeasure(
-        bytes=np.sum([m.bytes for m in measures], axis=0),
+        bytes=np.where((nbytes >= 0).all(axis=0), nbytes.sum(axis=0), -1),
         sse=np.sum([m.sse for m in measures], axis=0),
         drop_sse=np.sum([m.drop_sse for m in measures], axis=0),
         texels=sum(m.texels for m in measures),
@@ -503,6 +519,31 @@ def rd_frontier(measure: TileMeasure, gains: np.ndarray, *, points: int = 60) ->
         nb, d, _ = _totals(options, _pick(options, float(lam)))
         out.append((nb, d))
     return np.unique(np.array(out), axis=0)
+
+
+def best_under_budget(
+    candidates: dict[str, tuple[TileMeasure, np.ndarray, float, int]], max_bytes: float
+) -> tuple[str | None, Allocation | None, float]:
+    """The candidate model with the least total MSE within ``max_bytes``.
+
+    ``candidates[name] = (measure, gains, unquantised_mse, fixed_bytes)``, where
+    ``fixed_bytes`` is what the model costs besides its planes (its tensors, the
+    header). Returns ``(name, allocation, total_mse)``; ``(None, None, inf)`` if no
+    candidate fits. This is the machinery for choosing a model order under a byte
+    budget: measure each order's planes once, then compare at equal bytes.
+
+    >>> m = TileMeasure(np.array([[10, 100]]), np.array([[4.0, 0.0]]), np.array([9.0]), 1)
+    >>> best_under_budget({"a": (m, np.ones(1), 1.0, 0), "b": (m, np.ones(1), 0.5, 10)}, 120)[0]
+    'b'
+    """
+    best: tuple[str | None, Allocation | None, float] = (None, None, math.inf)
+    for name, (measure, gains, base, fixed) in candidates.items():
+        if fixed > max_bytes:
+            continue
+        a = allocate(measure, gains, max_bytes=max_bytes - fixed)
+        if a.bytes + fixed <= max_bytes and base + a.mse < best[2]:
+            best = (name, a, base + a.mse)
+    return best
 
 
 def predicted_mse(plane_mse: np.ndarray, gains: np.ndarray) -> float:
@@ -734,12 +775,25 @@ def plan_coding(
         offset[p], scale[p] = 0.0, 1.0
     p_count = len(offset)
     keep = p_count * count <= KEEP_BLOBS_TEXELS
-    all_levels = list(range(len(codec.levels)))
+    n = len(codec.levels)
+    levels: list[list[int]] = [
+        [n - 1] if lossless or q in setup.exact else [] for q in range(p_count)
+    ]
+    stop = None
+    if target_mse is not None and max_bytes is None and not lossless:
+        # reverse water-filling: no plane needs an error below target / P; a margin of 8
+        gains = np.where(setup.gains > 0, setup.gains, np.inf)
+        stop = target_mse / (8 * p_count * gains)
     measures, blobs = [], [] if keep else None
     rng = range(num_tiles) if progress_fn is None else progress_fn(range(num_tiles))
     for i in rng:
-        levels = [all_levels[-1]] if lossless else all_levels
-        m = measure_tile(stored(i), codec, offset, scale, fill, levels=levels, keep_blobs=keep)
+        todo = [lv if lv else list(range(n)) for lv in levels]
+        m = measure_tile(
+            stored(i), codec, offset, scale, fill, levels=todo, stop_mse=stop, keep_blobs=keep
+        )
+        if i == 0 and stop is not None:  # later tiles measure what the first one needed
+            levels = [list(np.nonzero(m.bytes[q] >= 0)[0]) for q in range(p_count)]
+            stop = None
         measures.append(m)
         if keep:
             blobs.append(m.blobs)
