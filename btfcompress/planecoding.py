@@ -310,6 +310,27 @@ def _from_uint(q: np.ndarray, offset: float, scale: float) -> np.ndarray:
 # --------------------------------------------------------------------------- measure
 
 
+def _workers() -> int:
+    """Threads for coding planes (the codecs release the GIL): one per CPU, at most 8."""
+    import os
+
+    return max(1, min(8, os.cpu_count() or 1))
+
+
+def _map(fn, items) -> None:
+    items = list(items)
+    workers = min(_workers(), len(items))
+    if workers <= 1:
+        for i in items:
+            fn(i)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(fn, items):
+            pass
+
+
 @dataclass
 class TileMeasure:
     """Measured coding of one tile: per plane and level, bytes, squared error, codestreams.
@@ -357,7 +378,8 @@ def measure_tile(
     sse = np.full((p, n), np.inf)
     blobs: list[list[bytes]] = [[b""] * n for _ in range(p)]
     drop = np.empty(p)
-    for i in range(p):
+
+    def one(i: int) -> None:
         xi = x[i].astype(np.float64)
         drop[i] = float(np.square(xi - fill[i]).sum())
         q = _to_uint(xi, offset[i], scale[i])
@@ -370,6 +392,8 @@ def measure_tile(
                 blobs[i][j] = blob
             if stop_mse is not None and sse[i, j] <= stop_mse[i] * h * w:
                 break
+
+    _map(one, range(p))
     return TileMeasure(nbytes, sse, drop, h * w, blobs if keep_blobs else [])
 
 
@@ -569,14 +593,16 @@ def decode_tile(
     if sum(lengths) != len(data):
         raise BtfError(f"coded tile: {len(data)} bytes, the header lists {sum(lengths)}")
     out = np.empty((len(lengths), *shape), dtype=np.float32)
-    pos = 0
-    for p, (n, lv) in enumerate(zip(lengths, levels)):
-        if lv == DROP:
+    starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
+
+    def one(p: int) -> None:
+        if levels[p] == DROP:
             out[p] = fill[p]
-            continue
-        q = codec.decode(bytes(data[pos : pos + n]), shape)
-        out[p] = _from_uint(q, offset[p], scale[p])
-        pos += n
+        else:
+            q = codec.decode(bytes(data[starts[p] : starts[p + 1]]), shape)
+            out[p] = _from_uint(q, offset[p], scale[p])
+
+    _map(one, range(len(lengths)))
     return torch.from_numpy(out)
 
 
@@ -693,13 +719,14 @@ class PlaneCoder:
     def encode_tile(self, stored: torch.Tensor) -> list[bytes]:
         """Codestreams of a tile's stored planes at the allocated levels (empty if dropped)."""
         x = stored.numpy()
-        out = []
-        for p, lv in enumerate(self.levels):
-            if lv == DROP:
-                out.append(b"")
-            else:
+        out = [b""] * len(self.levels)
+
+        def one(p: int) -> None:
+            if self.levels[p] != DROP:
                 q = _to_uint(x[p], self.offset[p], self.scale[p])
-                out.append(self.codec.encode(q, self.codec.levels[lv]))
+                out[p] = self.codec.encode(q, self.codec.levels[self.levels[p]])
+
+        _map(one, range(len(self.levels)))
         return out
 
     def decode_tile(self, blob: bytes | np.ndarray, lengths: Sequence[int], shape) -> torch.Tensor:
