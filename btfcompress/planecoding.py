@@ -634,12 +634,11 @@ def setup_for_model(
 
     ``color_matrix`` ``M`` (3, 3) maps decorrelated channels to RGB (None: RGB).
     """
-    from .lightmodel import BasisModel
-
     num_lights, channels, p = int(dirs.shape[0]), model.channels, model.num_latents
-    if isinstance(model, BasisModel):
-        rotation = LatentRotation.for_design(model.basis.evaluate(dirs), model.counts)
-        plane_channels = [c for c, k in enumerate(model.counts) for _ in range(k)]
+    basis, counts = getattr(model, "basis", None), getattr(model, "counts", None)
+    if basis is not None and counts is not None and sum(counts) == p:  # per-channel fits
+        rotation = LatentRotation.for_design(basis.evaluate(dirs.to(torch.float64)), counts)
+        plane_channels = [c for c, k in enumerate(counts) for _ in range(k)]
         gains = plane_gains(
             p,
             num_lights=num_lights,
@@ -650,7 +649,7 @@ def setup_for_model(
         return PlaneSetup(rotation, gains, [])
     exact = [int(i) for i in getattr(model, "index_columns", [])]
     plane_channels = None
-    if getattr(model, "kind", "") == "pca" and not model.joint:
+    if getattr(model, "kind", "") == "pca" and not getattr(model, "joint", True):
         plane_channels = [c for c in range(channels) for _ in range(model.k)] + [-1] * len(exact)
     gains = plane_gains(
         p,
