@@ -16,3 +16,7 @@ class HorizonWarning(UserWarning):
 
 class IllConditionedWarning(UserWarning):
     """A least-squares fit is ill-conditioned; its high-order terms are unreliable."""
+
+
+class CodingLossWarning(UserWarning):
+    """Quantisation or coding costs more PSNR than the threshold against the unquantised model."""

@@ -624,7 +624,7 @@ def setup_for_model(
     *,
     color_matrix: torch.Tensor | None = None,
 ) -> PlaneSetup:
-    """The rotation and gains for ``model`` (a :class:`~btfcompress.lightmodel.LightModel`).
+    """The rotation and gains for ``model`` (a :class:`~btfcompress.models.LightModel`).
 
     * analytic (``BasisModel``): rotated by the design's ``R`` at ``dirs``; gains
       exact (colour included);
@@ -743,8 +743,15 @@ class CodingPlan:
     coder: PlaneCoder
     allocation: Allocation
     measure: TileMeasure
+    gains: np.ndarray = field(repr=False, default=None)
+    exact: list[int] = field(default_factory=list)
     _tiles: Any = field(repr=False, default=None)
     _blobs: list | None = field(repr=False, default=None)
+
+    def reallocate(self, **targets: Any) -> None:
+        """Allocate again on the same measurements (``max_bytes``, ``target_mse``)."""
+        self.allocation = allocate(self.measure, self.gains, exact=self.exact, **targets)
+        self.coder.levels = self.allocation.levels
 
     def tile_blobs(self, i: int) -> list[bytes]:
         """Codestreams of tile ``i`` (the measured ones when kept, else coded again)."""
@@ -833,4 +840,25 @@ def plan_coding(
         exact=setup.exact,
     )
     coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot)
-    return CodingPlan(coder, alloc, merged, _tiles=tiles, _blobs=blobs)
+    return CodingPlan(
+        coder, alloc, merged, setup.gains, list(setup.exact), _tiles=tiles, _blobs=blobs
+    )
+
+
+def spatial_setup(setup: PlaneSetup, components: torch.Tensor, block: int) -> PlaneSetup:
+    """The setup of spatial-PCA score planes, from the latents' ``setup``.
+
+    A score error ``e`` spreads over a ``b x b`` patch as ``e`` times its component
+    (``P`` latents at ``b^2`` texels); through the latents' rotation and gains its
+    reconstruction MSE per texel is ``e^2 sum_(p, i, j) gain_p (R comp)_(p, i, j)^2 / b^2``.
+    The scores are coded as they are (no rotation); exact latent planes are not
+    supported through the spatial stage.
+    """
+    r = components.shape[0]
+    p = len(setup.gains)
+    comp = components.to(torch.float64).reshape(r, p, block * block).permute(1, 0, 2)
+    if setup.rotation is not None:
+        comp = setup.rotation.forward(comp.to(torch.float32)).to(torch.float64)
+    g = torch.from_numpy(setup.gains)[:, None, None]
+    gains = (g * comp.square()).sum(dim=(0, 2)).numpy() / (block * block)
+    return PlaneSetup(None, gains, [])

@@ -10,7 +10,7 @@ import torch
 
 from btfcompress import directions, get_basis
 from btfcompress import planecoding as pc
-from btfcompress.lightmodel import DATA_DRIVEN, BasisModel
+from btfcompress.models import BasisModel, build_light_model
 
 
 @pytest.mark.parametrize("color", ["rgb", "ycbcr"])
@@ -44,7 +44,7 @@ def test_pca_planes_are_orthonormal():
     gen = torch.Generator().manual_seed(2)
     dirs = directions.fibonacci_hemisphere(30)
     values = torch.rand(4000, 3, 30, generator=gen, dtype=torch.float64)
-    model = DATA_DRIVEN["pca"](channels=3, num_coeffs=6)
+    model = build_light_model("pca", channels=3, coeffs=6)
     model.learn(dirs, values)
     setup = pc.setup_for_model(model, dirs)
     lat = model.encode(dirs, values)

@@ -10,8 +10,8 @@ def register(subparsers) -> None:
         "encode",
         help="compress a light stack to a .btfc file",
         description="Project every texel's light function onto a basis (or a learned model), "
-        "quantise the coefficient planes and store them, zstd-compressed, in a "
-        ".btfc file that decodes with nothing else. Streams the input in row "
+        "code the coefficient planes with an image codec (rate allocated across planes) "
+        "and store them in a .btfc file that decodes with nothing else. Streams the input in row "
         "blocks, so stacks larger than memory work.",
     )
     p.add_argument("input", metavar="INPUT", help="a light stack (any readable format)")
@@ -34,9 +34,31 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--quant",
-        default="u8",
+        default=None,
         choices=["f32", "f16", "u16", "u8"],
-        help="storage of the coefficient planes (default u8)",
+        help="store the planes quantised and zstd-compressed (the 0.1 format) instead of "
+        "image-coded",
+    )
+    coding = p.add_argument_group("image coding of the planes (the default)")
+    coding.add_argument(
+        "--codec", default="jpegxl", choices=["jpegxl", "jpeg2k", "zstd"], help="default jpegxl"
+    )
+    coding.add_argument(
+        "--coding-loss",
+        type=float,
+        default=0.2,
+        metavar="DB",
+        help="PSNR the coding may cost against the unquantised model (default 0.2)",
+    )
+    coding.add_argument(
+        "--target-psnr", type=float, default=None, metavar="DB", help="PSNR of the file instead"
+    )
+    coding.add_argument(
+        "--max-bytes", type=int, default=None, metavar="N", help="the file's size limit"
+    )
+    coding.add_argument("--lossless", action="store_true", help="code every plane losslessly")
+    coding.add_argument(
+        "--codec-effort", type=int, default=None, help="JPEG XL effort 1..9 (default 3)"
     )
     p.add_argument(
         "--color",
@@ -105,6 +127,12 @@ def run(args) -> dict:
         coeffs=args.coeffs,
         chroma_coeffs=args.chroma_coeffs,
         quant=args.quant,
+        codec=args.codec,
+        coding_loss=args.coding_loss,
+        target_psnr=args.target_psnr,
+        max_bytes=args.max_bytes,
+        lossless=args.lossless,
+        codec_effort=args.codec_effort,
         color=args.color,
         domain=args.domain,
         ridge=args.ridge,

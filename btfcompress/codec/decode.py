@@ -75,19 +75,11 @@ class CompressedStack:
         self.color, self.transfer = h.color, h.transfer
         self.num_latents = h.num_latents
         self.tiles = [tuple(t) for t in h.tiles]
-        try:
-            quant = h.quant
-            self.quantizer = Quantizer(
-                quant["dtype"],
-                torch.tensor(quant["scale"], dtype=torch.float64),
-                torch.tensor(quant["offset"], dtype=torch.float64),
-            )
-            self.quant_low = torch.tensor(quant["low"], dtype=torch.float64)
-            self.quant_high = torch.tensor(quant["high"], dtype=torch.float64)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise BtfError(
-                f"{self.path}: incomplete .btfc header ({exc!r} missing or bad)"
-            ) from None
+        self.coder = self.quantizer = None
+        if h.coding is not None:
+            self._open_coding(h)
+        else:
+            self._open_quant(h)
         tensors = {
             name: torch.from_numpy(self.reader.read(f"model/{name}"))
             for name in h.model.get("tensors", [])
@@ -102,9 +94,43 @@ class CompressedStack:
                 energy=float(h.spatial["energy"]),
             )
 
+    def _open_coding(self, h: FileHeader) -> None:
+        from ..planecoding import PlaneCoder
+
+        try:
+            names = [f"r{c}" for c in range(len(h.coding.get("rotation") or []))]
+            tensors = {n: self.reader.read(f"coding/{n}") for n in names}
+            self.coder = PlaneCoder.from_meta(h.coding, tensors)
+            self.coding_lengths = [[int(n) for n in t] for t in h.coding["lengths"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BtfError(
+                f"{self.path}: incomplete .btfc coding header ({exc!r} missing or bad)"
+            ) from None
+
+    def _open_quant(self, h: FileHeader) -> None:
+        try:
+            quant = h.quant
+            self.quantizer = Quantizer(
+                quant["dtype"],
+                torch.tensor(quant["scale"], dtype=torch.float64),
+                torch.tensor(quant["offset"], dtype=torch.float64),
+            )
+            self.quant_low = torch.tensor(quant["low"], dtype=torch.float64)
+            self.quant_high = torch.tensor(quant["high"], dtype=torch.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BtfError(
+                f"{self.path}: incomplete .btfc header ({exc!r} missing or bad)"
+            ) from None
+
     def _tile_planes(self, i: int) -> torch.Tensor:
         y0, y1 = self.tiles[i]
-        planes = self.quantizer.inverse(self.reader.read(f"tile/{i:06d}"))
+        blob = self.reader.read(f"tile/{i:06d}")
+        if self.coder is not None:
+            b = 1 if self.spatial is None else self.spatial.block
+            shape = (-(-(y1 - y0) // b), -(-self.width // b))
+            planes = self.coder.decode_tile(blob, self.coding_lengths[i], shape)
+        else:
+            planes = self.quantizer.inverse(blob)
         if self.spatial is not None:
             planes = self.spatial.inverse(
                 planes, planes=self.num_latents, height=y1 - y0, width=self.width
@@ -199,6 +225,11 @@ def quantization_bound(
     bounds linear ones). See the module docstring for the derivation. Analytic
     light models only.
     """
+    if stack.quantizer is None:
+        raise BtfError(
+            f"{stack.path}: quantization bound: defined for --quant files; this file's "
+            f"planes are image-coded (its measured coding error is in the encode report)"
+        )
     dirs = stack.light_dirs if light_dirs is None else torch.as_tensor(light_dirs)
     err = stack.quantizer.half_steps(stack.quant_low, stack.quant_high)  # (Q,)
     if stack.spatial is not None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,15 +22,16 @@ from typing import Any
 import torch
 
 from .. import __version__
+from .. import planecoding as pc
 from ..btf import BTF
 from ..container import ContainerWriter
-from ..errors import BtfError
+from ..errors import BtfError, CodingLossWarning
 from ..io.source import StackSource
 from ..models import LightModel, build_light_model
 from ..progress import progress
 from ..protocol import compression_ratio, psnr_from_mse, stored_scale
 from .decode import reconstruct_planes
-from .header import FileHeader, SourceInfo
+from .header import HEADER_VERSION, FileHeader, SourceInfo
 from .stages import Colour, Quantizer, RangeMeter, SpatialPCA, Transfer, check_quant, to_patches
 from .streaming import Spill, as_source, release, sample_texels, tile_rows
 
@@ -37,6 +39,15 @@ __all__ = ["encode", "project"]
 
 #: Patches sampled to learn the spatial PCA, by default.
 SPATIAL_SAMPLES = 20000
+#: Rows per coded tile by default (image codecs lose efficiency on thin strips: on
+#: RealRTI item3, PCA 16 at 0.2 dB coding loss, 64 rows cost 545 KB, 256 rows 512 KB).
+CODING_TILE_ROWS = 256
+#: Default coding loss: the PSNR the coding may cost against the unquantised model.
+CODING_LOSS_DB = 0.2
+#: Coding that costs more than this (dB, against the unquantised model) warns...
+WARN_LOSS_DB = 0.5
+#: ... unless the file still scores this PSNR (errors below 1/1000 of the peak).
+QUIET_ABOVE_DB = 60.0
 
 
 def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
@@ -78,7 +89,13 @@ def encode(
     order: int | None = None,
     coeffs: int | None = None,
     chroma_coeffs: int | None = None,
-    quant: str = "u8",
+    quant: str | None = None,
+    codec: str = "jpegxl",
+    coding_loss: float = CODING_LOSS_DB,
+    target_psnr: float | None = None,
+    max_bytes: int | None = None,
+    lossless: bool = False,
+    codec_effort: int | None = None,
     color: str = "rgb",
     domain: str = "stored",
     ridge: float = 0.0,
@@ -101,7 +118,25 @@ def encode(
         Output ``.btfc``, written atomically.
     basis, order, coeffs, chroma_coeffs, ridge, model_options
         The light model, see :func:`btfcompress.models.build_light_model`.
-    quant : {"f32", "f16", "u16", "u8"}
+    quant : {"f32", "f16", "u16", "u8"}, optional
+        Store the planes quantised this way and zstd-compressed (header version
+        1, the format of btfcompress 0.1). Default: image-coded planes (below).
+    codec : {"jpegxl", "jpeg2k", "zstd"}
+        The image codec of the planes (:mod:`btfcompress.planecoding`), default
+        JPEG XL, chosen by measurement (``python -m eval.rate_curves``).
+    coding_loss : float
+        The PSNR (dB) the coding may cost against the unquantised model, on the
+        fitted lights; the allocation spends the fewest bytes that meet it.
+        Default 0.2.
+    target_psnr : float, optional
+        Instead: the PSNR (dB) of the file on the fitted lights.
+    max_bytes : int, optional
+        The file's size limit; the allocation spends it for the least error
+        (with ``target_psnr`` or ``coding_loss``, no more than they need).
+    lossless : bool
+        Code every plane losslessly (16 bits per plane value).
+    codec_effort : int, optional
+        JPEG XL effort, 1..9 (default 3, the best R-D measured on item3).
     color : {"rgb", "ycbcr", "ycocg"}
     domain : {"stored", "linear"}
         Where the light model fits. ``"stored"`` (default) fits the source's own
@@ -116,7 +151,8 @@ def encode(
     spatial_block : int
         Patch side ``b`` of the spatial PCA.
     tile_rows : int, optional
-        Rows per random-access tile (default: about 32 MB of input, at most 64).
+        Rows per random-access tile (default: :data:`CODING_TILE_ROWS` for coded
+        planes; with ``quant``, about 32 MB of input, at most 64).
     learn_texels : int, optional
         Texels a data-driven model learns from; default every texel when they
         fit in ``LEARN_ALL_BYTES`` (2 GiB), else an even sample of that size.
@@ -127,14 +163,25 @@ def encode(
     -------
     report : dict
         ``basis``, ``num_coeffs`` (latents per texel), ``counts``, ``bytes``
-        (file size), ``raw_bytes``, ``ratio``, ``psnr_db`` and ``rmse`` (fitted
-        lights, stored scale), ``encode_seconds``, ``quant``, ``color``,
-        ``spatial_rank``, ``spatial_energy``, ``tiles``, ``path``.
+        (file size), ``raw_bytes``, ``ratio`` (raw bytes / file size),
+        ``files_bytes`` and ``ratio_vs_files`` (the input files on disk / file
+        size; None when unknown), ``psnr_db`` and ``rmse`` (fitted lights, stored
+        scale), ``psnr_unquantised_db`` (the same model and spatial stage without
+        quantisation or coding), ``coding_loss_db``, ``coding`` (the allocation:
+        codec, level per plane, dropped planes, codestream bytes, predicted coding
+        MSE; None with ``quant``), ``encode_seconds``, ``quant``, ``color``,
+        ``spatial_rank``, ``spatial_energy``, ``tiles``, ``path``. Warns
+        (:class:`~btfcompress.errors.CodingLossWarning`, naming the planes) when
+        quantisation and coding cost more than :data:`WARN_LOSS_DB` and the file
+        scores below :data:`QUIET_ABOVE_DB`.
     """
     start = time.perf_counter()
     source, path = as_source(data), Path(path)
     spatial = spatial_rank is not None or spatial_energy is not None
-    _check_parameters(source, path, quant, spatial, spatial_block)
+    _check_parameters(source, path, quant or "u8", spatial, spatial_block)
+    plane_codec = _check_coding(
+        quant, codec, coding_loss, target_psnr, max_bytes, lossless, codec_effort
+    )
     transfer = Transfer.fit(domain, source.color_space)
     colour = Colour.fit(color, source.channels, str(source.path))
     _check_output(path)
@@ -153,41 +200,122 @@ def encode(
         model.learn(dirs, sample_texels(source, learn_texels, colour, transfer))
     block = spatial_block if spatial else 1
     pipe = _Pipeline(source, dirs, transfer, colour, model, block, _rows(source, block, tile_rows))
+    setup = pc.setup_for_model(model, dirs, color_matrix=pc.color_matrix(colour.mode))
     spill_dir = str(path.parent) if str(path.parent) else "."
     spills: list[Spill] = []
+    encoder = {
+        "btfcompress": __version__,
+        "basis": basis,
+        "order": order,
+        "coeffs": coeffs,
+        "chroma_coeffs": chroma_coeffs,
+        "ridge": ridge,
+    }
     try:
-        stored, meter, patches = _project_pass(
+        stored, meter, patches, unq = _project_pass(
             pipe, Spill(spill_dir), spills, spatial_samples, spatial, quiet
         )
         pca = None
         if spatial:
             pca = SpatialPCA.fit(patches, block=block, rank=spatial_rank, energy=spatial_energy)
-            stored, meter = _spatial_pass(pca, stored, Spill(spill_dir), spills, quiet)
-        quantizer = Quantizer.fit(quant, meter.low, meter.high)
-        encoder = {
-            "btfcompress": __version__,
-            "basis": basis,
-            "order": order,
-            "coeffs": coeffs,
-            "chroma_coeffs": chroma_coeffs,
-            "ridge": ridge,
-        }
-        sse, count = _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet)
+            stored, meter, extra = _spatial_pass(
+                pca, stored, Spill(spill_dir), spills, setup, quiet
+            )
+            unq.add_spatial(extra)
+            setup = pc.spatial_setup(setup, pca.components, block)
+        if quant is not None:
+            quantizer = Quantizer.fit(quant, meter.low, meter.high)
+            sse, count = _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet)
+            coding = None
+            shares = _quant_shares(setup, quantizer, pca)
+        else:
+            if tile_rows is None:
+                _group_tiles(pipe, stored, CODING_TILE_ROWS)
+            sse, count, coding = _code_pass(
+                path,
+                pipe,
+                stored,
+                pca,
+                setup,
+                plane_codec,
+                encoder,
+                unq,
+                quiet,
+                coding_loss=coding_loss,
+                target_psnr=target_psnr,
+                max_bytes=max_bytes,
+                lossless=lossless,
+            )
+            shares = coding["plane_mse"]
     finally:
         for spill in spills:
             spill.close()
-    return _report(pipe, path, basis, quant, pca, sse, count, time.perf_counter() - start)
+    report = _report(pipe, path, basis, quant, pca, sse, count, time.perf_counter() - start)
+    report["psnr_unquantised_db"] = unq.psnr()
+    report["coding_loss_db"] = (
+        None
+        if report["psnr_db"] is None or report["psnr_unquantised_db"] is None
+        else report["psnr_unquantised_db"] - report["psnr_db"]
+    )
+    if coding is not None:
+        coding = {k: v for k, v in coding.items() if k != "plane_mse"}
+    report["coding"] = coding
+    _warn_loss(path, report, shares, pipe.model)
+    return report
 
 
 def _rows(source: StackSource, block: int, rows: int | None) -> int:
     return tile_rows(source, block, rows)
 
 
+class _Unquantised:
+    """The error of the model (and spatial stage) before quantisation or coding.
+
+    ``fit_sse`` in the fitting domain (RGB side of the colour stage), where the
+    coding gains are defined; ``stored_sse`` on the stored scale, as ``psnr_db``.
+    """
+
+    def __init__(self):
+        self.fit_sse = self.stored_sse = 0.0
+        self.count = 0
+        self.spatial_mse = 0.0
+
+    def add(self, pipe: _Pipeline, values: torch.Tensor, planes: torch.Tensor) -> None:
+        fitted = pipe.transfer.forward(values)
+        p, h, w = planes.shape
+        rec = pipe.model.decode_planes(planes.reshape(p, h * w), pipe.dirs)
+        rec = pipe.colour.inverse(rec.reshape(pipe.dirs.shape[0], h, w, -1))
+        self.fit_sse += float((rec - fitted).square().sum(dtype=torch.float64))
+        kw = {"color_space": pipe.source.color_space, "bit_depth": pipe.source.bit_depth}
+        diff = stored_scale(pipe.transfer.inverse(rec), **kw) - stored_scale(values, **kw)
+        self.stored_sse += float(diff.square_().sum(dtype=torch.float64))
+        self.count += diff.numel()
+
+    def add_spatial(self, mse: float) -> None:
+        """The spatial PCA's own error (orthogonal to the fit residual, so it adds)."""
+        self.spatial_mse = mse
+
+    @property
+    def fit_mse(self) -> float:
+        return self.fit_sse / max(self.count, 1) + self.spatial_mse
+
+    @property
+    def mse(self) -> float:
+        """On the stored scale (the spatial stage's own error added as measured in the
+        fitting domain)."""
+        return self.stored_sse / max(self.count, 1) + self.spatial_mse
+
+    def psnr(self) -> float | None:
+        return psnr_from_mse(self.mse)
+
+
 def _project_pass(pipe, latents, spills, spatial_samples, spatial, quiet):
-    """Project every tile into ``latents``; the planes' range and a patch sample."""
+    """Project every tile into ``latents``; the planes' range, a patch sample, the
+    unquantised error."""
     spills.append(latents)
     source, p = pipe.source, pipe.model.num_latents
     meter = RangeMeter(p)
+    unq = _Unquantised()
     patch_sample = []
     gen = torch.Generator().manual_seed(0)
     total_patches = -(-source.height // pipe.block) * -(-source.width // pipe.block)
@@ -196,6 +324,7 @@ def _project_pass(pipe, latents, spills, spatial_samples, spatial, quiet):
         source.iter_row_blocks(pipe.rows), desc="project", total=num_tiles, quiet=quiet
     ):
         planes = pipe.forward(values)
+        unq.add(pipe, values, planes)
         del values
         release(source, y0, y1)
         latents.append(planes)
@@ -208,18 +337,248 @@ def _project_pass(pipe, latents, spills, spatial_samples, spatial, quiet):
             )
             idx = torch.randperm(patches.shape[0], generator=gen)[:take]
             patch_sample.append(patches[idx].clone())
-    return latents, meter, (torch.cat(patch_sample) if spatial else None)
+    return latents, meter, (torch.cat(patch_sample) if spatial else None), unq
 
 
-def _spatial_pass(pca, latents, scores, spills, quiet):
-    """Spatial PCA scores of every spilled tile, and their range."""
+def _spatial_pass(pca, latents, scores, spills, setup, quiet):
+    """Spatial PCA scores of every spilled tile, their range, and the PCA's own MSE."""
     spills.append(scores)
     meter = RangeMeter(pca.rank)
+    sse, texels = 0.0, 0
     for i in progress(range(len(latents)), desc="spatial", quiet=quiet):
-        s = pca.forward(latents[i])
+        x = latents[i]
+        s = pca.forward(x)
         scores.append(s)
         meter.update(s)
-    return scores, meter
+        err = pca.inverse(s, planes=x.shape[0], height=x.shape[1], width=x.shape[2]) - x
+        if setup.rotation is not None:
+            err = setup.rotation.forward(err)
+        per = err.to(torch.float64).square().sum(dim=(1, 2)).numpy()
+        sse += float((per * setup.gains).sum())
+        texels += x.shape[1] * x.shape[2]
+    return scores, meter, sse / max(texels, 1)
+
+
+class _Grouped:
+    """Spilled tiles seen as fewer, taller tiles (concatenated along rows)."""
+
+    def __init__(self, spill, groups: list[list[int]]):
+        self.spill, self.groups = spill, groups
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        parts = [self.spill[j] for j in self.groups[i]]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+def _group_tiles(pipe: _Pipeline, stored, rows: int) -> None:
+    """Merge consecutive projection tiles into coded tiles of at most ``rows`` rows."""
+    groups: list[list[int]] = []
+    merged: list[list[int]] = []
+    for j, (y0, y1) in enumerate(pipe.tiles):
+        if groups and y1 - merged[-1][0] <= max(rows, pipe.rows):
+            groups[-1].append(j)
+            merged[-1][1] = y1
+        else:
+            groups.append([j])
+            merged.append([y0, y1])
+    pipe.groups = groups
+    pipe.tiles = merged
+    pipe.rows = max(y1 - y0 for y0, y1 in merged)
+
+
+def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **targets):
+    """Measure, allocate and write the coded planes; the PSNR of what decoding returns.
+
+    With ``max_bytes``, the header and tensors besides the tiles are first
+    estimated, then measured from the written file, and the allocation re-spent
+    until the file fits.
+    """
+    groups = getattr(pipe, "groups", [[i] for i in range(len(pipe.tiles))])
+    tiles = _Grouped(stored, groups)
+    base = unq.mse
+    target_mse, max_bytes = _coding_target(base, **targets)
+    budget = None
+    if max_bytes is not None:  # a first guess; the written size corrects it below
+        _, tensors = pipe.model.state()
+        overhead = 8192 + sum(torch.as_tensor(t).nbytes for t in tensors.values())
+        if pca is not None:
+            overhead += pca.mean.nbytes + pca.components.nbytes
+        budget = max(0, max_bytes - overhead)
+    plan = pc.plan_coding(
+        tiles,
+        len(tiles),
+        setup,
+        codec,
+        target_mse=target_mse,
+        max_bytes=budget,
+        lossless=targets["lossless"],
+        progress_fn=lambda it: progress(it, desc="measure", quiet=quiet),
+    )
+    if max_bytes is None:
+        _write_coded(path, pipe, plan, tiles, pca, encoder)
+    else:
+        _write_within(path, max_bytes, pipe, plan, tiles, pca, encoder, target_mse)
+    sse, count = _decoded_error(path, pipe, quiet)
+    coding = plan.allocation.to_json(codec)
+    coding["target_coding_mse"] = target_mse
+    coding["unquantised_mse"] = base
+    coding["plane_mse"] = plan.allocation.plane_mse
+    return sse, count, coding
+
+
+def _write_within(path, max_bytes, pipe, plan, tiles, pca, encoder, target_mse) -> None:
+    """Write a file of at most ``max_bytes``: sized in a temporary file, re-allocated with
+    what the header and tensors really take, then moved to ``path`` (nothing is written
+    there if it cannot fit)."""
+    import os
+
+    with tempfile.TemporaryDirectory(dir=path.parent if str(path.parent) else ".") as tmp:
+        trial = Path(tmp) / "size.btfc"
+        for _ in range(6):
+            _write_coded(trial, pipe, plan, tiles, pca, encoder)
+            size = trial.stat().st_size
+            if size <= max_bytes:
+                os.replace(trial, path)
+                return
+            fixed = size - plan.allocation.bytes
+            if fixed > max_bytes:
+                raise BtfError(
+                    f"--max-bytes {max_bytes}: the model and header alone take {fixed} bytes"
+                )
+            plan.reallocate(max_bytes=max_bytes - fixed - 16, target_mse=target_mse)
+    raise BtfError(f"--max-bytes {max_bytes}: the allocation did not converge; raise it")
+
+
+def _coding_target(base_mse, *, coding_loss, target_psnr, max_bytes, lossless):
+    """``(target coding MSE, codestream budget)`` from the user's targets.
+
+    The coding error adds to the unquantised model's (``base_mse``, stored scale):
+    in the orthonormal planes it is orthogonal to the fit residual; clipping to the
+    stored range only lowers it.
+    """
+    if lossless:
+        return None, None
+    if target_psnr is not None:
+        target = 10 ** (-target_psnr / 10) - base_mse
+        if target <= 0:
+            warnings.warn(
+                f"--target-psnr {target_psnr}: the unquantised model reaches only "
+                f"{-10 * math.log10(base_mse):.2f} dB; coding for the least error instead",
+                CodingLossWarning,
+                stacklevel=4,
+            )
+            target = base_mse * 1e-4
+    else:
+        target = base_mse * (10 ** (coding_loss / 10) - 1)
+    return target, max_bytes
+
+
+def _write_coded(path, pipe, plan, tiles, pca, encoder):
+    """Write the container: model, spatial and coding tensors, coded tiles, header."""
+    import numpy as np
+
+    source, p = pipe.source, pipe.model.num_latents
+    with ContainerWriter(path) as writer:
+        config, tensors = pipe.model.state()
+        for name, tensor in tensors.items():
+            writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
+        spatial_config = {"kind": "none", "block": 1, "rank": None}
+        if pca is not None:
+            spatial_config, spatial_tensors = pca.state()
+            for name, array in spatial_tensors.items():
+                writer.add(f"spatial/{name}", array)
+        for name, array in plan.coder.tensors().items():
+            writer.add(f"coding/{name}", array)
+        lengths = []
+        for i in range(len(pipe.tiles)):
+            blobs = plan.tile_blobs(i)
+            lengths.append([len(b) for b in blobs])
+            writer.add(
+                f"tile/{i:06d}", np.frombuffer(b"".join(blobs), dtype=np.uint8), compress=False
+            )
+        header = FileHeader(
+            source=_source_info(source, pipe.dirs),
+            color=pipe.colour.state(),
+            transfer=pipe.transfer.state(),
+            model={"config": config, "tensors": sorted(tensors)},
+            num_latents=p,
+            quant=None,
+            spatial=spatial_config,
+            tile_rows=pipe.rows,
+            tiles=pipe.tiles,
+            coefficients={"per_channel": pipe.model.per_channel_counts, "texel_groups": None},
+            encoder=encoder,
+            coding={**plan.coder.to_meta(), "lengths": lengths},
+            version=HEADER_VERSION,
+        )
+        writer.meta.update(header.to_json())
+
+
+def _decoded_error(path, pipe, quiet):
+    """Squared error and sample count, on the stored scale, of what the file decodes to."""
+    from .decode import CompressedStack
+
+    stack = CompressedStack(path)
+    source = pipe.source
+    kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+    sse, count = 0.0, 0
+    for i, (y0, y1) in enumerate(progress(pipe.tiles, desc="check", quiet=quiet)):
+        out = reconstruct_planes(
+            pipe.model, stack._tile_planes(i), pipe.dirs, pipe.colour.mode, pipe.transfer.name
+        )
+        ref = source.read_rows(y0, y1)
+        release(source, y0, y1)
+        diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
+        sse += float(diff.square_().sum(dtype=torch.float64))
+        count += diff.numel()
+        del out, ref, diff
+    return sse, count
+
+
+def _quant_shares(setup, quantizer, pca) -> list[float]:
+    """Per stored plane, its share of the quantisation error (``--quant`` files).
+
+    The step's uniform error ``scale^2 / 12`` times the plane's gain; an unrotated
+    latent's gain uses its design column norm (cross terms ignored).
+    """
+    step = (quantizer.scale.numpy() ** 2) / 12 if quantizer.mode in ("u8", "u16") else None
+    if step is None:
+        return [0.0] * len(quantizer.scale)
+    gains = setup.gains.copy()
+    if setup.rotation is not None and pca is None:
+        norms = torch.cat([b.square().sum(dim=0) for b in setup.rotation.blocks]).numpy()
+        gains = gains * norms
+    return list(step * gains)
+
+
+def _warn_loss(path, report, shares, model) -> None:
+    """Warn, naming the planes that cost the most, when the loss exceeds WARN_LOSS_DB."""
+    loss = report.get("coding_loss_db")
+    if loss is None or loss <= WARN_LOSS_DB or report["psnr_db"] >= QUIET_ABOVE_DB:
+        return
+    import numpy as np
+
+    shares = np.asarray(shares, dtype=np.float64)
+    order = np.argsort(-shares)
+    total = float(shares.sum()) or 1.0
+    named, acc = [], 0.0
+    for i in order:
+        named.append(int(i))
+        acc += float(shares[i])
+        if acc >= 0.8 * total or len(named) >= 8:
+            break
+    how = "--quant " + report["quant"] if report.get("quant") else "the coding"
+    warnings.warn(
+        f"{path}: {how} costs {loss:.2f} dB against the unquantised model "
+        f"({report['psnr_unquantised_db']:.2f} dB), most of it in planes "
+        f"{', '.join(map(str, named))}; use a smaller --coding-loss, --target-psnr, "
+        f"--lossless{'' if report.get('coding') else ' or the default coding'}",
+        CodingLossWarning,
+        stacklevel=3,
+    )
 
 
 def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
@@ -282,6 +641,7 @@ def _source_info(source: StackSource, dirs: torch.Tensor) -> SourceInfo:
         raw_bytes=source.raw_bytes(),
         format=source.format,
         name=Path(source.path).name,
+        files_bytes=source.files_bytes(),
     )
 
 
@@ -296,11 +656,18 @@ def _report(pipe, path, basis, quant, pca, sse, count, seconds) -> dict[str, Any
         "bytes": size,
         "raw_bytes": raw,
         "ratio": compression_ratio(raw, size),
+        "files_bytes": pipe.source.files_bytes(),
+        "ratio_vs_files": (
+            compression_ratio(pipe.source.files_bytes(), size)
+            if pipe.source.files_bytes()
+            else None
+        ),
         "psnr_db": psnr_from_mse(mse),
         "rmse": math.sqrt(mse),
         "lights": "fitted",
         "encode_seconds": seconds,
         "quant": quant,
+        "codec": None if quant is not None else "image",
         "color": pipe.colour.mode,
         "spatial_rank": None if pca is None else pca.rank,
         "spatial_energy": None if pca is None else pca.energy,
@@ -318,6 +685,23 @@ def _check_parameters(source, path, quant, spatial, spatial_block) -> None:
         )
     if spatial and (not isinstance(spatial_block, int) or spatial_block < 1):
         raise BtfError(f"--spatial-block: expected an integer >= 1, got {spatial_block!r}")
+
+
+def _check_coding(quant, codec, coding_loss, target_psnr, max_bytes, lossless, effort):
+    """The plane codec (None with ``quant``); one-line errors for bad coding options."""
+    if quant is not None:
+        if target_psnr is not None or max_bytes is not None or lossless:
+            raise BtfError(
+                "--max-bytes, --target-psnr and --lossless code the planes with an image "
+                f"codec; they do not combine with --quant {quant}"
+            )
+        return None
+    for name, value, low in (("coding-loss", coding_loss, 0.0), ("target-psnr", target_psnr, 0.0)):
+        if value is not None and not (math.isfinite(value) and value > low):
+            raise BtfError(f"--{name}: expected a finite number > {low:g}, got {value!r}")
+    if max_bytes is not None and (not isinstance(max_bytes, int) or max_bytes < 1):
+        raise BtfError(f"--max-bytes: expected a positive integer, got {max_bytes!r}")
+    return pc.get_codec(codec, effort=effort)
 
 
 def _check_output(path: Path) -> None:

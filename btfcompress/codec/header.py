@@ -6,9 +6,12 @@ writes it (:meth:`FileHeader.to_json`, into the container's ``meta``), and
 (:meth:`FileHeader.from_json`). The container (:mod:`btfcompress.container`)
 stores it as opaque JSON.
 
-Version 1 (every file so far) carries no version key; a later version adds
-``"header_version"`` and :meth:`FileHeader.from_json` refuses versions it does
-not know.
+Version 1 carries no version key and stores quantised planes (``quant``).
+Version 2 (``"header_version": 2``) stores image-coded planes instead: a
+``coding`` entry (:class:`btfcompress.planecoding.PlaneCoder`: codec, level per
+plane, the 16-bit map, the fill of dropped planes, the rotation's counts, and the
+codestream ``lengths`` per tile and plane) and no ``quant``.
+:meth:`FileHeader.from_json` refuses versions it does not know.
 
 Keys, in file order: ``source`` (height, width, channels, num_lights,
 light_dirs, color_space, bit_depth, raw_bytes, format, name), ``color``,
@@ -31,8 +34,10 @@ from .stages import QUANT_MODES
 
 __all__ = ["HEADER_VERSION", "FileHeader", "SourceInfo", "describe"]
 
-#: The header layout this code writes.
-HEADER_VERSION = 1
+#: The newest header layout this code writes (1 for ``--quant`` files, 2 for coded ones).
+HEADER_VERSION = 2
+#: Header versions this code reads.
+HEADER_VERSIONS = (1, 2)
 _TRANSFERS = ("srgb", "linear")
 
 
@@ -50,6 +55,8 @@ class SourceInfo:
     raw_bytes: int
     format: str
     name: str
+    #: Bytes on disk of the input files (None: unknown, e.g. an in-memory stack).
+    files_bytes: int | None = None
 
 
 @dataclass
@@ -61,18 +68,25 @@ class FileHeader:
     transfer: str
     model: dict[str, Any]
     num_latents: int
-    quant: dict[str, Any]
+    quant: dict[str, Any] | None
     spatial: dict[str, Any]
     tile_rows: int
     tiles: list[list[int]]
     coefficients: dict[str, Any]
     encoder: dict[str, Any] = field(default_factory=dict)
-    version: int = HEADER_VERSION
+    coding: dict[str, Any] | None = None
+    version: int = 1
 
     def to_json(self) -> dict[str, Any]:
         """The ``meta`` dict, keys in file order (version 1 writes no version key)."""
         out = asdict(self)
         del out["version"]
+        if out["source"].get("files_bytes") is None:
+            del out["source"]["files_bytes"]
+        if self.coding is None:
+            del out["coding"]
+        if self.quant is None:
+            del out["quant"]
         if self.version != 1:
             out["header_version"] = self.version
         return out
@@ -83,10 +97,10 @@ class FileHeader:
         if not isinstance(meta, dict):
             raise BtfError(f"{where}: the header is not a JSON object")
         version = meta.get("header_version", 1)
-        if version != HEADER_VERSION:
+        if version not in HEADER_VERSIONS:
             raise BtfError(
                 f"{where}: header version {version!r} needs a newer btfcompress "
-                f"(this one reads {HEADER_VERSION})"
+                f"(this one reads {', '.join(map(str, HEADER_VERSIONS))})"
             )
         try:
             src = meta["source"]
@@ -102,17 +116,19 @@ class FileHeader:
                     raw_bytes=int(src.get("raw_bytes", 0)),
                     format=src.get("format", ""),
                     name=src.get("name", ""),
+                    files_bytes=src.get("files_bytes"),
                 ),
                 color=meta["color"],
                 transfer=meta.get("transfer", "linear"),
                 model=dict(meta["model"]),
                 num_latents=int(meta["num_latents"]),
-                quant=dict(meta["quant"]),
+                quant=dict(meta["quant"]) if version == 1 else meta.get("quant"),
                 spatial=dict(meta["spatial"]),
                 tile_rows=int(meta.get("tile_rows") or 0),
                 tiles=[[int(v) for v in t] for t in meta["tiles"]],
                 coefficients=dict(meta["coefficients"]),
                 encoder=dict(meta.get("encoder", {})),
+                coding=dict(meta["coding"]) if version >= 2 else None,
                 version=version,
             )
             header.model["config"]  # noqa: B018  (must exist)
@@ -128,8 +144,14 @@ class FileHeader:
             raise BtfError(f"{where}: per-texel-group coefficient counts need a newer btfcompress")
         if self.transfer not in _TRANSFERS:
             raise BtfError(f"{where}: header transfer {self.transfer!r}, expected srgb or linear")
-        if self.quant.get("dtype") not in QUANT_MODES:
-            raise BtfError(f"{where}: header quant dtype {self.quant.get('dtype')!r} unknown")
+        if self.coding is None and (self.quant or {}).get("dtype") not in QUANT_MODES:
+            raise BtfError(
+                f"{where}: header quant dtype {(self.quant or {}).get('dtype')!r} unknown"
+            )
+        if self.coding is not None:
+            lengths = self.coding.get("lengths")
+            if not isinstance(lengths, list) or len(lengths) != len(self.tiles):
+                raise BtfError(f"{where}: header coding lengths do not match the tiles")
         if len(self.source.light_dirs) != self.source.num_lights:
             raise BtfError(
                 f"{where}: header has {len(self.source.light_dirs)} light directions "
@@ -148,9 +170,11 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
     """A JSON-able summary of a ``.btfc`` without reading its tensors.
 
     Keys: ``path``, ``format``, ``version``, ``bytes`` (file size), ``height``,
-    ``width``, ``channels``, ``num_lights``, ``raw_bytes``, ``ratio``,
+    ``width``, ``channels``, ``num_lights``, ``raw_bytes``, ``ratio``, ``files_bytes``,
+    ``ratio_vs_files``,
     ``model`` (kind and configuration), ``num_latents``, ``color``, ``transfer``,
-    ``quant``, ``spatial``, ``spatial_rank``, ``coefficients``, ``tiles`` (count
+    ``quant``, ``coding`` (codec, planes, dropped planes; None for ``--quant`` files),
+    ``spatial``, ``spatial_rank``, ``coefficients``, ``tiles`` (count
     and rows per tile), ``bytes_by_part`` (stored bytes of model tensors,
     coefficient tiles, spatial tensors, other) and ``num_tensors``.
     """
@@ -169,11 +193,20 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
         "num_lights": src.num_lights,
         "raw_bytes": src.raw_bytes,
         "ratio": (src.raw_bytes / r.size) if src.raw_bytes else None,
+        "files_bytes": src.files_bytes,
+        "ratio_vs_files": (src.files_bytes / r.size) if src.files_bytes else None,
         "model": h.model.get("config", {}),
         "num_latents": h.num_latents,
         "color": h.color,
         "transfer": h.transfer,
-        "quant": h.quant.get("dtype"),
+        "quant": h.quant.get("dtype") if h.quant else None,
+        "coding": None
+        if h.coding is None
+        else {
+            "codec": h.coding.get("codec"),
+            "planes": len(h.coding.get("level_index", [])),
+            "dropped": sum(1 for v in h.coding.get("level_index", []) if v < 0),
+        },
         "spatial": h.spatial_kind,
         "spatial_rank": h.spatial.get("rank"),
         "coefficients": h.coefficients,
