@@ -92,10 +92,12 @@ class PlaneCodec:
     levels: tuple[float | None, ...]
     effort: int | None = None
 
-    def encode(self, image: np.ndarray, level: float | None) -> bytes:
+    def encode(self, image: np.ndarray, level: float | str | None) -> bytes:
         import imagecodecs as ic
 
         image = np.ascontiguousarray(image, dtype=np.uint16)
+        if isinstance(level, str):  # "zqB": uniform B-bit quantisation, zstd
+            return _zq_encode(image, _zq_bits(level))
         if self.name == "jpegxl":
             if level is None:
                 return ic.jpegxl_encode(image, lossless=True, effort=self.effort, numthreads=1)
@@ -110,9 +112,13 @@ class PlaneCodec:
             return zstandard.ZstdCompressor(level=9).compress(image.astype("<u2").tobytes())
         raise BtfError(f"plane codec {self.name!r}: unknown")
 
-    def decode(self, data: bytes, shape: tuple[int, int]) -> np.ndarray:
+    def decode(
+        self, data: bytes, shape: tuple[int, int], level: float | str | None = None
+    ) -> np.ndarray:
         import imagecodecs as ic
 
+        if isinstance(level, str):
+            return _zq_decode(data, _zq_bits(level), shape)
         if self.name == "jpegxl":
             out = ic.jpegxl_decode(data, numthreads=1)
         elif self.name == "jpeg2k":
@@ -130,15 +136,44 @@ class PlaneCodec:
         return out.astype(np.uint16, copy=False)
 
 
+def _zq_bits(level: str) -> int:
+    if not level.startswith("zq") or not level[2:].isdigit() or not 1 <= int(level[2:]) <= 15:
+        raise BtfError(f"plane level {level!r}: expected zq1..zq15")
+    return int(level[2:])
+
+
+def _zq_encode(image: np.ndarray, bits: int) -> bytes:
+    """Keep the top ``bits`` of each 16-bit value (rounded), zstd the integers."""
+    import zstandard
+
+    shift = 16 - bits
+    q = (image.astype(np.uint32) + (1 << (shift - 1))) >> shift
+    q = np.minimum(q, (1 << bits) - 1).astype(np.uint8 if bits <= 8 else "<u2")
+    return zstandard.ZstdCompressor(level=9).compress(q.tobytes())
+
+
+def _zq_decode(data: bytes, bits: int, shape: tuple[int, int]) -> np.ndarray:
+    import zstandard
+
+    dtype = np.uint8 if bits <= 8 else np.dtype("<u2")
+    q = np.frombuffer(zstandard.ZstdDecompressor().decompress(data), dtype=dtype)
+    if q.size != shape[0] * shape[1]:
+        raise BtfError(f"plane codestream: {q.size} values, expected {shape[0] * shape[1]}")
+    return (q.astype(np.uint32) << (16 - bits)).astype(np.uint16).reshape(shape)
+
+
+#: Uniform quantisation + zstd levels, a second family next to the codec's own: at high
+#: rates, on noise-like planes, they beat a transform codec (the allocation measures both).
+_ZQ_LEVELS = ("zq5", "zq6", "zq7", "zq8", "zq9", "zq10", "zq12")
 #: JPEG XL distances (butteraugli units relative to the plane's 16-bit range).
 _JXL_DISTANCES = (25.0, 15.0, 10.0, 6.0, 4.0, 2.5, 1.5, 1.0, 0.6, 0.35, 0.2, 0.1, 0.05)
 #: OpenJPEG target PSNRs (dB against the 16-bit peak).
 _J2K_PSNRS = (30.0, 36.0, 42.0, 48.0, 54.0, 60.0, 66.0, 72.0, 78.0, 84.0)
 
 CODECS: dict[str, PlaneCodec] = {
-    "jpegxl": PlaneCodec("jpegxl", "distance", (*_JXL_DISTANCES, None), effort=3),
-    "jpeg2k": PlaneCodec("jpeg2k", "psnr_db", (*_J2K_PSNRS, None)),
-    "zstd": PlaneCodec("zstd", "lossless", (None,)),
+    "jpegxl": PlaneCodec("jpegxl", "distance", (*_JXL_DISTANCES, *_ZQ_LEVELS, None), effort=3),
+    "jpeg2k": PlaneCodec("jpeg2k", "psnr_db", (*_J2K_PSNRS, *_ZQ_LEVELS, None)),
+    "zstd": PlaneCodec("zstd", "lossless", (*_ZQ_LEVELS, None)),
 }
 DEFAULT_CODEC = "jpegxl"
 
@@ -383,15 +418,20 @@ def measure_tile(
         xi = x[i].astype(np.float64)
         drop[i] = float(np.square(xi - fill[i]).sum())
         q = _to_uint(xi, offset[i], scale[i])
+        met, stopped = False, None  # the family (type of level) that met stop_mse
         for j in sorted(per_plane[i]):
-            blob = codec.encode(q, codec.levels[j])
-            rec = _from_uint(codec.decode(blob, (h, w)), offset[i], scale[i])
+            level = codec.levels[j]
+            family = type(level)
+            if family is stopped or (level is None and met):
+                continue
+            blob = codec.encode(q, level)
+            rec = _from_uint(codec.decode(blob, (h, w), level), offset[i], scale[i])
             nbytes[i, j] = len(blob)
             sse[i, j] = float(np.square(rec - xi).sum())
             if keep_blobs:
                 blobs[i][j] = blob
             if stop_mse is not None and sse[i, j] <= stop_mse[i] * h * w:
-                break
+                met, stopped = True, family
 
     _map(one, range(p))
     return TileMeasure(nbytes, sse, drop, h * w, blobs if keep_blobs else [])
@@ -599,7 +639,8 @@ def decode_tile(
         if levels[p] == DROP:
             out[p] = fill[p]
         else:
-            q = codec.decode(bytes(data[starts[p] : starts[p + 1]]), shape)
+            level = codec.levels[levels[p]]
+            q = codec.decode(bytes(data[starts[p] : starts[p + 1]]), shape, level)
             out[p] = _from_uint(q, offset[p], scale[p])
 
     _map(one, range(len(lengths)))
@@ -704,11 +745,20 @@ class PlaneCoder:
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], tensors: dict[str, np.ndarray]) -> PlaneCoder:
-        codec = get_codec(meta["codec"], effort=meta.get("effort"))
+        """Rebuild from :meth:`to_meta`: the stored level values, not this version's list."""
+        base = get_codec(meta["codec"], effort=meta.get("effort"))
+        index = [int(i) for i in meta["level_index"]]
+        values = list(meta["levels"])
+        if len(values) != len(index):
+            raise BtfError("coding header: levels and level_index differ in length")
+        for v in values:
+            if isinstance(v, str):
+                _zq_bits(v)  # refuses an unknown level
+        codec = PlaneCodec(base.name, base.knob, tuple(values), effort=base.effort)
         rot = meta.get("rotation")
         return cls(
             codec=codec,
-            levels=[int(i) for i in meta["level_index"]],
+            levels=[DROP if i == DROP else p for p, i in enumerate(index)],
             offset=np.asarray(meta["offset"], np.float64),
             scale=np.asarray(meta["scale"], np.float64),
             fill=np.asarray(meta["fill"], np.float64),

@@ -82,6 +82,17 @@ def test_lossless_level_is_exact_in_16_bits(name):
     assert np.array_equal(codec.decode(codec.encode(q, None), q.shape), q)
 
 
+@pytest.mark.parametrize("bits", [5, 8, 12])
+def test_uniform_levels_round_to_the_nearest_step(bits):
+    codec = pc.get_codec("zstd")
+    q = np.random.default_rng(1).integers(0, 65536, (20, 30)).astype(np.uint16)
+    level = f"zq{bits}"
+    back = codec.decode(codec.encode(q, level), q.shape, level).astype(np.int64)
+    step = 2 ** (16 - bits)
+    err = np.abs(back - q)
+    assert (err[q < 65535 - step] <= step // 2).all() and (back % step == 0).all()
+
+
 @pytest.mark.parametrize("name", ["jpegxl", "jpeg2k"])
 def test_measured_blobs_decode_to_the_measured_error(name):
     codec = pc.get_codec(name)
@@ -89,7 +100,7 @@ def test_measured_blobs_decode_to_the_measured_error(name):
     offset, scale = pc.plane_map(x.reshape(3, -1).min(1), x.reshape(3, -1).max(1))
     fill = x.reshape(3, -1).mean(1)
     m = pc.measure_tile(x, codec, offset, scale, fill)
-    lossy = [i for i, lv in enumerate(codec.levels) if lv is not None]
+    lossy = [i for i, lv in enumerate(codec.levels) if isinstance(lv, float)]
     assert (np.diff(m.bytes[0, lossy]) >= -16).all()  # finer levels cost (about) more bytes
     levels = [lossy[0], pc.DROP, lossy[-1]]
     blobs = [m.blobs[p][lv] for p, lv in enumerate(levels) if lv != pc.DROP]
