@@ -207,6 +207,9 @@ class LatentRotation:
     """
 
     blocks: list[torch.Tensor]
+    #: Optional colour mix ``(K, C, C)`` float64, orthonormal, applied after ``R`` across the
+    #: channels of each coefficient (a KLT of the colour triplets; needs equal counts).
+    mix: torch.Tensor | None = None
 
     @classmethod
     def for_design(cls, design: torch.Tensor, counts: Sequence[int]) -> LatentRotation:
@@ -242,30 +245,70 @@ class LatentRotation:
             (b @ x.reshape(b.shape[0], -1).to(torch.float64)).reshape(-1, h, w)
             for b, x in self._split(planes)
         ]
-        return torch.cat(out).to(torch.float32)
+        z = torch.cat(out)
+        if self.mix is not None:
+            c, k = len(self.blocks), self.blocks[0].shape[0]
+            z = torch.einsum("kde,ekt->dkt", self.mix, z.reshape(c, k, h * w)).reshape(p, h, w)
+        return z.to(torch.float32)
 
     def inverse(self, planes: torch.Tensor) -> torch.Tensor:
         """Rotated planes -> coefficient planes (a triangular solve), float32."""
         p, h, w = planes.shape
+        x = planes.to(torch.float64)
+        if self.mix is not None:
+            c, k = len(self.blocks), self.blocks[0].shape[0]
+            x = torch.einsum("kde,dkt->ekt", self.mix, x.reshape(c, k, h * w)).reshape(p, h, w)
         out = [
-            torch.linalg.solve_triangular(
-                b, x.reshape(b.shape[0], -1).to(torch.float64), upper=True
-            ).reshape(-1, h, w)
-            for b, x in self._split(planes)
+            torch.linalg.solve_triangular(b, z.reshape(b.shape[0], -1), upper=True).reshape(
+                -1, h, w
+            )
+            for b, z in self._split(x)
         ]
         return torch.cat(out).to(torch.float32)
 
+    def can_mix(self) -> bool:
+        """Equal counts in several channels: the colour mix applies."""
+        return len(self.blocks) > 1 and len(set(self.counts)) == 1
+
+    def fit_mix(self, tiles: Any, num_tiles: int) -> None:
+        """The colour KLT of the ``R``-rotated planes of ``tiles`` (centred, per coefficient).
+
+        Orthonormal, so the reconstruction error of noise in the stored planes is unchanged
+        when every channel has the same gain (RGB): it only compacts the energy.
+        """
+        self.mix = None
+        c, k = len(self.blocks), self.blocks[0].shape[0]
+        moment = torch.zeros(k, c, c, dtype=torch.float64)
+        total = torch.zeros(k, c, dtype=torch.float64)
+        n = 0
+        for i in range(num_tiles):
+            z = self.forward(tiles[i]).to(torch.float64)
+            z = z.reshape(c, k, -1)
+            moment += torch.einsum("ckt,dkt->kcd", z, z)
+            total += z.sum(dim=2).T
+            n += z.shape[2]
+        mean = total / max(n, 1)
+        cov = moment / max(n, 1) - mean[:, :, None] * mean[:, None, :]
+        _, vecs = torch.linalg.eigh(cov)  # ascending
+        mix = vecs.flip(-1).transpose(1, 2)  # rows: components, strongest first
+        sign = torch.sign(mix.gather(2, mix.abs().argmax(2, keepdim=True)))
+        mix = mix * torch.where(sign == 0, 1.0, sign)
+        self.mix = mix.to(torch.float32).to(torch.float64)
+
     def state(self) -> dict[str, np.ndarray]:
-        return {f"r{c}": b.to(torch.float32).numpy() for c, b in enumerate(self.blocks)}
+        out = {f"r{c}": b.to(torch.float32).numpy() for c, b in enumerate(self.blocks)}
+        if self.mix is not None:
+            out["mix"] = self.mix.to(torch.float32).numpy()
+        return out
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], channels: int) -> LatentRotation:
-        return cls(
-            [
-                torch.from_numpy(np.asarray(tensors[f"r{c}"])).to(torch.float64)
-                for c in range(channels)
-            ]
-        )
+        blocks = [
+            torch.from_numpy(np.asarray(tensors[f"r{c}"])).to(torch.float64)
+            for c in range(channels)
+        ]
+        mix = tensors.get("mix")
+        return cls(blocks, None if mix is None else torch.from_numpy(np.asarray(mix)).double())
 
 
 def color_matrix(color: str) -> torch.Tensor | None:
@@ -738,6 +781,7 @@ class PlaneCoder:
             "scale": self.scale.tolist(),
             "fill": self.fill.tolist(),
             "rotation": None if self.rotation is None else self.rotation.counts,
+            "mix": self.rotation is not None and self.rotation.mix is not None,
         }
 
     def tensors(self) -> dict[str, np.ndarray]:
@@ -837,6 +881,8 @@ def plan_coding(
     keeps every plane at its finest level (lossless).
     """
     rot = setup.rotation
+    if rot is not None and rot.can_mix() and np.ptp(setup.gains) <= 1e-12 * setup.gains.max():
+        rot.fit_mix(tiles, num_tiles)
 
     def stored(i):
         x = tiles[i]

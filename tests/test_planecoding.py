@@ -40,6 +40,27 @@ def test_noise_in_rotated_planes_costs_exactly_its_variance(color):
     assert float(err) == pytest.approx(predicted, rel=2e-4 if color == "rgb" else 2e-2)
 
 
+def test_colour_mix_keeps_the_error_exact():
+    gen = torch.Generator().manual_seed(3)
+    dirs = directions.fibonacci_hemisphere(45)
+    model = BasisModel(get_basis("legendre-fourier", order=3, constant=True), [17, 17, 17])
+    setup = pc.setup_for_model(model, dirs)
+    c = torch.randn(17, 60, 60, generator=gen)
+    c = torch.cat([c, 0.9 * c + 0.1 * torch.randn(c.shape, generator=gen), 0.8 * c])
+    setup.rotation.fit_mix([c], 1)
+    z = setup.rotation.forward(c)
+    # energy compaction: the second and third colour components are small
+    assert float(z[17:].square().mean()) < 0.05 * float(z[:17].square().mean())
+    noise = 0.01 * torch.randn(z.shape, generator=gen)
+    back = setup.rotation.inverse(z + noise).reshape(51, -1).T.double()
+    clean = setup.rotation.inverse(z).reshape(51, -1).T.double()
+    err = model.decode(back, dirs, dtype=torch.float64) - model.decode(
+        clean, dirs, dtype=torch.float64
+    )
+    predicted = pc.predicted_mse(noise.double().square().mean(dim=(1, 2)).numpy(), setup.gains)
+    assert float(err.square().mean()) == pytest.approx(predicted, rel=2e-4)
+
+
 def test_pca_planes_are_orthonormal():
     gen = torch.Generator().manual_seed(2)
     dirs = directions.fibonacci_hemisphere(30)

@@ -99,6 +99,7 @@ class CompressedStack:
 
         try:
             names = [f"r{c}" for c in range(len(h.coding.get("rotation") or []))]
+            names += ["mix"] if h.coding.get("mix") else []
             tensors = {n: self.reader.read(f"coding/{n}") for n in names}
             self.coder = PlaneCoder.from_meta(h.coding, tensors)
             self.coding_lengths = [[int(n) for n in t] for t in h.coding["lengths"]]
