@@ -113,6 +113,8 @@ def run(args) -> dict:
         t0 = time.perf_counter()
         model, planes, fit_mse = model_planes(source, name, dirs, values)
         setup = pc.setup_for_model(model, dirs)
+        if setup.rotation is not None and setup.rotation.can_mix() and not args.no_mix:
+            setup.rotation.fit_mix([planes], 1)  # the colour KLT, as the encoder does
         stored = planes if setup.rotation is None else setup.rotation.forward(planes)
         flat = stored.reshape(stored.shape[0], -1).to(torch.float64)
         offset, scale = pc.plane_map(flat.amin(1).numpy(), flat.amax(1).numpy())
@@ -215,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     parser.add_argument("--codecs", nargs="+", default=list(CODEC_RUNS), choices=list(CODEC_RUNS))
     parser.add_argument("--tile-rows", type=int, default=256)
+    parser.add_argument("--no-mix", action="store_true", help="without the colour KLT")
     parser.add_argument("--budgets", type=int, nargs="*", default=[250_000, 300_000, 500_000])
     parser.add_argument("-o", "--out", required=True, help="output directory")
     args = parser.parse_args(argv)
