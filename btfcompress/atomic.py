@@ -1,14 +1,18 @@
 """Atomic output: write to a temporary sibling, then rename.
 
 No command of the project ever leaves a partial output file or directory: if
-anything fails before the rename, the temporary is removed.
+anything fails before the rename (an error, Ctrl-C, SIGTERM once
+:func:`terminate_on_sigterm` is installed), the temporary is removed. Which
+outputs may be written at all is :mod:`btfcompress.outputs`' policy.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
+import signal
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -57,28 +61,106 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
-    """Yield a temporary directory next to ``path``; move it onto ``path`` on success.
+def atomic_dir(
+    path: str | os.PathLike,
+    *,
+    command: str,
+    overwrite: bool = False,
+    inputs=(),
+    recognise=None,
+) -> Iterator[Path]:
+    """Yield a temporary directory next to ``path``; move its files into ``path`` on success.
 
-    An existing ``path`` is replaced only after the new one is complete.
+    The output policy of :mod:`btfcompress.outputs` is checked first: ``path``
+    must be new, empty, a previous output of ``command`` (it holds that
+    command's marker file) or ``overwrite`` must be set. A new ``path`` appears
+    at once, complete. Into an existing folder only the files written to the
+    temporary directory are moved, each replacing its namesake; files the old
+    marker lists that are not written again are removed; nothing else in the
+    folder is touched. The marker (``.btfcompress-<command>.json``, listing the
+    files) is written last.
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = (d / "out").mkdir(), (d / "out" / "keep.txt").write_text("mine")
+    >>> with atomic_dir(d / "out", command="demo", overwrite=True) as tmp:
+    ...     _ = (tmp / "a.txt").write_text("new")
+    >>> sorted(p.name for p in (d / "out").iterdir())
+    ['.btfcompress-demo.json', 'a.txt', 'keep.txt']
     """
+    from .outputs import check_dir, is_empty_dir, marker_name, read_marker
+
     path = Path(path)
+    check_dir(path, command=command, inputs=inputs, overwrite=overwrite, recognise=recognise)
     _check_parent(path)
-    if path.exists() and not path.is_dir():
-        raise BtfError(f"{path}: exists and is not a directory")
-    if path.exists() and not overwrite:
-        raise BtfError(f"{path}: already exists")
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / "d")
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        marker = marker_name(command)
+        files = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if not p.is_dir())
+        files = [f for f in files if f != marker]
+        doc = {"command": command, "btfcompress": _version(), "files": files}
+        (tmp / marker).write_text(json.dumps(doc, indent=1))
+        _set_modes(tmp)
+        if not path.exists() or is_empty_dir(path):
+            os.replace(tmp, path)  # new or empty: the whole output appears at once
+            return
+        old = read_marker(path, command)
+        for name in files:  # refuse before moving anything
+            if (path / name).is_dir():
+                raise BtfError(f"{path / name}: is a directory; cannot write a file there")
+        for name in files:
+            target = path / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(tmp / name, target)
+        new = set(files)
+        for name in (old or {}).get("files", []):
+            stale = path / str(name)
+            if name not in new and _inside(stale, path) and stale.is_file():
+                stale.unlink()
+        os.replace(tmp / marker, path / marker)
+        shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _inside(p: Path, folder: Path) -> bool:
+    return Path(os.path.realpath(p)).is_relative_to(os.path.realpath(folder))
+
+
+def _set_modes(tmp: Path) -> None:
+    os.chmod(tmp, 0o777 & ~_umask())
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+class Terminated(BaseException):
+    """Raised in the main thread on SIGTERM, so that temporary outputs are removed."""
+
+
+@contextlib.contextmanager
+def terminate_on_sigterm() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` (as Ctrl-C raises KeyboardInterrupt).
+
+    Every ``atomic_*`` context removes its temporary on any exception, so a
+    terminated command leaves nothing behind. The previous handler is restored
+    on exit; outside the main thread this does nothing.
+    """
+
+    def handler(signum, frame):
+        raise Terminated(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

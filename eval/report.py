@@ -35,6 +35,7 @@ import torch
 
 from btfcompress.atomic import atomic_dir
 from btfcompress.errors import BtfError
+from btfcompress.outputs import check_dir
 
 from . import harness
 
@@ -643,7 +644,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(0)
     try:
         spec = build_spec(args)
-        out_dir = Path(args.output)
+        out_dir = check_dir(Path(args.output), command="report")  # before minutes of work
         with tempfile.TemporaryDirectory(prefix="btfc-report-") as work:
             work = Path(work)
             doc = harness.run_sweep(spec, workdir=work, quiet=args.quiet)
@@ -652,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
                 dspec = harness.DatasetSpec.from_dict(ds)
                 if any(m["name"] == dspec.name for m in doc["metadata"]["datasets"]):
                     btfs[dspec.name] = harness.load_dataset(dspec, cache_dir=work)[0]
-            with atomic_dir(out_dir) as tmp:
+            with atomic_dir(out_dir, command="report") as tmp:
                 figdir = tmp / "figures"
                 figdir.mkdir()
                 figures: dict[str, dict[str, str]] = defaultdict(dict)

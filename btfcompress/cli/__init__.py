@@ -40,6 +40,16 @@ def common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on error")
 
 
+def overwrite_option(parser: argparse.ArgumentParser) -> None:
+    """``--overwrite``: write over an output that is not a previous output of the command."""
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing output that is not a previous output of this command "
+        "(only the files this command writes; inputs are never written)",
+    )
+
+
 def linear_option(parser: argparse.ArgumentParser) -> None:
     """``--linear``: 8-bit input images are already linear (reader option ``assume_linear``)."""
     parser.add_argument(
@@ -67,11 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .. import progress
+    from ..atomic import Terminated, terminate_on_sigterm
 
     progress.QUIET = bool(getattr(args, "quiet", False))
     debug = bool(getattr(args, "debug", False))
     try:
-        with warnings.catch_warnings():
+        with terminate_on_sigterm(), warnings.catch_warnings():
             warnings.simplefilter("default")
             warnings.formatwarning = lambda m, c, *a, **k: f"btfcompress: warning: {m}\n"
             result = args.func(args)
@@ -84,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("btfcompress: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("btfcompress: terminated", file=sys.stderr)
+        return 143
     if isinstance(result, dict):
         print_result(result, bool(getattr(args, "json", False)))
     return 0

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from ..errors import BtfError
-from . import common_options
+from . import common_options, overwrite_option
 
 #: ``--format`` -> the io writer's format name.
 FORMATS = {"png": "png16", "exr": "exr-float"}
@@ -36,6 +36,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--region", metavar="Y0,Y1,X0,X1", default=None, help="decode only this texel region"
     )
+    overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
 
@@ -71,7 +72,10 @@ def run(args) -> dict:
     from ..codec import open_compressed
     from ..directions import normalize_lights
     from ..io.writers import write_stack
+    from ..outputs import check_dir
 
+    inputs = [p for p in (args.file, args.lights) if p]
+    check_dir(args.output, command="decode", inputs=inputs, overwrite=args.overwrite)
     stack = open_compressed(args.file)
     dirs = None
     if args.lights:
@@ -82,7 +86,14 @@ def run(args) -> dict:
     if args.region:
         region = tuple(int(v) for v in _ints(args.region, 4, "--region"))
     btf = stack.decode(dirs, region=region)
-    out = write_stack(btf, args.output, format=FORMATS[args.format], quiet=args.quiet or None)
+    out = write_stack(
+        btf,
+        args.output,
+        format=FORMATS[args.format],
+        quiet=args.quiet or None,
+        overwrite=args.overwrite,
+        inputs=inputs,
+    )
     return {
         "path": str(out),
         "num_lights": btf.num_lights,

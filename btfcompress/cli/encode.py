@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from . import common_options, linear_option
+from . import common_options, linear_option, overwrite_option
 
 
 def register(subparsers) -> None:
@@ -84,6 +84,7 @@ def register(subparsers) -> None:
         help="rows per random-access tile (default: ~32 MB of input, at most 64)",
     )
     linear_option(p)
+    overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
 
@@ -91,7 +92,9 @@ def register(subparsers) -> None:
 def run(args) -> dict:
     from ..codec import encode
     from ..io import open_stack
+    from ..outputs import check_file, input_paths
 
+    check_file(args.output, kind="btfc", inputs=input_paths(args.input), overwrite=args.overwrite)
     options = {"assume_linear": True} if args.assume_linear else {}
     model_options = parse_options(args.option)
     if args.constant:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import common_options
+from . import common_options, overwrite_option
 
 
 def register(subparsers) -> None:
@@ -32,14 +32,18 @@ def register(subparsers) -> None:
         default=None,
         help="paper | fibonacci | NUMBER (default: paper for vgroove3d, fibonacci = 150 otherwise)",
     )
+    overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> dict:
     from ..io import write_native
+    from ..io.native import is_btfd
+    from ..outputs import check_dir
     from ..simulate import simulate
 
+    check_dir(args.output, command="simulate", overwrite=args.overwrite, recognise=is_btfd)
     btf = simulate(
         args.kind,
         size=args.size,
@@ -49,7 +53,7 @@ def run(args: argparse.Namespace) -> dict:
         points=args.points,
         quiet=args.quiet,
     )
-    write_native(btf, args.output)
+    write_native(btf, args.output, overwrite=args.overwrite)
     return {
         "output": str(args.output),
         "kind": args.kind,

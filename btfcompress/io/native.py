@@ -29,6 +29,14 @@ FORMAT = "btfd"
 VERSION = 1
 
 
+def is_btfd(path: Path) -> bool:
+    """Whether ``path`` holds a ``.btfd`` header (a previous output of ``simulate``)."""
+    try:
+        return json.loads((Path(path) / "header.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def is_native(path: Path) -> bool:
     return path.is_dir() and (path / "header.json").is_file() and (path / "values.npy").is_file()
 
@@ -94,8 +102,13 @@ def open_native(path: str | Path) -> NativeSource:
     return src
 
 
-def write_native(btf: BTF, path: str | Path) -> Path:
-    """Write ``btf`` as a ``.btfd`` directory, atomically."""
+def write_native(btf: BTF, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write ``btf`` as a ``.btfd`` directory, atomically.
+
+    An existing folder is written into only if it is a ``.btfd`` (or holds
+    the ``simulate`` marker) or with ``overwrite``; only the files written
+    here are replaced (:mod:`btfcompress.outputs`).
+    """
     path = Path(path)
     header = {
         "format": FORMAT,
@@ -106,7 +119,7 @@ def write_native(btf: BTF, path: str | Path) -> Path:
         "bit_depth": btf.bit_depth,
         "metadata": {k: v for k, v in btf.metadata.items() if _jsonable(v)},
     }
-    with atomic_dir(path) as tmp:
+    with atomic_dir(path, command="simulate", overwrite=overwrite, recognise=is_btfd) as tmp:
         np.save(tmp / "values.npy", btf.values.detach().to(torch.float32).numpy())
         if btf.mask is not None:
             np.save(tmp / "mask.npy", btf.mask.numpy().astype(bool))

@@ -1,8 +1,10 @@
 """Write a light stack as images plus a lights file, readable by the generic reader.
 
 :func:`write_stack` writes a folder (atomically, through
-:func:`btfcompress.atomic.atomic_dir`) holding one image per light and a
-``lights.json`` in the schema of :mod:`btfcompress.io.generic`:
+:func:`btfcompress.atomic.atomic_dir`, under the output policy of
+:mod:`btfcompress.outputs`) holding one image per light, a ``lights.json`` in
+the schema of :mod:`btfcompress.io.generic`, and the marker
+``.btfcompress-decode.json`` (the files written):
 
 * ``format="png16"``: 16-bit PNGs of the **linear** values, ``round(v * 65535)``
   after clipping to [0, 1] (the number of clipped samples is in
@@ -89,6 +91,9 @@ def write_stack(
     light_dirs=None,
     mask=None,
     quiet: bool | None = None,
+    overwrite: bool = False,
+    command: str = "decode",
+    inputs=(),
 ) -> Path:
     """Write a light stack as a folder of images plus ``lights.json``.
 
@@ -97,12 +102,16 @@ def write_stack(
     stack : BTF or (L, H, W, C) torch.Tensor or numpy.ndarray
         Linear values; with a bare array, ``light_dirs`` is required.
     path : str or Path
-        The folder to create (replaced atomically if it exists).
+        The folder to create. An existing non-empty folder must hold a previous
+        output of ``command`` (its marker file) unless ``overwrite``; either way
+        only the files written here are replaced (:mod:`btfcompress.outputs`).
     format : {"png16", "exr-half", "exr-float"}
     light_dirs : (L, 3) array_like, optional
         Light directions (taken from the BTF when ``stack`` is one).
     mask : (H, W) array_like of bool, optional
         Written as ``mask.png`` (default: the BTF's mask).
+    overwrite, command, inputs
+        The output policy (:func:`btfcompress.outputs.check_dir`).
 
     Returns
     -------
@@ -131,7 +140,7 @@ def write_stack(
     ext = ".png" if format == "png16" else ".exr"
     path = Path(path)
     clipped = 0
-    with atomic_dir(path) as tmp:
+    with atomic_dir(path, command=command, overwrite=overwrite, inputs=inputs) as tmp:
         entries = []
         for i in progress(range(n), desc="writing images", total=n, quiet=quiet):
             name = f"{i:0{digits}d}{ext}"

@@ -1,0 +1,184 @@
+"""The output policy: what a command may create, replace, or must leave alone.
+
+Every command that writes (``encode``, ``decode``, ``simulate``, and any later
+one) checks its output here before doing any work:
+
+1. **Inputs are untouchable.** An output that *is* an input, *lies inside* an
+   input folder, or *holds* an input (``-o .`` or ``-o`` a parent of the input)
+   is refused.
+2. **Files.** An existing file is replaced only if it is a previous output of
+   the same kind, recognised by its content (a ``.btfc`` by its magic bytes),
+   or with ``overwrite=True`` (``--overwrite``).
+3. **Folders.** A missing or empty folder is written. A non-empty folder is
+   written into only if it holds the marker of a previous output of the same
+   command (``.btfcompress-<command>.json``, see :func:`marker_name`), or with
+   ``overwrite=True``. Even then only the files the command writes are replaced:
+   files the old marker lists that the new output does not write are removed
+   (they were written by that command), every other file stays as it is.
+   (:func:`btfcompress.atomic.atomic_dir` does the writing.)
+4. **No partial output.** Everything is written to a temporary sibling and
+   renamed into place; the temporary is removed on an error, on Ctrl-C and on
+   SIGTERM (:func:`btfcompress.atomic.terminate_on_sigterm`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from .errors import BtfError
+
+__all__ = [
+    "FILE_KINDS",
+    "check_dir",
+    "check_file",
+    "input_paths",
+    "is_empty_dir",
+    "marker_name",
+    "read_marker",
+]
+
+
+def _is_btfc(path: Path) -> bool:
+    from .container import MAGIC
+
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+#: kind -> recognises a previous output of that kind (may be replaced without --overwrite).
+FILE_KINDS: dict[str, Callable[[Path], bool]] = {"btfc": _is_btfc}
+
+
+def marker_name(command: str) -> str:
+    """The marker file a command leaves in an output folder.
+
+    >>> marker_name("decode")
+    '.btfcompress-decode.json'
+    """
+    return f".btfcompress-{command}.json"
+
+
+def read_marker(folder: Path, command: str) -> dict | None:
+    """The marker of ``command`` in ``folder`` as a dict, or None if absent or unreadable."""
+    try:
+        doc = json.loads((Path(folder) / marker_name(command)).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or doc.get("command") != command:
+        return None
+    return doc
+
+
+def input_paths(*paths: str | os.PathLike | None) -> list[Path]:
+    """The paths a command reads a capture from, for the checks below.
+
+    A light file given as the capture (``dirs.lp``, ``lights.json``, ``.csv``,
+    DiLiGenT ``filenames.txt``) stands for its whole folder, where the images are.
+    """
+    out = []
+    for p in paths:
+        if p is None:
+            continue
+        p = Path(p)
+        out.append(p)
+        if p.is_file() and p.suffix.lower() in (".lp", ".json", ".csv", ".txt"):
+            out.append(p.parent if str(p.parent) else Path("."))
+    return out
+
+
+def is_empty_dir(path: Path) -> bool:
+    """Whether the folder ``path`` has no entries at all."""
+    with os.scandir(path) as it:
+        return next(it, None) is None
+
+
+def _real(path: Path) -> Path:
+    return Path(os.path.realpath(path))
+
+
+def _check_inputs(path: Path, inputs: Iterable[str | os.PathLike], flag: str) -> None:
+    out = _real(path)
+    for raw in inputs:
+        inp = _real(Path(raw))
+        if out == inp:
+            raise BtfError(f"{flag} {path}: is an input of this command; choose another output")
+        if inp.is_dir() and out.is_relative_to(inp):
+            raise BtfError(
+                f"{flag} {path}: lies inside the input {raw}; choose an output outside it"
+            )
+        if inp.is_relative_to(out):
+            raise BtfError(
+                f"{flag} {path}: holds the input {raw}; choose an output that does not contain it"
+            )
+
+
+def check_file(
+    path: str | os.PathLike,
+    *,
+    kind: str,
+    inputs: Iterable[str | os.PathLike] = (),
+    overwrite: bool = False,
+    flag: str = "-o",
+) -> Path:
+    """Check that a command may write the file ``path``; raise :class:`BtfError` if not.
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = (d / "notes.txt").write_text("mine")
+    >>> check_file(d / "notes.txt", kind="btfc")
+    Traceback (most recent call last):
+    ...
+    btfcompress.errors.BtfError: -o ...notes.txt: exists and is not a previous .btfc output; ...
+    """
+    path = Path(path)
+    if kind not in FILE_KINDS:
+        raise ValueError(f"unknown output kind {kind!r}")
+    _check_inputs(path, inputs, flag)
+    if path.is_dir():
+        raise BtfError(f"{flag} {path}: is a directory, expected a .{kind} file path")
+    if path.exists() and not overwrite and not FILE_KINDS[kind](path):
+        raise BtfError(
+            f"{flag} {path}: exists and is not a previous .{kind} output; "
+            "use --overwrite to replace it"
+        )
+    return path
+
+
+def check_dir(
+    path: str | os.PathLike,
+    *,
+    command: str,
+    inputs: Iterable[str | os.PathLike] = (),
+    overwrite: bool = False,
+    recognise: Callable[[Path], bool] | None = None,
+    flag: str = "-o",
+) -> Path:
+    """Check that ``command`` may write the folder ``path``; raise :class:`BtfError` if not.
+
+    ``recognise(folder)`` may accept a previous output that predates markers.
+    """
+    path = Path(path)
+    _check_inputs(path, inputs, flag)
+    if path.exists() and not path.is_dir():
+        raise BtfError(f"{flag} {path}: exists and is not a directory")
+    if not path.is_dir() or overwrite:
+        return path
+    try:
+        empty = is_empty_dir(path)
+    except OSError as exc:
+        raise BtfError(f"{flag} {path}: cannot list the folder ({exc.strerror})") from None
+    if empty or read_marker(path, command) is not None:
+        return path
+    if recognise is not None and recognise(path):
+        return path
+    raise BtfError(
+        f"{flag} {path}: folder is not empty and holds no previous '{command}' output "
+        f"(no {marker_name(command)}); choose an empty or new folder, or use --overwrite "
+        "(which replaces only the files this command writes)"
+    )
