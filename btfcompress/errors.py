@@ -16,3 +16,7 @@ class HorizonWarning(UserWarning):
 
 class IllConditionedWarning(UserWarning):
     """A least-squares fit is ill-conditioned; its high-order terms are unreliable."""
+
+
+class CaptureWarning(UserWarning):
+    """A capture had a quirk the reader resolved (the message says what it used)."""

@@ -76,7 +76,10 @@ def test_below_horizon_warns_and_far_below_errors(tmp_path):
 @pytest.mark.parametrize(
     ("text", "match"),
     [
-        ("3\njpg/img0.png 0 0 1\njpg/img1.png 0 0 1\n", r"dirs\.lp:1: light count says 3.*2"),
+        (
+            "3\njpg/img0.png 0 0 1\njpg/nope.png 0 0 1\n",
+            r"dirs\.lp:1: light count says 3.*2.*no reading agrees.*nope\.png",
+        ),
         ("2\njpg/img0.png 0 0 1\njpg/nope.png 0 0 1\n", r"dirs\.lp:3: image listed but missing"),
         ("2\njpg/img0.png 0 0 1\njpg/img1.png nan 0 1\n", r"dirs\.lp:3: .*not finite"),
         ("2\njpg/img0.png 0 0 1\njpg/img1.png 0 0 0\n", r"dirs\.lp:3: .*zero length"),

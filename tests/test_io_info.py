@@ -12,7 +12,6 @@ from PIL import Image
 
 from btfcompress.cli import main
 from btfcompress.directions import fibonacci_hemisphere
-from btfcompress.errors import HorizonWarning
 from btfcompress.io import write_stack
 
 KEYS = {
@@ -92,11 +91,9 @@ def test_info_shared_sets_fast(shared_data, capsys):
     ]
     for name in sets:
         t = time.perf_counter()
-        if name.endswith("item7"):
-            with pytest.warns(HorizonWarning):
-                code, out, _ = _info(capsys, shared_data / name, "--json")
-        else:
-            code, out, _ = _info(capsys, shared_data / name, "--json")
+        code, out, err = _info(capsys, shared_data / name, "--json")
+        # the CLI prints warnings as one stderr line each
+        assert ("horizon" in err) == name.endswith("item7"), (name, err)
         elapsed = time.perf_counter() - t
         assert code == 0, name
         assert KEYS <= set(json.loads(out))

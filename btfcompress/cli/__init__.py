@@ -73,6 +73,11 @@ def print_result(result: dict, as_json: bool) -> None:
         print(f"{key}: {value}")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings go to stderr as one ``btfcompress: warning: ...`` line each."""
+    print(f"btfcompress: warning: {str(message).splitlines()[0]}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -84,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with terminate_on_sigterm(), warnings.catch_warnings():
             warnings.simplefilter("default")
-            warnings.formatwarning = lambda m, c, *a, **k: f"btfcompress: warning: {m}\n"
+            warnings.showwarning = _show_warning
             result = args.func(args)
     except (BtfError, OSError) as exc:
         if debug:

@@ -49,7 +49,9 @@ def read_lights(path: str) -> torch.Tensor:
     text = read_text(Path(path))
     first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     if first.rstrip(",; \t").isdigit():
-        vectors = parse_lp(text, path).vectors
+        lights = parse_lp(text, path)
+        lights.check_count(path)  # no images here to tell which reading is right
+        vectors = lights.vectors
     else:
         vectors = parse_rows(text, path, columns=3)[0]
     if len(vectors) == 0:

@@ -17,12 +17,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-import torch
-
 from ..errors import BtfError
-from .images import ImageRef, decode
-from .stack import ImageStackSource, open_image_stack
+from .images import ImageRef, NameResolver, decode
+from .stack import ImageStackSource, mask_from_image, open_image_stack
 from .textfiles import parse_names, parse_rows, read_text
 
 FORMAT = "diligent"
@@ -60,9 +57,10 @@ def open_diligent(
     if folder is None:
         raise BtfError(f"{path}: not a DiLiGenT folder; expected {', '.join(_REQUIRED)}")
     names_file = folder / "filenames.txt"
+    notes: list[str] = []
     names, name_lines = parse_names(read_text(names_file), str(names_file))
     dirs_file = folder / "light_directions.txt"
-    dirs, _ = parse_rows(read_text(dirs_file), str(dirs_file), columns=3)
+    dirs, _ = parse_rows(read_text(dirs_file), str(dirs_file), columns=3, notes=notes)
     if dirs.shape[0] != len(names):
         raise BtfError(
             f"{dirs_file}: {dirs.shape[0]} light directions for {len(names)} "
@@ -71,7 +69,7 @@ def open_diligent(
     divisors = None
     int_file = folder / "light_intensities.txt"
     if normalize_intensities and int_file.is_file():
-        divisors, _ = parse_rows(read_text(int_file), str(int_file), columns=3)
+        divisors, _ = parse_rows(read_text(int_file), str(int_file), columns=3, notes=notes)
         if divisors.shape[0] != len(names):
             raise BtfError(
                 f"{int_file}: {divisors.shape[0]} intensity rows for {len(names)} "
@@ -79,13 +77,16 @@ def open_diligent(
             )
     mask = None
     if (folder / "mask.png").is_file():
-        m = decode(ImageRef(folder / "mask.png"))
-        mask = torch.from_numpy(np.ascontiguousarray(m.max(axis=2) > 0))
+        ref = ImageRef(folder / "mask.png")
+        mask = mask_from_image(decode(ref), ref.name)
+    resolver = NameResolver(folder)
+    images = [ImageRef(resolver.resolve(n)) for n in names]
+    notes += resolver.notes(str(names_file))
     # DiLiGenT's PNGs are linear raw data; assume_linear=False would treat 16-bit as linear too.
     src = open_image_stack(
         path=path,
         format=FORMAT,
-        images=[ImageRef(folder / n) for n in names],
+        images=images,
         light_vectors=dirs,
         lights_source=str(dirs_file),
         assume_linear=assume_linear,
@@ -95,5 +96,6 @@ def open_diligent(
         list_lines=[f"{names_file}:{ln}" for ln in name_lines],
         workers=workers,
         metadata={"intensities_divided": divisors is not None},
+        notes=notes,
     )
     return src

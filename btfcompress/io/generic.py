@@ -25,8 +25,13 @@ JSON schema (``lights.json``)::
 image's values.
 
 CSV schema (``lights.csv``): a header row naming the columns ``image,x,y,z``
-(any order; optional ``intensity`` or ``r,g,b`` intensity columns), then one
-row per image. Separators: commas; blank lines are skipped.
+(any order, any case; optional ``intensity`` or ``r,g,b`` intensity columns;
+other columns are ignored), then one row per image. Separators: commas,
+semicolons or tabs (whichever makes the header name the columns); with
+semicolons, decimal commas (``0,5``) are read as numbers, with a warning.
+Blank lines and lines starting with ``#`` are skipped; a byte-order mark is
+fine. Image names are found as :class:`~btfcompress.io.images.NameResolver`
+says (subfolder, base name, then ignoring case).
 
 Options: ``assume_linear`` (8-bit data that is already linear),
 ``below_horizon``.
@@ -38,14 +43,14 @@ import csv
 import io
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..errors import BtfError
-from .images import EXR_SUFFIXES, ImageRef, decode
-from .stack import ImageStackSource, open_image_stack
+from .images import EXR_SUFFIXES, ImageRef, NameResolver, decode
+from .stack import ImageStackSource, mask_from_image, open_image_stack
 from .textfiles import check_vector, read_text
 
 FORMAT = "stack"
@@ -146,20 +151,42 @@ def parse_lights_json(text: str, source: str) -> dict:
     }
 
 
-def parse_lights_csv(text: str, source: str) -> dict:
-    """Parse a ``lights.csv`` (same keys as :func:`parse_lights_json`)."""
+def _csv_delimiter(text: str) -> str:
+    for line in text.splitlines():
+        body = line.strip()
+        if not body or body.startswith("#"):
+            continue
+        for d in (",", ";", "\t"):
+            names = {c.strip().strip("\"'").lower() for c in body.split(d)}
+            if {"image", "x", "y", "z"} <= names:
+                return d
+        break
+    return ","
+
+
+_DECIMAL_COMMA = re.compile(r"^[+-]?\d*,\d+(?:[eE][+-]?\d+)?$")
+
+
+def parse_lights_csv(text: str, source: str, notes: list[str] | None = None) -> dict:
+    """Parse a ``lights.csv`` (same keys as :func:`parse_lights_json`).
+
+    >>> parse_lights_csv("# by hand\\nImage;X;Y;Z\\na.png;0,6;0;0,8\\n", "l.csv")["vectors"]
+    [(0.6, 0.0, 0.8)]
+    """
+    text = text.lstrip("\ufeff")
+    delimiter = _csv_delimiter(text)
     try:
         rows = [
             (i + 1, r)
-            for i, r in enumerate(csv.reader(io.StringIO(text, newline="")))
-            if any(c.strip() for c in r)
+            for i, r in enumerate(csv.reader(io.StringIO(text, newline=""), delimiter=delimiter))
+            if any(c.strip() for c in r) and not r[0].strip().startswith("#")
         ]
     except csv.Error as exc:
         raise BtfError(f"{source}: not readable CSV ({str(exc).splitlines()[0][:80]})") from None
     if not rows:
         raise BtfError(f"{source}: empty; expected a header row 'image,x,y,z'")
     header_line, header = rows[0]
-    cols = {c.strip().lower(): k for k, c in enumerate(header)}
+    cols = {c.strip().strip("\"'").lower(): k for k, c in enumerate(header)}
     missing = [c for c in ("image", "x", "y", "z") if c not in cols]
     if missing:
         raise BtfError(
@@ -173,13 +200,23 @@ def parse_lights_csv(text: str, source: str) -> dict:
         if all(c in cols for c in "rgb")
         else []
     )
+    decimal_commas = []
+
+    def number(cell: str, line: int) -> float:
+        cell = cell.strip()
+        if delimiter != "," and _DECIMAL_COMMA.match(cell):
+            if not decimal_commas:
+                decimal_commas.append(line)
+            cell = cell.replace(",", ".")
+        return float(cell)
+
     images, vectors, intensities, where = [], [], [], []
     for line, row in rows[1:]:
         at = f"{source}:{line}"
         try:
             cells = [row[k].strip() for k in (cols["image"], cols["x"], cols["y"], cols["z"])]
-            vec = tuple(float(c) for c in cells[1:])
-            inten = [float(row[k]) for k in inten_cols] or None
+            vec = tuple(number(c, line) for c in cells[1:])
+            inten = [number(row[k], line) for k in inten_cols] or None
         except (IndexError, ValueError):
             raise BtfError(
                 f"{at}: expected 'image,x,y,z' values, got {','.join(row)[:60]!r}"
@@ -193,6 +230,10 @@ def parse_lights_csv(text: str, source: str) -> dict:
         vectors.append(vec)
         intensities.append(inten)
         where.append(at)
+    if decimal_commas and notes is not None:
+        notes.append(
+            f"{source}:{decimal_commas[0]}: numbers with a decimal comma (e.g. 0,5) read as 0.5"
+        )
     return {
         "images": images,
         "vectors": vectors,
@@ -203,11 +244,11 @@ def parse_lights_csv(text: str, source: str) -> dict:
     }
 
 
-def _parse(lights: Path) -> dict:
+def _parse(lights: Path, notes: list[str] | None = None) -> dict:
     text = read_text(lights)
     if lights.suffix.lower() == ".json":
         return parse_lights_json(text, str(lights))
-    return parse_lights_csv(text, str(lights))
+    return parse_lights_csv(text, str(lights), notes)
 
 
 def open_stack_folder(
@@ -218,7 +259,8 @@ def open_stack_folder(
     lights = find_lights_file(path)
     if lights is None:
         raise BtfError(f"{path}: no lights file; expected {' or '.join(LIGHTS_FILES)}")
-    spec = _parse(lights)
+    notes: list[str] = []
+    spec = _parse(lights, notes)
     if not spec["images"]:
         raise BtfError(f"{lights}: lists no images; expected at least one light")
     given = [v for v in spec["intensities"] if v is not None]
@@ -232,9 +274,11 @@ def open_stack_folder(
         divisors = np.asarray(given, dtype=np.float64)
     mask = None
     if spec["mask"]:
-        m = decode(ImageRef(lights.parent / spec["mask"]))
-        mask = torch.from_numpy(np.ascontiguousarray(m.max(axis=2) > 0))
-    images = [ImageRef(lights.parent / n) for n in spec["images"]]
+        ref = ImageRef(lights.parent / spec["mask"])
+        mask = mask_from_image(decode(ref), ref.name)
+    resolver = NameResolver(lights.parent)
+    images = [ImageRef(resolver.resolve(n)) for n in spec["images"]]
+    notes += resolver.notes(str(lights))
     is_exr = images[0].suffix in EXR_SUFFIXES
     return open_image_stack(
         path=path,
@@ -249,4 +293,5 @@ def open_stack_folder(
         below_horizon=below_horizon,
         list_lines=spec["where"],
         workers=workers,
+        notes=notes,
     )

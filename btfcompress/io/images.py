@@ -6,8 +6,11 @@ zip archive. :func:`probe` reads only the header (size, channels, bit depth);
 ``uint8`` for 8-bit, ``uint16`` for 16-bit PNGs (**all 16 bits**: Pillow
 alone keeps only the high byte of 16-bit RGB PNGs, so the low byte is decoded
 with a second, little-endian pass of Pillow's own PNG decoder and the two are
-merged), ``float16``/``float32`` for EXR. Alpha channels are dropped. Every
-failure is a one-line :class:`~btfcompress.errors.BtfError` naming the file.
+merged) and 16-bit TIFFs (read with tifffile, which Pillow would also cut to
+8 bits), ``float16``/``float32`` for EXR and float TIFF. Alpha channels are
+dropped (the probe reports them). The EXIF orientation is reported by the
+probe and never applied. Upper-case extensions are fine. Every failure is a
+one-line :class:`~btfcompress.errors.BtfError` naming the file.
 """
 
 from __future__ import annotations
@@ -15,14 +18,22 @@ from __future__ import annotations
 import io
 import struct
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import BtfError
 
-__all__ = ["EXR_SUFFIXES", "IMAGE_SUFFIXES", "ImageInfo", "ImageRef", "decode", "probe"]
+__all__ = [
+    "EXR_SUFFIXES",
+    "IMAGE_SUFFIXES",
+    "ImageInfo",
+    "ImageRef",
+    "NameResolver",
+    "decode",
+    "probe",
+]
 
 EXR_SUFFIXES = (".exr",)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp") + EXR_SUFFIXES
@@ -69,12 +80,65 @@ class ImageRef:
 
 @dataclass(frozen=True)
 class ImageInfo:
-    """Header facts of one image."""
+    """Header facts of one image (``orientation`` and ``alpha`` do not take part in ``==``)."""
 
     width: int
     height: int
     channels: int
     bit_depth: int  # 8, 16 or 32 (EXR half is reported as 16, float as 32)
+    orientation: int = field(default=1, compare=False)  # EXIF orientation tag (1: as stored)
+    alpha: bool = field(default=False, compare=False)  # an alpha channel (dropped on decode)
+
+
+class NameResolver:
+    """Find listed image names on disk, as a careful reader would.
+
+    ``folder / name`` first, then the base name next to the list (a list
+    written with other subfolders), then the same names ignoring upper/lower
+    case when exactly one file matches (lists written on Windows or macOS).
+    :meth:`notes` says what was matched leniently.
+    """
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self._listing: dict[Path, dict[str, list[Path]]] = {}
+        self.case_matches: list[tuple[str, str]] = []
+
+    def _ci(self, path: Path) -> Path | None:
+        parent = path.parent
+        if parent not in self._listing:
+            table: dict[str, list[Path]] = {}
+            try:
+                for p in parent.iterdir():
+                    table.setdefault(p.name.lower(), []).append(p)
+            except OSError:
+                pass
+            self._listing[parent] = table
+        matches = [p for p in self._listing[parent].get(path.name.lower(), []) if p.is_file()]
+        return matches[0] if len(matches) == 1 else None
+
+    def resolve(self, name: str) -> Path:
+        candidate = self.folder / name
+        if candidate.is_file():
+            return candidate
+        fallback = self.folder / Path(name).name
+        if fallback.is_file():
+            return fallback
+        for base in (candidate, fallback):
+            found = self._ci(base)
+            if found is not None:
+                self.case_matches.append((name, str(found.relative_to(self.folder))))
+                return found
+        return candidate
+
+    def notes(self, source: str) -> list[str]:
+        if not self.case_matches:
+            return []
+        name, found = self.case_matches[0]
+        return [
+            f"{source}: {len(self.case_matches)} image name(s) found only ignoring upper/lower "
+            f"case (first: {name!r} is {found!r})"
+        ]
 
 
 def _reason(exc: BaseException) -> str:
@@ -109,7 +173,10 @@ def probe(ref: ImageRef, data: bytes | None = None) -> ImageInfo:
         raise BtfError(f"{ref.name}: cannot read ({_reason(exc)})") from None
     if head.startswith(_PNG_SIGNATURE):
         w, h, depth, colour = _png_ihdr(head, ref.name)
-        return ImageInfo(w, h, _PNG_COLOUR[colour][0], 16 if depth == 16 else 8)
+        channels, alpha = _PNG_COLOUR[colour]
+        return ImageInfo(w, h, channels, 16 if depth == 16 else 8, alpha=alpha)
+    if head[:4] in _TIFF_MAGIC:
+        return _tiff(ref, data, header_only=True)
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -117,11 +184,62 @@ def probe(ref: ImageRef, data: bytes | None = None) -> ImageInfo:
         with Image.open(src) as im:
             w, h = im.size
             mode = im.mode
+            try:
+                orientation = int(im.getexif().get(0x0112, 1) or 1)
+            except Exception:  # a broken EXIF block: the pixels are what counts
+                orientation = 1
     except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as exc:
         raise BtfError(f"{ref.name}: not a readable image ({_reason(exc)})") from None
     channels = 1 if mode in ("L", "I", "I;16", "I;16B", "LA", "F", "1") else 3
     depth = 16 if mode.startswith("I;16") else 8
-    return ImageInfo(w, h, channels, depth)
+    alpha = mode in ("RGBA", "LA", "PA", "La", "RGBa")
+    return ImageInfo(w, h, channels, depth, orientation=orientation, alpha=alpha)
+
+
+_TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
+
+
+def _tiff(ref: ImageRef, data: bytes | None, *, header_only: bool):
+    """Probe (``ImageInfo``) or decode (``(H, W, C)``) a TIFF with tifffile: all 16 bits."""
+    import tifffile
+
+    try:
+        src = (
+            str(ref.path)
+            if data is None and ref.member is None
+            else io.BytesIO(ref.read_bytes() if data is None else data)
+        )
+        with tifffile.TiffFile(src) as tf:
+            page = tf.pages[0]
+            shape, dtype, axes = tuple(page.shape), np.dtype(page.dtype), page.axes
+            extras = len(getattr(page, "extrasamples", ()) or ())
+            orientation = int(getattr(page, "orientation", 1) or 1)
+            array = None if header_only else page.asarray()
+    except BtfError:
+        raise
+    except Exception as exc:  # tifffile raises many kinds (TiffFileError, ValueError, ...)
+        raise BtfError(f"{ref.name}: unreadable or truncated TIFF ({_reason(exc)})") from None
+    if dtype not in (np.uint8, np.uint16, np.float32, np.float16):
+        raise BtfError(f"{ref.name}: TIFF samples of type {dtype}; expected 8/16-bit or float")
+    if len(shape) == 2:
+        stored = 1
+    elif len(shape) == 3 and axes in ("YXS", "SYX"):
+        stored = shape[2] if axes == "YXS" else shape[0]
+    else:
+        raise BtfError(f"{ref.name}: TIFF of shape {shape} ({axes}); expected one 2D image")
+    colour = stored - extras if extras else (stored if stored in (1, 3) else stored - 1)
+    if colour not in (1, 3):
+        raise BtfError(f"{ref.name}: TIFF with {stored} samples per pixel; expected grey or RGB")
+    depth = {1: 8, 2: 16, 4: 32}[dtype.itemsize]
+    if header_only:
+        h, w = (shape[:2] if axes != "SYX" else shape[1:3]) if len(shape) == 3 else shape
+        return ImageInfo(int(w), int(h), colour, depth, orientation, stored > colour)
+    if array.ndim == 2:
+        array = array[..., None]
+    elif axes == "SYX":
+        array = np.moveaxis(array, 0, -1)
+    array = np.ascontiguousarray(array[..., :colour])
+    return array.astype(np.float32) if dtype == np.float16 else array
 
 
 def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
@@ -135,6 +253,8 @@ def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
             raise BtfError(f"{ref.name}: image listed but missing") from None
         except OSError as exc:
             raise BtfError(f"{ref.name}: cannot read ({_reason(exc)})") from None
+    if data[:4] in _TIFF_MAGIC:
+        return _tiff(ref, data, header_only=False)
     from PIL import Image, UnidentifiedImageError
 
     try:

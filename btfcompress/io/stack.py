@@ -22,6 +22,7 @@ shared 2-core machine under load, 1 worker measured faster than 2 (see
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -32,12 +33,12 @@ import torch
 
 from ..color import srgb_to_linear
 from ..directions import normalize_lights
-from ..errors import BtfError
+from ..errors import BtfError, CaptureWarning
 from ..progress import progress
 from .images import ImageInfo, ImageRef, decode, probe
 from .source import StackSource
 
-__all__ = ["ImageStackSource", "open_image_stack", "resolve_color_space"]
+__all__ = ["ImageStackSource", "mask_from_image", "open_image_stack", "resolve_color_space"]
 
 _FULL_SCALE = {8: 255.0, 16: 65535.0}
 
@@ -160,6 +161,33 @@ class ImageStackSource(StackSource):
         return float(peaks.max()) if self.num_lights else 0.0
 
 
+def mask_from_image(samples: np.ndarray, name: str) -> torch.Tensor:
+    """An ``(H, W)`` bool mask from a mask image's samples ``(H, W, C)``.
+
+    A two-level image (0 and one other value, e.g. 0/255 or 0/1) marks every
+    non-zero texel valid. An image with grey levels (anti-aliased edges, a
+    JPEG-compressed mask) is cut at half its largest value, with a warning.
+    An all-zero mask is refused.
+
+    >>> mask_from_image(np.array([[0, 1], [1, 0]], np.uint8)[..., None], "m.png").tolist()
+    [[False, True], [True, False]]
+    """
+    grey = samples.max(axis=2)
+    peak = grey.max() if grey.size else 0
+    if not peak > 0:
+        raise BtfError(f"{name}: the mask is all zero; expected non-zero texels to keep")
+    levels = np.unique(grey)
+    if len(levels) <= 2:
+        return torch.from_numpy(np.ascontiguousarray(grey > 0))
+    warnings.warn(
+        f"{name}: the mask has {len(levels)} grey levels, not just 0 and one value; texels "
+        f">= half of its largest value ({float(peak) / 2:g}) are kept",
+        CaptureWarning,
+        stacklevel=2,
+    )
+    return torch.from_numpy(np.ascontiguousarray(grey >= peak / 2))
+
+
 def open_image_stack(
     *,
     path: Path,
@@ -175,6 +203,7 @@ def open_image_stack(
     below_horizon: str = "clamp",
     list_lines: Sequence[str] | None = None,
     workers: int = 1,
+    notes: Sequence[str] = (),
 ) -> ImageStackSource:
     """Validate an image list and its lights and return the lazy source.
 
@@ -188,6 +217,9 @@ def open_image_stack(
         The file the lights came from (named in errors).
     list_lines : list of str, optional
         Per image, ``"file:line"`` where it was listed (named in errors).
+    notes : list of str
+        What the reader resolved leniently; issued as :class:`CaptureWarning`
+        together with what the image headers show (EXIF orientation, alpha).
     """
     vectors = np.asarray(light_vectors, dtype=np.float64).reshape(-1, 3)
     if len(images) != vectors.shape[0]:
@@ -199,11 +231,16 @@ def open_image_stack(
         raise BtfError(f"{lights_source}: no images listed; expected at least one")
     dirs = normalize_lights(vectors, below_horizon=below_horizon, source=lights_source)
     first: ImageInfo | None = None
+    rotated, alpha = [], []
     for i, ref in enumerate(images):
         where = f"{list_lines[i]}: " if list_lines is not None else ""
         if not ref.exists():
             raise BtfError(f"{where}image listed but missing: {ref.name}")
         info = probe(ref)
+        if info.orientation != 1:
+            rotated.append((ref.name, info.orientation))
+        if info.alpha:
+            alpha.append(ref.name)
         if first is None:
             first = info
             first_name = ref.name
@@ -215,6 +252,20 @@ def open_image_stack(
                 f"(mixed resolutions or formats)"
             )
     assert first is not None
+    notes = list(notes)
+    if rotated:
+        notes.append(
+            f"{len(rotated)} image(s) carry an EXIF orientation other than 1 (first: "
+            f"{rotated[0][0]}, orientation {rotated[0][1]}); not applied: the stored pixel grid "
+            "is used, as relight and RTIBuilder do, so the lights stay in the stored frame"
+        )
+    if alpha:
+        notes.append(
+            f"{len(alpha)} image(s) have an alpha channel (first: {alpha[0]}); it is ignored "
+            "(give a mask file to exclude texels)"
+        )
+    for note in notes:
+        warnings.warn(note, CaptureWarning, stacklevel=3)
     space = resolve_color_space(
         first.bit_depth, color_space, assume_linear=assume_linear, source=lights_source
     )
