@@ -54,10 +54,24 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual mode
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        _raise_named(exc, path, tmp)
         raise
+
+
+def _raise_named(exc: BaseException, path: Path, tmp: Path) -> None:
+    """An ``OSError`` on the temporary (or with no file name, e.g. ``EFBIG`` from a write)
+    becomes a :class:`BtfError` naming the output ``path``."""
+    if not isinstance(exc, OSError):
+        return
+    names = {None, str(tmp), str(path)}
+    if exc.filename is not None and not str(exc.filename).startswith(str(tmp)):
+        if str(exc.filename) not in names:
+            return
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    raise BtfError(f"{path}: cannot write ({reason})") from exc
 
 
 @contextlib.contextmanager
@@ -120,8 +134,9 @@ def atomic_dir(
                 stale.unlink()
         os.replace(tmp / marker, path / marker)
         shutil.rmtree(tmp, ignore_errors=True)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        _raise_named(exc, path, tmp)
         raise
 
 

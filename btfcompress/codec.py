@@ -80,6 +80,7 @@ from .errors import BtfError
 from .fit import check_finite
 from .io.source import StackSource
 from .lightmodel import DATA_DRIVEN, BasisModel, LightModel, model_from_state
+from .limits import check_btfc_meta
 from .progress import progress
 
 __all__ = [
@@ -890,6 +891,7 @@ class CompressedStack:
         self.reader = ContainerReader(path)
         self.path = self.reader.path
         meta = self.reader.meta
+        check_btfc_meta(meta, self.reader.tensors, self.path)  # sizes and kind, before reading
         try:
             src = meta["source"]
             self.height, self.width = int(src["height"]), int(src["width"])

@@ -12,6 +12,12 @@ The header is written last so that tensors stream to disk as they are made
 (an encoder never holds the whole file in memory); a reader seeks to the
 trailer, checks the header's crc32, then reads only the tensors it needs.
 
+No executable content: tensors are plain numeric arrays (no pickle, no
+object dtypes) and the header is JSON. A reader checks every tensor entry
+(dtype, shape, stored length, place in the file, at most
+:data:`btfcompress.limits.MAX_TENSOR_BYTES`) when it opens the file, and a
+zstd frame's declared size against the shape before decompressing it.
+
 Header keys (JSON object):
 
 ``format``, ``version``
@@ -43,6 +49,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import struct
 import zlib
@@ -174,7 +181,7 @@ class ContainerReader:
             raise BtfError(f"{self.path}: corrupt .btfc header (crc32 mismatch)")
         try:
             header = json.loads(blob)
-        except (UnicodeDecodeError, json.JSONDecodeError):
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
             raise BtfError(f"{self.path}: corrupt .btfc header (not JSON)") from None
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise BtfError(f"{self.path}: header format is not 'btfc'")
@@ -191,7 +198,49 @@ class ContainerReader:
         self.tensors: dict[str, dict[str, Any]] = header.get("tensors", {})
         self.meta: dict[str, Any] = header.get("meta", {})
         self._data_end = offset
+        if not isinstance(self.tensors, dict) or not isinstance(self.meta, dict):
+            raise BtfError(f"{self.path}: corrupt .btfc header (tensors or meta not an object)")
+        for name, entry in self.tensors.items():
+            self._check_entry(name, entry)
         self._decompressor = zstandard.ZstdDecompressor()
+
+    def _check_entry(self, name: str, entry: Any) -> None:
+        """Refuse a tensor entry that is malformed or declares an absurd size, before any read."""
+        from .limits import MAX_TENSOR_BYTES
+
+        where = f"{self.path}: tensor {name!r}"[:200]
+        if not isinstance(entry, dict):
+            raise BtfError(f"{where}: entry is not an object")
+        try:
+            dtype = np.dtype(entry["dtype"])
+        except (KeyError, TypeError, ValueError, SyntaxError):
+            raise BtfError(f"{where}: unknown dtype {entry.get('dtype')!r}"[:200]) from None
+        if dtype.kind not in "biuf" or dtype.itemsize not in (1, 2, 4, 8) or dtype.fields:
+            raise BtfError(f"{where}: dtype {dtype.str}; expected a plain number type")
+        shape = entry.get("shape")
+        if not isinstance(shape, list) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
+        ):
+            raise BtfError(f"{where}: shape {shape!r}; expected a list of sizes"[:200])
+        expected = math.prod(shape) * dtype.itemsize
+        if expected > MAX_TENSOR_BYTES:
+            raise BtfError(
+                f"{where}: shape {shape} is {expected} bytes; at most {MAX_TENSOR_BYTES}"[:200]
+            )
+        start, nbytes = entry.get("offset"), entry.get("nbytes")
+        if not (isinstance(start, int) and isinstance(nbytes, int)) or isinstance(start, bool):
+            raise BtfError(f"{where}: offset and nbytes must be integers")
+        if start < len(MAGIC) or nbytes < 0 or start + nbytes > self._data_end:
+            raise BtfError(f"{where}: lies outside the data section")
+        codec = entry.get("codec")
+        if codec not in ("zstd", "raw"):
+            raise BtfError(f"{where}: codec {codec!r}; expected 'zstd' or 'raw'"[:200])
+        if codec == "raw" and nbytes != expected:
+            raise BtfError(
+                f"{where}: stores {nbytes} bytes, but shape {shape} x {dtype.str} needs {expected}"
+            )
+        if not isinstance(entry.get("blake2b"), str):
+            raise BtfError(f"{where}: no checksum")
 
     def __contains__(self, name: str) -> bool:
         return name in self.tensors
@@ -211,6 +260,16 @@ class ContainerReader:
             raise BtfError(f"{self.path}: tensor {name!r} is corrupt (checksum mismatch)")
         dtype, shape = np.dtype(entry["dtype"]), tuple(entry["shape"])
         expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if entry["codec"] == "zstd":
+            try:
+                declared = zstandard.frame_content_size(data)
+            except zstandard.ZstdError:
+                declared = None
+            if declared != expected:  # checked before decompressing: no allocation first
+                raise BtfError(
+                    f"{self.path}: tensor {name!r} decompresses to {declared} bytes, but its "
+                    f"shape {list(shape)} x {dtype.str} needs {expected}"
+                )
         try:
             raw = (
                 self._decompressor.decompress(data, max_output_size=expected)

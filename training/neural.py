@@ -260,7 +260,7 @@ def _train(
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         path = ckpt_dir / CHECKPOINT
         if path.exists():
-            ck = torch.load(path, weights_only=False)
+            ck = load_checkpoint(path)
             if ck["identity"] != cfg.identity() or ck["shape"] != list(values.shape):
                 raise BtfError(
                     f"{path}: checkpoint of another configuration or data; "
@@ -385,6 +385,24 @@ def _save(
         torch.save(state, tmp)
     with atomic_file(ckpt_dir / LOG) as tmp:
         tmp.write_text("".join(json.dumps(entry) + "\n" for entry in log))
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A training checkpoint, loaded with ``weights_only=True``: tensors, numbers,
+    strings and containers only, so a crafted file cannot run code."""
+    import pickle
+
+    try:
+        ck = torch.load(path, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise BtfError(
+            f"{path}: not a loadable checkpoint (only tensors and plain values are "
+            f"accepted): {reason[:160]}"
+        ) from None
+    if not isinstance(ck, dict) or "identity" not in ck:
+        raise BtfError(f"{path}: not a btfcompress training checkpoint")
+    return ck
 
 
 def refine_latents(

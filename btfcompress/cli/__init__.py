@@ -18,7 +18,7 @@ import warnings
 from ..errors import BtfError
 
 #: Command modules, in help order.
-COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate"]
+COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate", "bases"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +78,23 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"btfcompress: warning: {str(message).splitlines()[0]}", file=sys.stderr)
 
 
+def _os_message(exc: OSError, args) -> str:
+    """One line for an ``OSError`` that always names a file: its own, else the command's
+    output (a write with no file name: a full disk, a file-size limit), else its input."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.filename is not None:
+        other = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+        return f"{exc.filename}{other}: {reason}"
+    output = getattr(args, "output", None)
+    if output:
+        return f"{output}: cannot write ({reason})"
+    for key in ("input", "file", "path", "stack"):
+        value = getattr(args, key, None)
+        if isinstance(value, str):
+            return f"{value}: {reason}"
+    return reason
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -94,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     except (BtfError, OSError) as exc:
         if debug:
             raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        msg = _os_message(exc, args) if isinstance(exc, OSError) else str(exc)
+        msg = msg.splitlines()[0] if msg else type(exc).__name__
         print(f"btfcompress: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

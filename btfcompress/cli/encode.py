@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..errors import BtfError
 from . import common_options, linear_option, overwrite_option
 
 
@@ -17,7 +18,10 @@ def register(subparsers) -> None:
     p.add_argument("input", metavar="INPUT", help="a light stack (any readable format)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.btfc")
     p.add_argument(
-        "--basis", required=True, help="legendre-fourier, hsh, sh, ptm, pca, neural, ..."
+        "--basis",
+        required=True,
+        help="legendre-fourier, hsh, sh, ptm, ptm-lrgb, pca or neural (btfcompress bases "
+        "lists them with their options)",
     )
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--order", type=int, help="the basis order (all its functions)")
@@ -95,17 +99,30 @@ def run(args) -> dict:
     from ..outputs import check_file, input_paths
 
     check_file(args.output, kind="btfc", inputs=input_paths(args.input), overwrite=args.overwrite)
+    from .bases import check_options
+
     options = {"assume_linear": True} if args.assume_linear else {}
     model_options = parse_options(args.option)
+    check_options(args.basis, model_options)
     if args.constant:
+        if args.basis != "legendre-fourier":
+            raise BtfError(f"--constant: only legendre-fourier takes it, not {args.basis}")
         model_options["constant"] = True
     source = open_stack(args.input, **options)
+    order, coeffs = args.order, args.coeffs
+    if args.basis == "ptm-lrgb" and order is not None:
+        if order != 2:
+            raise BtfError(
+                f"--order {order}: ptm-lrgb is the biquadratic (order 2) luminance PTM plus "
+                f"chroma; give --order 2 or --coeffs {6 + source.channels}"
+            )
+        order, coeffs = None, 6 + source.channels
     return encode(
         source,
         args.output,
         basis=args.basis,
-        order=args.order,
-        coeffs=args.coeffs,
+        order=order,
+        coeffs=coeffs,
         chroma_coeffs=args.chroma_coeffs,
         quant=args.quant,
         color=args.color,
@@ -127,8 +144,6 @@ def parse_options(items: list[str]) -> dict:
     {'even': True, 'config': 'tiny', 'steps': 10}
     """
     import json
-
-    from ..errors import BtfError
 
     out = {}
     for item in items:

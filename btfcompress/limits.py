@@ -1,0 +1,101 @@
+"""What a ``.btfc`` header may declare: checked before anything is allocated or decoded.
+
+A ``.btfc`` holds no executable content: tensors are numeric arrays (no
+pickle, no object dtype), the header is JSON, and the light model is rebuilt
+from a registered ``kind`` and its numbers. A file is untrusted input, so its
+declarations are checked first: :mod:`btfcompress.container` checks every
+tensor entry (dtype, shape, length, place in the file), and
+:func:`check_btfc_meta` checks the codec's metadata (the stack's sizes, the
+tiles, the model kind) against :data:`MAX_TEXELS` and friends.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from .errors import BtfError
+
+__all__ = ["MAX_LIGHTS", "MAX_PLANES", "MAX_TENSOR_BYTES", "MAX_TEXELS", "check_btfc_meta"]
+
+#: Texels (height x width) of one stack: 65536 x 65536.
+MAX_TEXELS = 2**32
+#: Lights of one stack.
+MAX_LIGHTS = 2**20
+#: Coefficient planes (latents per texel) and channels.
+MAX_PLANES = 2**16
+#: Decoded bytes of one stored tensor (a tile is a few MB; 16 GiB is absurd).
+MAX_TENSOR_BYTES = 2**34
+
+
+def _int(value: Any, where: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise BtfError(f"{where}: expected an integer in [{low}, {high}], got {value!r}"[:200])
+    return value
+
+
+def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
+    """Raise :class:`BtfError` unless the codec metadata of ``path`` is sane.
+
+    Checks the source sizes (texels <= :data:`MAX_TEXELS`, lights <=
+    :data:`MAX_LIGHTS`), that the light list has one finite 3-vector per light,
+    that the model ``kind`` is registered, and that the tiles cover the rows in
+    order, each naming a stored tensor whose shape agrees with the sizes.
+    """
+    from . import bases  # noqa: F401  (registers every light model kind)
+    from .lightmodel import available_models
+
+    if not isinstance(meta, dict) or not isinstance(meta.get("source"), dict):
+        raise BtfError(f"{path}: incomplete .btfc header (no source sizes)")
+    src = meta["source"]
+    at = f"{path}: header source"
+    h = _int(src.get("height"), f"{at}.height", 1, MAX_TEXELS)
+    w = _int(src.get("width"), f"{at}.width", 1, MAX_TEXELS)
+    if h * w > MAX_TEXELS:
+        raise BtfError(f"{at}: {h} x {w} = {h * w} texels; at most {MAX_TEXELS} are supported")
+    lights = _int(src.get("num_lights"), f"{at}.num_lights", 1, MAX_LIGHTS)
+    _int(src.get("channels"), f"{at}.channels", 1, MAX_PLANES)
+    dirs = src.get("light_dirs")
+    if not isinstance(dirs, list) or len(dirs) != lights:
+        got = len(dirs) if isinstance(dirs, list) else type(dirs).__name__
+        raise BtfError(f"{at}.light_dirs: expected {lights} directions, got {got}")
+    for d in dirs:
+        if not (
+            isinstance(d, list)
+            and len(d) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in d)
+            and all(math.isfinite(v) for v in d)
+        ):
+            raise BtfError(f"{at}.light_dirs: expected [x, y, z] finite numbers, got {d!r}"[:200])
+    planes = _int(meta.get("num_latents"), f"{path}: header num_latents", 1, MAX_PLANES)
+    model = meta.get("model")
+    config = model.get("config") if isinstance(model, dict) else None
+    kind = config.get("kind") if isinstance(config, dict) else None
+    if kind not in available_models():
+        raise BtfError(
+            f"{path}: header model kind {kind!r} is unknown; expected one of: "
+            f"{', '.join(available_models())} (a newer btfcompress, or not a btfcompress file)"[
+                :300
+            ]
+        )
+    tiles = meta.get("tiles")
+    if not isinstance(tiles, list) or not tiles:
+        raise BtfError(f"{path}: header tiles: expected a list of [y0, y1] row ranges")
+    y = 0
+    spatial = meta.get("spatial") if isinstance(meta.get("spatial"), dict) else {}
+    plain = spatial.get("kind", "none") == "none"
+    for i, t in enumerate(tiles):
+        if not (isinstance(t, list) and len(t) == 2 and t[0] == y):
+            raise BtfError(f"{path}: header tiles[{i}] = {t!r}; expected [{y}, y1]"[:200])
+        y1 = _int(t[1], f"{path}: header tiles[{i}][1]", y + 1, h)
+        entry = tensors.get(f"tile/{i:06d}")
+        if not isinstance(entry, dict):
+            raise BtfError(f"{path}: tile {i} is listed but not stored")
+        if plain and list(entry.get("shape", [])) != [planes, y1 - y, w]:
+            raise BtfError(
+                f"{path}: tile {i} has shape {entry.get('shape')!r}; expected "
+                f"[{planes}, {y1 - y}, {w}]"[:200]
+            )
+        y = y1
+    if y != h:
+        raise BtfError(f"{path}: header tiles cover rows [0, {y}); expected [0, {h})")
