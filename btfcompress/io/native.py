@@ -64,10 +64,19 @@ def open_native(path: str | Path) -> NativeSource:
     header_path = path / "header.json"
     try:
         header = json.loads(header_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise BtfError(f"{header_path}: not a readable JSON header ({exc})") from None
-    if header.get("format") != FORMAT:
-        raise BtfError(f"{header_path}: expected format 'btfd', got {header.get('format')!r}")
+    except (OSError, ValueError, RecursionError) as exc:
+        reason = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+        raise BtfError(f"{header_path}: not a readable JSON header ({reason})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        got = header.get("format") if isinstance(header, dict) else header
+        raise BtfError(f"{header_path}: expected format 'btfd', got {got!r}"[:200])
+    version, shape = header.get("version", 0), header.get("shape")
+    if not isinstance(version, int) or not (
+        isinstance(shape, list) and all(isinstance(n, int) and n >= 0 for n in shape)
+    ):
+        raise BtfError(f"{header_path}: expected an integer version and a shape list")
+    if "light_dirs" not in header:
+        raise BtfError(f"{header_path}: no light_dirs")
     if int(header.get("version", 0)) > VERSION:
         raise BtfError(
             f"{header_path}: version {header.get('version')} is newer than this "
@@ -75,17 +84,41 @@ def open_native(path: str | Path) -> NativeSource:
         )
     try:
         values = np.load(path / "values.npy", mmap_mode="r")
-    except (OSError, ValueError) as exc:
-        raise BtfError(f"{path / 'values.npy'}: unreadable ({exc})") from None
+    except (OSError, ValueError, EOFError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise BtfError(f"{path / 'values.npy'}: unreadable ({reason})") from None
+    if values.dtype.kind != "f":
+        raise BtfError(f"{path / 'values.npy'}: dtype {values.dtype}; expected float32")
     shape = tuple(header.get("shape", ()))
     if values.ndim != 4 or tuple(values.shape) != shape:
         raise BtfError(f"{path / 'values.npy'}: expected shape {shape}, got {values.shape}")
-    dirs = normalize_lights(header["light_dirs"], source=str(header_path))
+    try:
+        dirs = normalize_lights(header["light_dirs"], source=str(header_path))
+    except BtfError:
+        raise
+    except (TypeError, ValueError):
+        raise BtfError(f"{header_path}: light_dirs: expected a list of [x, y, z] numbers") from None
     if dirs.shape[0] != shape[0]:
         raise BtfError(f"{header_path}: {dirs.shape[0]} lights for {shape[0]} images")
     mask = None
     if (path / "mask.npy").is_file():
-        mask = torch.from_numpy(np.load(path / "mask.npy").astype(bool))
+        try:
+            mask = torch.from_numpy(np.load(path / "mask.npy").astype(bool))
+        except (OSError, ValueError, EOFError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise BtfError(f"{path / 'mask.npy'}: unreadable ({reason})") from None
+        if tuple(mask.shape) != tuple(shape[1:3]):
+            raise BtfError(f"{path / 'mask.npy'}: shape {tuple(mask.shape)}; expected {shape[1:3]}")
+    space, depth, meta = (
+        header.get("color_space", "linear"),
+        header.get("bit_depth", 32),
+        header.get("metadata", {}),
+    )
+    if space not in ("linear", "srgb") or depth not in (8, 16, 32) or not isinstance(meta, dict):
+        raise BtfError(
+            f"{header_path}: expected color_space 'linear' or 'srgb', bit_depth 8, 16 or 32 "
+            f"and a metadata object"
+        )
     src = NativeSource(
         path=str(path),
         format=FORMAT,
@@ -93,9 +126,9 @@ def open_native(path: str | Path) -> NativeSource:
         height=shape[1],
         width=shape[2],
         channels=shape[3],
-        color_space=header.get("color_space", "linear"),
-        bit_depth=int(header.get("bit_depth", 32)),
-        metadata=dict(header.get("metadata", {})),
+        color_space=space,
+        bit_depth=depth,
+        metadata=dict(meta),
         mask=mask,
     )
     src._values = values
