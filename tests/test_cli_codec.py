@@ -81,7 +81,7 @@ def test_info_describes_btfc(encoded, capsys):
     assert info["bytes"] == report["bytes"] and info["num_latents"] == 48
 
 
-@pytest.mark.parametrize("fmt", ["png", "exr"])
+@pytest.mark.parametrize("fmt", ["png", "png16", "exr"])
 def test_decode_writes_a_readable_stack(encoded, tmp_path, capsys, fmt):
     from btfcompress.codec import decode
 
@@ -93,8 +93,8 @@ def test_decode_writes_a_readable_stack(encoded, tmp_path, capsys, fmt):
     expected = decode(out)
     assert back.values.shape == expected.values.shape
     torch.testing.assert_close(back.light_dirs, expected.light_dirs)
-    tol = 0.5 / 65535 + 1e-7 if fmt == "png" else 1e-7
-    clipped = expected.values.clamp(0, 1) if fmt == "png" else expected.values
+    tol = {"png": 0.5 / 255, "png16": 0.5 / 65535}.get(fmt, 0.0) + 1e-7  # linear source
+    clipped = expected.values.clamp(0, 1) if fmt != "exr" else expected.values
     assert float((back.values - clipped).abs().max()) <= tol
 
 

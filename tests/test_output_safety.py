@@ -289,7 +289,7 @@ def test_a_signal_leaves_no_temporary_behind(small, tmp_path, command, sig):
         argv = ["encode", str(tmp_path / "src.btfd"), "-o", str(tmp_path / "new.btfc")]
         argv += ["--basis", "ptm", "--order", "2", "--quiet"]
     else:
-        script = _SLOW.format(module="io.writers", cls="", func="write_png16")
+        script = _SLOW.format(module="io.writers", cls="", func="_write_png")
         argv = ["decode", str(small), "-o", str(tmp_path / "out"), "--quiet"]
     before = sorted(os.listdir(tmp_path))
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}

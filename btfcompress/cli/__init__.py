@@ -21,12 +21,44 @@ from ..errors import BtfError
 COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate", "bases"]
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Shows every option's default (unless its help already says it, or it is off/None)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            action.option_strings
+            and "default" not in text
+            and not any(default is v for v in (None, False, argparse.SUPPRESS))
+            and default != []
+        ):
+            text += " (default: %(default)s)"
+        return text
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` with :class:`HelpFormatter`."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from .. import __version__
+
+    parser = Parser(
         prog="btfcompress",
         description="Compress BTFs and multi-light image stacks (RTI, photometric stereo).",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"btfcompress {__version__}",
+        help="print the version",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
     for name in COMMANDS:
         importlib.import_module(f"{__name__}.{name}").register(sub)

@@ -1,4 +1,11 @@
-"""``btfcompress decode FILE.btfc -o DIR [--lights FILE | --light X,Y,Z] [--format png|exr]``."""
+"""``btfcompress decode FILE.btfc -o DIR [--lights FILE | --light X,Y,Z] [--format png|png16|exr]``.
+
+Images look right in an ordinary viewer: for an sRGB source (8-bit JPEG/PNG
+captures) PNGs are sRGB-encoded and tagged (``sRGB``/``gAMA``/``cHRM``
+chunks); ``--linear-output`` writes linear samples tagged ``gAMA`` 1.0 instead
+(what a linear source, such as DiLiGenT or a ``.btfd``, gets by default). EXR
+is always linear float, tagged with sRGB/Rec. 709 chromaticities.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +17,7 @@ from ..errors import BtfError
 from . import common_options, overwrite_option
 
 #: ``--format`` -> the io writer's format name.
-FORMATS = {"png": "png16", "exr": "exr-float"}
+FORMATS = {"png": "png8", "png16": "png16", "exr": "exr-float"}
 
 
 def register(subparsers) -> None:
@@ -18,10 +25,12 @@ def register(subparsers) -> None:
         "decode",
         help="decode a .btfc file to an image stack",
         description="Write the decoded images plus lights.json (readable by every btfcompress "
-        "command). Default lights: the fitted ones; --lights / --light relight.",
+        "command). Default lights: the fitted ones; --lights / --light relight. For sRGB "
+        "sources the PNGs are sRGB-encoded and tagged, so viewers show them as the "
+        "original; lights.json's fields are described in README.md (Robustness).",
     )
-    p.add_argument("file", metavar="FILE.btfc")
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("file", metavar="FILE.btfc", help="the compressed file")
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="the output folder")
     lights = p.add_mutually_exclusive_group()
     lights.add_argument(
         "--lights", metavar="FILE", help="light directions: an RTI .lp file or rows of 'x y z'"
@@ -31,7 +40,12 @@ def register(subparsers) -> None:
         "--format",
         default="png",
         choices=sorted(FORMATS),
-        help="png: 16-bit linear PNG; exr: float32 OpenEXR",
+        help="png: 8-bit PNG; png16: 16-bit PNG; exr: float32 linear OpenEXR (default: png)",
+    )
+    p.add_argument(
+        "--linear-output",
+        action="store_true",
+        help="write linear PNG samples (gAMA 1.0) even for an sRGB source",
     )
     p.add_argument(
         "--region", metavar="Y0,Y1,X0,X1", default=None, help="decode only this texel region"
@@ -88,6 +102,8 @@ def run(args) -> dict:
     if args.region:
         region = tuple(int(v) for v in _ints(args.region, 4, "--region"))
     btf = stack.decode(dirs, region=region)
+    srgb = stack.color_space == "srgb" and not args.linear_output and args.format != "exr"
+    transfer = "srgb" if srgb else "linear"
     out = write_stack(
         btf,
         args.output,
@@ -95,6 +111,7 @@ def run(args) -> dict:
         quiet=args.quiet or None,
         overwrite=args.overwrite,
         inputs=inputs,
+        transfer=transfer,
     )
     return {
         "path": str(out),
@@ -103,5 +120,6 @@ def run(args) -> dict:
         "width": btf.width,
         "channels": btf.channels,
         "format": FORMATS[args.format],
+        "color_space": transfer,
         "relit": dirs is not None,
     }

@@ -16,7 +16,7 @@ def register(subparsers) -> None:
         "blocks, so stacks larger than memory work.",
     )
     p.add_argument("input", metavar="INPUT", help="a light stack (any readable format)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.btfc")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.btfc", help="the .btfc to write")
     p.add_argument(
         "--basis",
         required=True,

@@ -18,7 +18,7 @@ def register(subparsers) -> None:
         "INPUT's stored scale (sRGB for 8-bit images), at INPUT's lights.",
     )
     p.add_argument("input", metavar="INPUT", help="the original light stack")
-    p.add_argument("file", metavar="FILE.btfc")
+    p.add_argument("file", metavar="FILE.btfc", help="the compressed file to score")
     linear_option(p)
     common_options(p)
     p.set_defaults(func=run)

@@ -19,11 +19,14 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate",
         help="write a simulated light stack (.btfd)",
-        description=__doc__.splitlines()[0],
+        description="Write a simulated light stack as a .btfd folder: vgroove3d (the paper's "
+        "ensemble of V-grooves, binary visibility, the paper's 6,840 lights by default) or a "
+        "shaded height-field texture (gravel, moss, sponge, flat; size x size RGB under 150 "
+        "Fibonacci lights by default).",
     )
-    p.add_argument("kind", choices=KINDS)
+    p.add_argument("kind", choices=KINDS, help="what to simulate")
     p.add_argument("-o", "--output", required=True, help="output .btfd directory")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--size", type=int, default=64, help="texture size in pixels (textures)")
     p.add_argument("--grooves", type=int, default=1000, help="grooves (vgroove3d)")
     p.add_argument("--points", type=int, default=40, help="points per groove (vgroove3d)")

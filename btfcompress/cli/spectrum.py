@@ -17,11 +17,20 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "spectrum",
         help="weighted SVD spectrum of a light stack",
-        description=__doc__.splitlines()[0],
+        description="The solid-angle-weighted SVD spectrum of a light stack: rows are texels x "
+        "channels, columns are lights scaled by sqrt(solid angle). Prints the singular values, "
+        "their log-log slope against k = sqrt(index), the energy in the first modes and the "
+        "2k+1 cluster test.",
     )
     p.add_argument("input", help="any stack btfcompress reads (.btfd, RTI .lp, ...)")
     p.add_argument("--top", type=int, default=256, help="singular values to compute")
-    p.add_argument("--method", choices=["auto", "gram", "lanczos"], default="auto")
+    p.add_argument(
+        "--method",
+        choices=["auto", "gram", "lanczos"],
+        default="auto",
+        help="gram: exact eigen-decomposition of the light Gram matrix; lanczos: block Lanczos "
+        "for large stacks; auto picks by size",
+    )
     common_options(p)
     p.set_defaults(func=run)
 

@@ -6,14 +6,28 @@
 the schema of :mod:`btfcompress.io.generic`, and the marker
 ``.btfcompress-decode.json`` (the files written):
 
-* ``format="png16"``: 16-bit PNGs of the **linear** values, ``round(v * 65535)``
-  after clipping to [0, 1] (the number of clipped samples is in
-  ``lights.json`` as ``"clipped_samples"``); ``color_space`` is ``"linear"``.
+* ``format="png8"`` / ``"png16"``: 8- or 16-bit PNGs, ``round(e * 255)`` or
+  ``round(e * 65535)`` where ``e`` is the value clipped to [0, 1] and, with
+  ``transfer="srgb"``, sRGB-encoded. Each PNG is tagged: an ``sRGB`` chunk
+  plus ``gAMA`` 1/2.2 and ``cHRM`` (sRGB primaries) for sRGB, ``gAMA`` 1.0 and
+  ``cHRM`` for linear, so viewers show them right.
 * ``format="exr-half"`` / ``"exr-float"``: OpenEXR, ZIP-compressed, channels
-  ``R, G, B`` (or ``Y`` for one channel), values as given (no clipping).
+  ``R, G, B`` (or ``Y`` for one channel), linear values as given (no
+  clipping), tagged with the sRGB/Rec. 709 ``chromaticities`` (D65 white).
 
-Reading it back (``btfcompress.io.read(path)``) gives the values to within
-half a 16-bit step (png16), half precision (exr-half), or exactly (exr-float).
+``lights.json`` fields: ``format`` (``"btfcompress-stack"``), ``version``,
+``color_space`` (``"srgb"`` or ``"linear"``: how the image samples are encoded;
+the reader decodes them back to linear), ``encoding`` (the format above),
+``lights`` (one ``{"image", "dir"}`` per image, ``dir`` the unit light direction
+in the frame of :mod:`btfcompress.directions`), ``mask`` (``mask.png``, non-zero =
+valid texel, when the stack has one), and for PNG ``clipped_samples``: how many
+samples (over all images, texels and channels) fell outside [0, 1] and were
+clipped to it before encoding (a relit light brighter than any captured one,
+or fitting overshoot).
+
+Reading it back (``btfcompress.io.read(path)``) gives the values to within half
+a step of the 8/16-bit encoding (png8/png16), half precision (exr-half), or
+exactly (exr-float).
 """
 
 from __future__ import annotations
@@ -28,12 +42,19 @@ import torch
 
 from ..atomic import atomic_dir
 from ..btf import BTF
+from ..color import linear_to_srgb
 from ..errors import BtfError
 from ..progress import progress
 
-WRITE_FORMATS = ("png16", "exr-half", "exr-float")
+WRITE_FORMATS = ("png8", "png16", "exr-half", "exr-float")
+TRANSFERS = ("linear", "srgb")
 
-__all__ = ["WRITE_FORMATS", "write_exr", "write_png16", "write_stack"]
+#: PNG cHRM of sRGB / Rec. 709: white D65, red, green, blue (x, y) times 100000.
+_CHRM = (31270, 32900, 64000, 33000, 30000, 60000, 15000, 6000)
+#: EXR chromaticities: red, green, blue, white (x, y).
+EXR_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+
+__all__ = ["WRITE_FORMATS", "write_exr", "write_png8", "write_png16", "write_stack"]
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:
@@ -45,23 +66,44 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
     )
 
 
-def write_png16(path: Path, samples: np.ndarray) -> None:
+def write_png16(path: Path, samples: np.ndarray, *, transfer: str | None = None) -> None:
     """Write ``(H, W, C)`` uint16 samples (C = 1 or 3) as a 16-bit PNG.
 
-    Rows use the PNG "Sub" filter (vectorised), then zlib level 6.
+    ``transfer`` (``"srgb"`` or ``"linear"``) adds the colour chunks; None: untagged.
     """
+    _write_png(path, samples.astype(np.uint16), transfer)
+
+
+def write_png8(path: Path, samples: np.ndarray, *, transfer: str | None = None) -> None:
+    """Write ``(H, W, C)`` uint8 samples (C = 1 or 3) as an 8-bit PNG (tagged as above)."""
+    _write_png(path, samples.astype(np.uint8), transfer)
+
+
+def _colour_chunks(transfer: str | None) -> bytes:
+    if transfer is None:
+        return b""
+    chrm = _chunk(b"cHRM", struct.pack(">8I", *_CHRM))
+    if transfer == "srgb":  # PNG spec: sRGB, with gAMA 45455 and cHRM for older readers
+        return _chunk(b"sRGB", b"\x00") + _chunk(b"gAMA", struct.pack(">I", 45455)) + chrm
+    return _chunk(b"gAMA", struct.pack(">I", 100000)) + chrm
+
+
+def _write_png(path: Path, samples: np.ndarray, transfer: str | None) -> None:
+    """Rows use the PNG "Sub" filter (vectorised), then zlib level 6."""
     h, w, c = samples.shape
     if c not in (1, 3):
         raise BtfError(f"{path}: PNG needs 1 or 3 channels, got {c}")
-    raw = samples.astype(">u2").view(np.uint8).reshape(h, w * c * 2)
-    bpp = c * 2
+    depth = samples.dtype.itemsize * 8
+    raw = samples.astype(">u2" if depth == 16 else np.uint8).view(np.uint8).reshape(h, -1)
+    bpp = c * depth // 8
     filtered = raw.copy()
     filtered[:, bpp:] = raw[:, bpp:] - raw[:, :-bpp]  # uint8 arithmetic wraps mod 256
     body = np.concatenate([np.ones((h, 1), np.uint8), filtered], axis=1)  # filter type 1
-    ihdr = struct.pack(">IIBBBBB", w, h, 16, 2 if c == 3 else 0, 0, 0, 0)
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, 2 if c == 3 else 0, 0, 0, 0)
     png = (
         b"\x89PNG\r\n\x1a\n"
         + _chunk(b"IHDR", ihdr)
+        + _colour_chunks(transfer)
         + _chunk(b"IDAT", zlib.compress(body.tobytes(), 6))
         + _chunk(b"IEND", b"")
     )
@@ -78,7 +120,11 @@ def write_exr(path: Path, values: np.ndarray, *, half: bool) -> None:
     dtype = np.float16 if half else np.float32
     names = ("R", "G", "B") if c == 3 else ("Y",)
     channels = {n: np.ascontiguousarray(values[..., k].astype(dtype)) for k, n in enumerate(names)}
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header = {
+        "compression": OpenEXR.ZIP_COMPRESSION,
+        "type": OpenEXR.scanlineimage,
+        "chromaticities": EXR_CHROMATICITIES,
+    }
     with OpenEXR.File(header, channels) as f:
         f.write(str(path))
 
@@ -94,6 +140,7 @@ def write_stack(
     overwrite: bool = False,
     command: str = "decode",
     inputs=(),
+    transfer: str = "linear",
 ) -> Path:
     """Write a light stack as a folder of images plus ``lights.json``.
 
@@ -105,7 +152,9 @@ def write_stack(
         The folder to create. An existing non-empty folder must hold a previous
         output of ``command`` (its marker file) unless ``overwrite``; either way
         only the files written here are replaced (:mod:`btfcompress.outputs`).
-    format : {"png16", "exr-half", "exr-float"}
+    format : {"png8", "png16", "exr-half", "exr-float"}
+    transfer : {"linear", "srgb"}
+        How PNG samples encode the values (EXR is always linear).
     light_dirs : (L, 3) array_like, optional
         Light directions (taken from the BTF when ``stack`` is one).
     mask : (H, W) array_like of bool, optional
@@ -119,6 +168,11 @@ def write_stack(
     """
     if format not in WRITE_FORMATS:
         raise BtfError(f"format: expected one of {', '.join(WRITE_FORMATS)}, got {format!r}")
+    if transfer not in TRANSFERS:
+        raise BtfError(f"transfer: expected one of {', '.join(TRANSFERS)}, got {transfer!r}")
+    png = format.startswith("png")
+    if not png:
+        transfer = "linear"
     if isinstance(stack, BTF):
         values = stack.values
         light_dirs = stack.light_dirs if light_dirs is None else light_dirs
@@ -137,7 +191,9 @@ def write_stack(
         raise BtfError("write_stack: values contain NaN or infinity")
     n = values.shape[0]
     digits = max(3, len(str(n - 1)))
-    ext = ".png" if format == "png16" else ".exr"
+    ext = ".png" if png else ".exr"
+    full = 255.0 if format == "png8" else 65535.0
+    writer = write_png8 if format == "png8" else write_png16
     path = Path(path)
     clipped = 0
     with atomic_dir(path, command=command, overwrite=overwrite, inputs=inputs) as tmp:
@@ -145,21 +201,23 @@ def write_stack(
         for i in progress(range(n), desc="writing images", total=n, quiet=quiet):
             name = f"{i:0{digits}d}{ext}"
             img = values[i]
-            if format == "png16":
+            if png:
                 clipped += int(((img < 0) | (img > 1)).sum())
-                q = np.rint(np.clip(img, 0.0, 1.0) * 65535.0).astype(np.uint16)
-                write_png16(tmp / name, q)
+                e = np.clip(img, 0.0, 1.0)
+                if transfer == "srgb":
+                    e = linear_to_srgb(torch.from_numpy(e.astype(np.float64))).numpy()
+                writer(tmp / name, np.rint(e * full), transfer=transfer)
             else:
                 write_exr(tmp / name, img, half=format == "exr-half")
             entries.append({"image": name, "dir": dirs[i].tolist()})
         doc = {
             "format": "btfcompress-stack",
             "version": 1,
-            "color_space": "linear",
+            "color_space": transfer,
             "encoding": format,
             "lights": entries,
         }
-        if format == "png16":
+        if png:
             doc["clipped_samples"] = clipped
         if mask is not None:
             m = np.asarray(torch.as_tensor(mask).cpu()).astype(bool)
