@@ -74,38 +74,55 @@ def _raise_named(exc: BaseException, path: Path, tmp: Path) -> None:
     raise BtfError(f"{path}: cannot write ({reason})") from exc
 
 
+def marker_name(command: str) -> str:
+    """The marker file a command leaves in an output folder.
+
+    >>> marker_name("decode")
+    '.btfcompress-decode.json'
+    """
+    return f".btfcompress-{command}.json"
+
+
+def read_marker(folder: str | os.PathLike, command: str) -> dict | None:
+    """The marker of ``command`` in ``folder`` as a dict, or None if absent or unreadable."""
+    try:
+        doc = json.loads((Path(folder) / marker_name(command)).read_text())
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(doc, dict) or doc.get("command") != command:
+        return None
+    return doc
+
+
+def is_empty_dir(path: str | os.PathLike) -> bool:
+    """Whether the folder ``path`` has no entries at all."""
+    with os.scandir(path) as it:
+        return next(it, None) is None
+
+
 @contextlib.contextmanager
-def atomic_dir(
-    path: str | os.PathLike,
-    *,
-    command: str,
-    overwrite: bool = False,
-    inputs=(),
-    recognise=None,
-) -> Iterator[Path]:
+def atomic_dir(path: str | os.PathLike, *, command: str) -> Iterator[Path]:
     """Yield a temporary directory next to ``path``; move its files into ``path`` on success.
 
-    The output policy of :mod:`btfcompress.outputs` is checked first: ``path``
-    must be new, empty, a previous output of ``command`` (it holds that
-    command's marker file) or ``overwrite`` must be set. A new ``path`` appears
-    at once, complete. Into an existing folder only the files written to the
+    Callers check first that ``command`` may write ``path`` at all
+    (:func:`btfcompress.outputs.check_dir`). A new or empty ``path`` appears at
+    once, complete. Into an existing folder only the files written to the
     temporary directory are moved, each replacing its namesake; files the old
-    marker lists that are not written again are removed; nothing else in the
-    folder is touched. The marker (``.btfcompress-<command>.json``, listing the
-    files) is written last.
+    marker of ``command`` lists that are not written again are removed;
+    nothing else in the folder is touched. The marker
+    (``.btfcompress-<command>.json``, listing the files) is written last.
 
     >>> import tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
     >>> _ = (d / "out").mkdir(), (d / "out" / "keep.txt").write_text("mine")
-    >>> with atomic_dir(d / "out", command="demo", overwrite=True) as tmp:
+    >>> with atomic_dir(d / "out", command="demo") as tmp:
     ...     _ = (tmp / "a.txt").write_text("new")
     >>> sorted(p.name for p in (d / "out").iterdir())
     ['.btfcompress-demo.json', 'a.txt', 'keep.txt']
     """
-    from .outputs import check_dir, is_empty_dir, marker_name, read_marker
-
     path = Path(path)
-    check_dir(path, command=command, inputs=inputs, overwrite=overwrite, recognise=recognise)
+    if path.exists() and not path.is_dir():
+        raise BtfError(f"{path}: exists and is not a directory")
     _check_parent(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
@@ -113,7 +130,7 @@ def atomic_dir(
         marker = marker_name(command)
         files = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if not p.is_dir())
         files = [f for f in files if f != marker]
-        doc = {"command": command, "btfcompress": _version(), "files": files}
+        doc = {"command": command, "files": files}
         (tmp / marker).write_text(json.dumps(doc, indent=1))
         _set_modes(tmp)
         if not path.exists() or is_empty_dir(path):
@@ -146,12 +163,6 @@ def _inside(p: Path, folder: Path) -> bool:
 
 def _set_modes(tmp: Path) -> None:
     os.chmod(tmp, 0o777 & ~_umask())
-
-
-def _version() -> str:
-    from . import __version__
-
-    return __version__
 
 
 class Terminated(BaseException):

@@ -42,8 +42,7 @@ def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
     that the model ``kind`` is registered, and that the tiles cover the rows in
     order, each naming a stored tensor whose shape agrees with the sizes.
     """
-    from . import bases  # noqa: F401  (registers every light model kind)
-    from .lightmodel import available_models
+    from .models import available_models
 
     if not isinstance(meta, dict) or not isinstance(meta.get("source"), dict):
         raise BtfError(f"{path}: incomplete .btfc header (no source sizes)")

@@ -15,7 +15,7 @@ one) checks its output here before doing any work:
    ``overwrite=True``. Even then only the files the command writes are replaced:
    files the old marker lists that the new output does not write are removed
    (they were written by that command), every other file stays as it is.
-   (:func:`btfcompress.atomic.atomic_dir` does the writing.)
+   (:func:`btfcompress.atomic.atomic_dir` does the writing, after :func:`check_dir`.)
 4. **No partial output.** Everything is written to a temporary sibling and
    renamed into place; the temporary is removed on an error, on Ctrl-C and on
    SIGTERM (:func:`btfcompress.atomic.terminate_on_sigterm`).
@@ -23,11 +23,11 @@ one) checks its output here before doing any work:
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from .atomic import is_empty_dir, marker_name, read_marker
 from .errors import BtfError
 
 __all__ = [
@@ -55,26 +55,6 @@ def _is_btfc(path: Path) -> bool:
 FILE_KINDS: dict[str, Callable[[Path], bool]] = {"btfc": _is_btfc}
 
 
-def marker_name(command: str) -> str:
-    """The marker file a command leaves in an output folder.
-
-    >>> marker_name("decode")
-    '.btfcompress-decode.json'
-    """
-    return f".btfcompress-{command}.json"
-
-
-def read_marker(folder: Path, command: str) -> dict | None:
-    """The marker of ``command`` in ``folder`` as a dict, or None if absent or unreadable."""
-    try:
-        doc = json.loads((Path(folder) / marker_name(command)).read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(doc, dict) or doc.get("command") != command:
-        return None
-    return doc
-
-
 def input_paths(*paths: str | os.PathLike | None) -> list[Path]:
     """The paths a command reads a capture from, for the checks below.
 
@@ -90,12 +70,6 @@ def input_paths(*paths: str | os.PathLike | None) -> list[Path]:
         if p.is_file() and p.suffix.lower() in (".lp", ".json", ".csv", ".txt"):
             out.append(p.parent if str(p.parent) else Path("."))
     return out
-
-
-def is_empty_dir(path: Path) -> bool:
-    """Whether the folder ``path`` has no entries at all."""
-    with os.scandir(path) as it:
-        return next(it, None) is None
 
 
 def _real(path: Path) -> Path:

@@ -179,14 +179,12 @@ def test_version(capsys):
 
 
 def test_bases_lists_every_basis_and_model(capsys):
-    from btfcompress import bases
-    from btfcompress.lightmodel import DATA_DRIVEN
+    from btfcompress.models import model_names
 
     code, out, err = _cli(capsys, "bases", "--json")
     assert code == 0, err
     entries = {e["name"]: e for e in json.loads(out)["bases"]}
-    expected = set(bases.available_bases()) | set(DATA_DRIVEN)
-    assert set(entries) == expected
+    assert set(entries) == set(model_names())
     for e in entries.values():
         assert e["what"] and e["order"] and e["coeffs"], e
     assert entries["legendre-fourier"]["options"] == {"constant": False, "even": False}

@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from btfcompress import directions
-from btfcompress.bases.neural import NeuralDecoder, NeuralModel, rbf_width
 from btfcompress.errors import BtfError
-from btfcompress.lightmodel import DATA_DRIVEN, available_models, model_from_state
-from training.config import CONFIGS, NeuralTrainConfig, get_config
-from training.neural import train_neural, u8_grid
-from training.pca_init import joint_pca
+from btfcompress.models import available_models, get_model, model_from_state
+from btfcompress.models.neural import NeuralDecoder, NeuralModel, rbf_width
+from btfcompress.training.config import CONFIGS, NeuralTrainConfig, get_config
+from btfcompress.training.neural import train_neural, u8_grid
+from btfcompress.training.pca_init import joint_pca
 
 TINY = {"config": "tiny", "quiet": True}
 
@@ -40,7 +40,7 @@ def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def test_registered():
     assert "neural" in available_models()
-    model = DATA_DRIVEN["neural"](channels=3, num_coeffs=4, **TINY)
+    model = get_model("neural").build(channels=3, num_coeffs=4, **TINY)
     assert isinstance(model, NeuralModel) and model.data_driven and model.num_latents == 4
 
 
@@ -116,7 +116,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     # A real interruption: stop after the checkpoint at step 8 by raising in the loop.
     ck = tmp_path / "b"
     cfg_b = cfg.with_options(checkpoint_dir=str(ck))
-    import training.neural as tn
+    import btfcompress.training.neural as tn
 
     original = tn._batch
 
@@ -233,13 +233,18 @@ def test_errors():
         get_config("nope")
 
 
-def test_configs_frozen():
-    cfg = CONFIGS["default"]
-    assert isinstance(cfg, NeuralTrainConfig)
-    with pytest.raises(AttributeError):
-        cfg.seed = 3  # type: ignore[misc]
+def test_config_options_make_a_new_config():
+    """Options override a named config and leave the shared one as it was."""
+    base = CONFIGS["default"]
+    cfg = get_config("default", seed=base.seed + 3)
+    assert isinstance(cfg, NeuralTrainConfig) and cfg.seed == base.seed + 3
+    assert CONFIGS["default"].seed == base.seed and cfg != base
 
 
-def test_rbf_width_positive():
+def test_rbf_width_against_scipy():
+    """0.75 x the median nearest-neighbour distance, against scipy's k-d tree."""
+    from scipy.spatial import cKDTree
+
     d = directions.fibonacci_hemisphere(30)
-    assert 0.0 < rbf_width(d) < 1.0
+    nearest, _ = cKDTree(d.numpy()).query(d.numpy(), k=2)
+    assert rbf_width(d) == pytest.approx(0.75 * float(torch.tensor(nearest[:, 1]).median()))

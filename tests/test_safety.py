@@ -183,8 +183,8 @@ def test_deeply_nested_header_is_refused(tmp_path):
 
 
 def test_a_checkpoint_cannot_run_code(tmp_path):
-    from training.config import get_config
-    from training.neural import train_neural
+    from btfcompress.training.config import get_config
+    from btfcompress.training.neural import train_neural
 
     marker = tmp_path / "pwned"
 

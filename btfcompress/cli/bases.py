@@ -68,40 +68,32 @@ def _params(fn) -> dict[str, Any]:
 
 def known_options(name: str) -> dict[str, Any]:
     """Option name -> default for basis or model ``name`` (a :class:`BtfError` if unknown)."""
-    from .. import bases  # noqa: F401  (registers every basis and light model)
-    from ..bases.base import _lookup
-    from ..lightmodel import DATA_DRIVEN
+    from ..bases import available_bases, basis_class
+    from ..models import available_models, get_model, load_trainer
 
-    if name == "pca":
-        from ..bases.pca import PCAModel, build_pca
-
-        return {**_params(PCAModel.__init__), **_params(build_pca)}
-    if name == "neural":
-        from ..bases.neural import NeuralModel
-
-        out = _params(NeuralModel.__init__)
-        out["config"] = "default"
-        try:
+    if name in available_models():
+        cls = get_model(name)
+        out = {**_params(cls.__init__), **_params(cls.build)}
+        if name == "neural":
             import dataclasses
 
-            from ..lightmodel import load_trainer
-
-            cfg = load_trainer("neural").resolve_config()
-            out.update({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
-        except BtfError:
-            pass
+            out["config"] = "default"
+            try:
+                cfg = load_trainer("neural").resolve_config()
+                out.update({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
+            except BtfError:
+                pass
         return out
-    if name in DATA_DRIVEN:
-        return {}
-    return _params(_lookup(name).__init__)
+    if name in available_bases():
+        return _params(basis_class(name).__init__)
+    raise BtfError(f"--basis: unknown basis {name!r}; expected one of: {', '.join(names())}")
 
 
 def names() -> list[str]:
     """Every basis and light model name, in the order of :data:`MEANING` then the rest."""
-    from .. import bases
-    from ..lightmodel import DATA_DRIVEN
+    from ..models import model_names
 
-    everything = set(bases.available_bases()) | set(DATA_DRIVEN)
+    everything = set(model_names())
     return [n for n in MEANING if n in everything] + sorted(everything - set(MEANING))
 
 

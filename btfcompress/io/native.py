@@ -23,6 +23,7 @@ from ..atomic import atomic_dir
 from ..btf import BTF
 from ..directions import normalize_lights
 from ..errors import BtfError
+from ..outputs import check_dir
 from .source import StackSource
 
 FORMAT = "btfd"
@@ -152,7 +153,8 @@ def write_native(btf: BTF, path: str | Path, *, overwrite: bool = False) -> Path
         "bit_depth": btf.bit_depth,
         "metadata": {k: v for k, v in btf.metadata.items() if _jsonable(v)},
     }
-    with atomic_dir(path, command="simulate", overwrite=overwrite, recognise=is_btfd) as tmp:
+    check_dir(path, command="simulate", overwrite=overwrite, recognise=is_btfd)
+    with atomic_dir(path, command="simulate") as tmp:
         np.save(tmp / "values.npy", btf.values.detach().to(torch.float32).numpy())
         if btf.mask is not None:
             np.save(tmp / "mask.npy", btf.mask.numpy().astype(bool))

@@ -44,6 +44,7 @@ from ..atomic import atomic_dir
 from ..btf import BTF
 from ..color import linear_to_srgb
 from ..errors import BtfError
+from ..outputs import check_dir
 from ..progress import progress
 
 WRITE_FORMATS = ("png8", "png16", "exr-half", "exr-float")
@@ -196,7 +197,8 @@ def write_stack(
     writer = write_png8 if format == "png8" else write_png16
     path = Path(path)
     clipped = 0
-    with atomic_dir(path, command=command, overwrite=overwrite, inputs=inputs) as tmp:
+    check_dir(path, command=command, inputs=inputs, overwrite=overwrite)
+    with atomic_dir(path, command=command) as tmp:
         entries = []
         for i in progress(range(n), desc="writing images", total=n, quiet=quiet):
             name = f"{i:0{digits}d}{ext}"
