@@ -27,16 +27,13 @@ never silent:
 from __future__ import annotations
 
 import math
-import warnings
 from functools import cached_property
 
 import numpy as np
 import torch
 
-from .errors import BtfError, HorizonWarning
-
-#: Lights at most this far below the horizon (degrees) are clamped onto it.
-CLAMP_LIMIT_DEG = 5.0
+from .errors import BtfError
+from .horizon import CLAMP_LIMIT_DEG  # the below-horizon policy lives in horizon.py
 
 __all__ = [
     "CLAMP_LIMIT_DEG",
@@ -182,39 +179,11 @@ def normalize_lights(
     tensor([[0.0000, 0.0000, 1.0000],
             [0.6000, 0.0000, 0.8000]], dtype=torch.float64)
     """
-    v = torch.as_tensor(np.asarray(vectors, dtype=np.float64))
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise BtfError(f"{source}: expected light vectors of shape (N, 3), got {tuple(v.shape)}")
-    bad = ~torch.isfinite(v).all(dim=1)
-    if bad.any():
-        i = int(torch.nonzero(bad)[0])
-        raise BtfError(f"{source}: light {i} is not finite: {v[i].tolist()}")
-    norm = torch.linalg.vector_norm(v, dim=1)
-    if (norm <= 1e-12).any():
-        i = int(torch.nonzero(norm <= 1e-12)[0])
-        raise BtfError(f"{source}: light {i} has zero length")
-    d = v / norm[:, None]
-    below = d[:, 2] < 0
-    if below.any():
-        if below_horizon not in ("clamp", "error"):
-            raise BtfError(f"below_horizon: expected 'clamp' or 'error', got {below_horizon!r}")
-        idx = torch.nonzero(below).flatten().tolist()
-        depth = torch.rad2deg(torch.asin(-d[below, 2]))
-        if below_horizon == "error" or float(depth.max()) > CLAMP_LIMIT_DEG:
-            i = idx[int(depth.argmax())]
-            raise BtfError(
-                f"{source}: light {i} is {float(depth.max()):.3f} deg below the horizon"
-                + ("" if below_horizon == "error" else f" (clamp limit {CLAMP_LIMIT_DEG} deg)")
-            )
-        d[below, 2] = 0.0
-        d[below] = d[below] / torch.linalg.vector_norm(d[below], dim=1, keepdim=True)
-        warnings.warn(
-            f"{source}: {len(idx)} light(s) below the horizon clamped onto it "
-            f"(indices {idx}, at most {float(depth.max()):.3f} deg below)",
-            HorizonWarning,
-            stacklevel=2,
-        )
-    return d
+    from .horizon import normalize_light_array  # the policy, defined once (numpy)
+
+    return torch.from_numpy(
+        normalize_light_array(vectors, below_horizon=below_horizon, source=source, stacklevel=3)
+    )
 
 
 def paper_grid(dtype: torch.dtype = torch.float64) -> torch.Tensor:

@@ -8,8 +8,6 @@ import sys
 from collections.abc import Iterable
 from typing import TypeVar
 
-from tqdm.auto import tqdm
-
 T = TypeVar("T")
 
 #: Set by the CLI's ``--quiet``; library callers pass ``quiet=`` instead.
@@ -36,6 +34,8 @@ def progress(
     iterable: Iterable[T], *, desc: str, total: int | None = None, quiet: bool | None = None
 ) -> Iterable[T]:
     """Wrap ``iterable`` in a progress bar on stderr, only when :func:`bars_wanted`."""
+    from tqdm.auto import tqdm
+
     silent = QUIET if quiet is None else quiet
     disable = silent or not bars_wanted()
     return tqdm(

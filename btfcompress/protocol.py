@@ -22,11 +22,12 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import torch
-
-from .color import linear_to_srgb
 from .errors import BtfError
+
+if TYPE_CHECKING:  # torch is imported where values are handled, not for the sizes
+    import torch
 
 __all__ = [
     "BYTES_PER_SAMPLE",
@@ -61,6 +62,8 @@ def heldout_indices(
 
 def stored_scale(values: torch.Tensor, *, color_space: str, bit_depth: int) -> torch.Tensor:
     """Linear ``values`` mapped to the source's stored scale (clipped for integer sources)."""
+    from .color import linear_to_srgb
+
     out = linear_to_srgb(values) if color_space == "srgb" else values
     if bit_depth in (8, 16):
         out = out.clamp(0.0, 1.0)

@@ -10,11 +10,13 @@ is always linear float, tagged with sRGB/Rec. 709 chromaticities.
 from __future__ import annotations
 
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from ..errors import BtfError
 from . import common_options, overwrite_option
+
+if TYPE_CHECKING:
+    import torch
 
 #: ``--format`` -> the io writer's format name.
 FORMATS = {"png": "png8", "png16": "png16", "exr": "exr-float"}

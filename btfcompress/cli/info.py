@@ -32,7 +32,7 @@ def register(subparsers) -> None:
 def run(args) -> dict:
     path = Path(args.path)
     if path.suffix.lower() == ".btfc":
-        from ..codec import describe
+        from ..codec.header import describe  # the header only: no torch
 
         return describe(path)
     from ..io.describe import describe_stack

@@ -12,10 +12,12 @@ import argparse
 
 from . import common_options, overwrite_option
 
+#: The simulations ``simulate`` offers (:data:`btfcompress.simulate.KINDS`; a test keeps
+#: them equal), listed here so that building the parser imports no torch.
+KINDS = ("vgroove3d", "gravel", "moss", "sponge", "flat")
+
 
 def register(subparsers) -> None:
-    from ..simulate import KINDS
-
     p = subparsers.add_parser(
         "simulate",
         help="write a simulated light stack (.btfd)",

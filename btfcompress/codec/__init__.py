@@ -16,14 +16,48 @@ tiles that cover its rows.
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
 
-from ..models import build_light_model
-from .decode import CompressedStack, decode, open_compressed, quantization_bound, reconstruct_planes
-from .encode import encode, project
-from .header import HEADER_VERSION, FileHeader, SourceInfo, describe
-from .stages import DOMAINS, QUANT_MODES, Colour, Quantizer, SpatialPCA, Transfer
-from .streaming import LEARN_ALL_BYTES, as_source
+if TYPE_CHECKING:
+    import torch
+
+#: Public name -> submodule, imported on first use (PEP 562): ``info FILE.btfc`` reads
+#: the header (:mod:`.header`, no torch) without loading the pipeline.
+_LAZY = {
+    "build_light_model": "..models",
+    "CompressedStack": ".decode",
+    "decode": ".decode",
+    "open_compressed": ".decode",
+    "quantization_bound": ".decode",
+    "reconstruct_planes": ".decode",
+    "encode": ".encode",
+    "project": ".encode",
+    "HEADER_VERSION": ".header",
+    "FileHeader": ".header",
+    "SourceInfo": ".header",
+    "describe": ".header",
+    "DOMAINS": ".stages",
+    "QUANT_MODES": ".header",
+    "Colour": ".stages",
+    "Quantizer": ".stages",
+    "PlaneQuantizer": ".stages",
+    "SpatialPCA": ".stages",
+    "Transfer": ".stages",
+    "LEARN_ALL_BYTES": ".streaming",
+    "as_source": ".streaming",
+}
+
+
+def __getattr__(name: str):
+    import importlib
+
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module = importlib.import_module(_LAZY[name], __name__)
+    value = getattr(module, "Quantizer" if name == "PlaneQuantizer" else name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "DOMAINS",
@@ -33,7 +67,7 @@ __all__ = [
     "Colour",
     "CompressedStack",
     "FileHeader",
-    "PlaneQuantizer",
+    "PlaneQuantizer",  # the former name of Quantizer
     "Quantizer",
     "SourceInfo",
     "SpatialPCA",
@@ -54,30 +88,37 @@ __all__ = [
     "transfer_inverse",
 ]
 
-#: The former name of :class:`Quantizer`.
-PlaneQuantizer = Quantizer
-
 
 def color_forward(values: torch.Tensor, color: str) -> torch.Tensor:
     """``Colour(color).forward(values)``."""
+    from .stages import Colour
+
     return Colour(color).forward(values)
 
 
 def color_inverse(values: torch.Tensor, color: str) -> torch.Tensor:
     """``Colour(color).inverse(values)``."""
+    from .stages import Colour
+
     return Colour(color).inverse(values)
 
 
 def resolve_transfer(domain: str, color_space: str) -> str:
     """``Transfer.fit(domain, color_space).name``: ``"srgb"`` or ``"linear"``."""
+    from .stages import Transfer
+
     return Transfer.fit(domain, color_space).name
 
 
 def transfer_forward(values: torch.Tensor, transfer: str) -> torch.Tensor:
     """``Transfer(transfer).forward(values)``."""
+    from .stages import Transfer
+
     return Transfer(transfer).forward(values)
 
 
 def transfer_inverse(values: torch.Tensor, transfer: str) -> torch.Tensor:
     """``Transfer(transfer).inverse(values)``."""
+    from .stages import Transfer
+
     return Transfer(transfer).inverse(values)

@@ -27,12 +27,13 @@ from typing import Any
 
 from ..container import FORMAT, ContainerReader
 from ..errors import BtfError
-from .stages import QUANT_MODES
 
 __all__ = ["HEADER_VERSION", "FileHeader", "SourceInfo", "describe"]
 
 #: The header layout this code writes.
 HEADER_VERSION = 1
+#: Storage of the coefficient planes (:class:`~btfcompress.codec.stages.Quantizer`).
+QUANT_MODES = ("f32", "f16", "u16", "u8")
 _TRANSFERS = ("srgb", "linear")
 
 

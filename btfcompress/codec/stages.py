@@ -53,7 +53,8 @@ __all__ = [
 #: Where the light model fits: "stored" (the source's own encoding, where PSNR is
 #: measured: sRGB for 8-bit captures) or "linear" (linear radiance, for linear relighting).
 DOMAINS = ("stored", "linear")
-QUANT_MODES = ("f32", "f16", "u16", "u8")
+from .header import QUANT_MODES  # noqa: E402  (defined with the header, which needs no torch)
+
 #: Integer levels of the integer storage modes.
 _LEVELS = {"u8": 255, "u16": 65535}
 _NP_DTYPES = {"f32": np.float32, "f16": np.float16, "u16": np.uint16, "u8": np.uint8}

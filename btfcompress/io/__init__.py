@@ -20,8 +20,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ..btf import BTF
 from ..errors import BtfError
 from .diligent import is_diligent, open_diligent
 from .generic import is_exr_stack, is_stack, open_stack_folder
@@ -30,6 +30,9 @@ from .native import is_native, open_native, write_native
 from .source import StackSource
 from .ubo import is_ubo, open_ubo
 from .writers import WRITE_FORMATS, write_stack
+
+if TYPE_CHECKING:
+    from ..btf import BTF
 
 #: name -> (detect(path) -> bool, open(path, **options) -> StackSource)
 FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[..., StackSource]]] = {

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..directions import elevation_deg
 from ..errors import BtfError
+from ..horizon import elevation_deg_array
 from . import open_stack
 from .stack import ImageStackSource
 
@@ -25,7 +25,7 @@ def describe_stack(path: str | Path, *, check: bool = False, **options) -> dict:
     ``None`` when only a full decode would give it and ``check`` is off.
     """
     src = open_stack(path, **options)
-    elev = elevation_deg(src.light_dirs)
+    elev = elevation_deg_array(src.light_dirs_array)
     max_value = None
     if isinstance(src, ImageStackSource):
         if check:
@@ -48,7 +48,7 @@ def describe_stack(path: str | Path, *, check: bool = False, **options) -> dict:
         "elevation_deg": [round(float(elev.min()), 4), round(float(elev.max()), 4)],
         "max_value": max_value,
         "raw_bytes": src.raw_bytes(),
-        "mask_texels": None if src.mask is None else int(src.mask.sum()),
+        "mask_texels": None if src.mask_array is None else int(src.mask_array.sum()),
         "checked": bool(check),
     }
     for key in ("view", "views"):

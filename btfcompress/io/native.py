@@ -15,16 +15,20 @@ from __future__ import annotations
 import json
 import mmap
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from ..atomic import atomic_dir
-from ..btf import BTF
-from ..directions import normalize_lights
 from ..errors import BtfError
+from ..horizon import normalize_light_array
 from ..outputs import check_dir
 from .source import StackSource
+
+if TYPE_CHECKING:
+    import torch
+
+    from ..btf import BTF
 
 FORMAT = "btfd"
 VERSION = 1
@@ -48,6 +52,8 @@ class NativeSource(StackSource):
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         # Always a private copy: the memory map is read-only (torch warns on it).
         block = np.array(self._values[:, y0:y1], dtype=np.float32, order="C", copy=True)
+        import torch
+
         return torch.from_numpy(block)
 
     def release_rows(self, y0: int, y1: int) -> None:
@@ -94,7 +100,7 @@ def open_native(path: str | Path) -> NativeSource:
     if values.ndim != 4 or tuple(values.shape) != shape:
         raise BtfError(f"{path / 'values.npy'}: expected shape {shape}, got {values.shape}")
     try:
-        dirs = normalize_lights(header["light_dirs"], source=str(header_path))
+        dirs = normalize_light_array(header["light_dirs"], source=str(header_path), stacklevel=3)
     except BtfError:
         raise
     except (TypeError, ValueError):
@@ -104,7 +110,7 @@ def open_native(path: str | Path) -> NativeSource:
     mask = None
     if (path / "mask.npy").is_file():
         try:
-            mask = torch.from_numpy(np.load(path / "mask.npy").astype(bool))
+            mask = np.load(path / "mask.npy").astype(bool)
         except (OSError, ValueError, EOFError) as exc:
             reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise BtfError(f"{path / 'mask.npy'}: unreadable ({reason})") from None
@@ -155,6 +161,8 @@ def write_native(btf: BTF, path: str | Path, *, overwrite: bool = False) -> Path
     }
     check_dir(path, command="simulate", overwrite=overwrite, recognise=is_btfd)
     with atomic_dir(path, command="simulate") as tmp:
+        import torch
+
         np.save(tmp / "values.npy", btf.values.detach().to(torch.float32).numpy())
         if btf.mask is not None:
             np.save(tmp / "mask.npy", btf.mask.numpy().astype(bool))

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
+import numpy as np
 
-from ..btf import BTF
+if TYPE_CHECKING:  # torch is imported only where values (or tensors) are asked for
+    import torch
+
+    from ..btf import BTF
 
 
 @dataclass
@@ -26,7 +29,7 @@ class StackSource:
 
     path: str
     format: str
-    light_dirs: torch.Tensor  # (L, 3) float64 unit
+    light_dirs: torch.Tensor  # (L, 3) float64 unit (given as numpy or torch; read as torch)
     height: int
     width: int
     channels: int
@@ -37,7 +40,19 @@ class StackSource:
 
     @property
     def num_lights(self) -> int:
-        return int(self.light_dirs.shape[0])
+        return int(self.light_dirs_array.shape[0])
+
+    @property
+    def light_dirs_array(self) -> np.ndarray:
+        """The light directions as a float64 numpy array (no torch needed)."""
+        d = self._light_dirs
+        return d if isinstance(d, np.ndarray) else d.detach().cpu().numpy()
+
+    @property
+    def mask_array(self) -> np.ndarray | None:
+        """The mask as a bool numpy array, or None (no torch needed)."""
+        m = self._mask
+        return m if m is None or isinstance(m, np.ndarray) else m.detach().cpu().numpy()
 
     def raw_bytes(self) -> int:
         """lights x texels x channels x bytes per stored sample."""
@@ -59,6 +74,8 @@ class StackSource:
 
     def read(self) -> BTF:
         """The whole stack as a :class:`~btfcompress.btf.BTF`."""
+        from ..btf import BTF
+
         values = self.read_rows(0, self.height)
         return BTF(
             values=values,
@@ -68,3 +85,27 @@ class StackSource:
             mask=self.mask,
             metadata={"format": self.format, "source": self.path, **self.metadata},
         )
+
+
+def _as_tensor(name: str):
+    """A property that stores a numpy array or tensor and reads back a torch tensor,
+    converting (once) on first access, so that header-only work never imports torch."""
+    key = f"_{name}"
+
+    def get(self):
+        value = getattr(self, key)
+        if isinstance(value, np.ndarray):
+            import torch
+
+            value = torch.from_numpy(value)
+            setattr(self, key, value)
+        return value
+
+    def put(self, value) -> None:
+        setattr(self, key, value)
+
+    return property(get, put)
+
+
+StackSource.light_dirs = _as_tensor("light_dirs")
+StackSource.mask = _as_tensor("mask")

@@ -27,14 +27,16 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from ..color import srgb_to_linear
-from ..directions import normalize_lights
 from ..errors import BtfError, CaptureWarning
+from ..horizon import normalize_light_array
 from ..progress import progress
+
+if TYPE_CHECKING:  # torch is imported where pixel values are produced
+    import torch
 from .images import ImageInfo, ImageRef, decode, probe
 from .source import StackSource
 
@@ -44,6 +46,10 @@ _FULL_SCALE = {8: 255.0, 16: 65535.0}
 
 
 def _srgb_table(levels: int) -> np.ndarray:
+    import torch
+
+    from ..color import srgb_to_linear
+
     codes = torch.arange(levels, dtype=torch.float64) / (levels - 1)
     return srgb_to_linear(codes).to(torch.float32).numpy()
 
@@ -92,6 +98,10 @@ class ImageStackSource(StackSource):
         else:
             out[...] = rows
             if self.color_space == "srgb":
+                import torch
+
+                from ..color import srgb_to_linear
+
                 out[...] = srgb_to_linear(torch.from_numpy(out)).numpy()
         if self.divisors is not None:
             out /= self.divisors[index]
@@ -129,6 +139,8 @@ class ImageStackSource(StackSource):
             self._to_linear(self._decode_checked(i), i, y0, y1, out[i])
 
         self._run(work, desc="decoding images")
+        import torch
+
         return torch.from_numpy(out)
 
     def _run(self, work, *, desc: str) -> None:
@@ -161,8 +173,8 @@ class ImageStackSource(StackSource):
         return float(peaks.max()) if self.num_lights else 0.0
 
 
-def mask_from_image(samples: np.ndarray, name: str) -> torch.Tensor:
-    """An ``(H, W)`` bool mask from a mask image's samples ``(H, W, C)``.
+def mask_from_image(samples: np.ndarray, name: str) -> np.ndarray:
+    """An ``(H, W)`` bool numpy mask from a mask image's samples ``(H, W, C)``.
 
     A two-level image (0 and one other value, e.g. 0/255 or 0/1) marks every
     non-zero texel valid. An image with grey levels (anti-aliased edges, a
@@ -178,14 +190,14 @@ def mask_from_image(samples: np.ndarray, name: str) -> torch.Tensor:
         raise BtfError(f"{name}: the mask is all zero; expected non-zero texels to keep")
     levels = np.unique(grey)
     if len(levels) <= 2:
-        return torch.from_numpy(np.ascontiguousarray(grey > 0))
+        return np.ascontiguousarray(grey > 0)
     warnings.warn(
         f"{name}: the mask has {len(levels)} grey levels, not just 0 and one value; texels "
         f">= half of its largest value ({float(peak) / 2:g}) are kept",
         CaptureWarning,
         stacklevel=2,
     )
-    return torch.from_numpy(np.ascontiguousarray(grey >= peak / 2))
+    return np.ascontiguousarray(grey >= peak / 2)
 
 
 def open_image_stack(
@@ -198,7 +210,7 @@ def open_image_stack(
     color_space: str | None = None,
     assume_linear: bool = False,
     divisors: np.ndarray | None = None,
-    mask: torch.Tensor | None = None,
+    mask: np.ndarray | torch.Tensor | None = None,
     metadata: dict | None = None,
     below_horizon: str = "clamp",
     list_lines: Sequence[str] | None = None,
@@ -229,7 +241,9 @@ def open_image_stack(
         )
     if not images:
         raise BtfError(f"{lights_source}: no images listed; expected at least one")
-    dirs = normalize_lights(vectors, below_horizon=below_horizon, source=lights_source)
+    dirs = normalize_light_array(
+        vectors, below_horizon=below_horizon, source=lights_source, stacklevel=3
+    )
     first: ImageInfo | None = None
     rotated, alpha = [], []
     for i, ref in enumerate(images):

@@ -36,16 +36,19 @@ import json
 import struct
 import zlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from ..atomic import atomic_dir
-from ..btf import BTF
-from ..color import linear_to_srgb
 from ..errors import BtfError
 from ..outputs import check_dir
 from ..progress import progress
+
+if TYPE_CHECKING:
+    import torch
+
+    from ..btf import BTF
 
 WRITE_FORMATS = ("png8", "png16", "exr-half", "exr-float")
 TRANSFERS = ("linear", "srgb")
@@ -174,6 +177,11 @@ def write_stack(
     png = format.startswith("png")
     if not png:
         transfer = "linear"
+    import torch
+
+    from ..btf import BTF
+    from ..color import linear_to_srgb
+
     if isinstance(stack, BTF):
         values = stack.values
         light_dirs = stack.light_dirs if light_dirs is None else light_dirs
