@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from ..lazy import lazy_package
+
 if TYPE_CHECKING:
     import torch
 
@@ -48,15 +50,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    import importlib
-
-    if name not in _LAZY:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    module = importlib.import_module(_LAZY[name], __name__)
-    value = getattr(module, "Quantizer" if name == "PlaneQuantizer" else name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_package(__name__, _LAZY)
 
 
 __all__ = [
