@@ -31,6 +31,8 @@ def normalize_light_array(
     >>> normalize_light_array([[0.0, 0.0, 2.0], [3.0, 0.0, 4.0]]).tolist()
     [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]]
     """
+    if hasattr(vectors, "detach"):  # a torch tensor (numpy's __array__ path is deprecated)
+        vectors = vectors.detach().cpu().numpy()
     try:
         v = np.array(vectors, dtype=np.float64)
     except (TypeError, ValueError):

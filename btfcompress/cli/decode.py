@@ -52,6 +52,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--region", metavar="Y0,Y1,X0,X1", default=None, help="decode only this texel region"
     )
+    p.add_argument(
+        "--view",
+        metavar="THETA,PHI",
+        default=None,
+        help="multi-view .btfc: the view to decode (degrees; between measured views it "
+        "is interpolated)",
+    )
     overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
@@ -91,10 +98,21 @@ def run(args) -> dict:
     from ..directions import normalize_lights
     from ..io.writers import write_stack
     from ..outputs import check_dir
+    from .multiview import is_multiview_file
 
     inputs = [p for p in (args.file, args.lights) if p]
     check_dir(args.output, command="decode", inputs=inputs, overwrite=args.overwrite)
-    stack = open_compressed(args.file)
+    view = None if args.view is None else tuple(_ints(args.view, 2, "--view"))
+    if is_multiview_file(args.file):
+        from ..codec.multiview import open_multiview
+
+        if view is None:
+            raise BtfError(f"{args.file}: a multi-view .btfc; give --view THETA,PHI (degrees)")
+        stack = open_multiview(args.file)
+    else:
+        if view is not None:
+            raise BtfError(f"--view: {args.file} holds one view; drop --view")
+        stack = open_compressed(args.file)
     dirs = None
     if args.lights:
         dirs = read_lights(args.lights)
@@ -103,8 +121,9 @@ def run(args) -> dict:
     region = None
     if args.region:
         region = tuple(int(v) for v in _ints(args.region, 4, "--region"))
-    btf = stack.decode(dirs, region=region)
-    srgb = stack.color_space == "srgb" and not args.linear_output and args.format != "exr"
+    btf = stack.decode(view, dirs, region=region) if view else stack.decode(dirs, region=region)
+    space = getattr(stack, "color_space", None) or getattr(btf, "color_space", "linear")
+    srgb = space == "srgb" and not args.linear_output and args.format != "exr"
     transfer = "srgb" if srgb else "linear"
     out = write_stack(
         btf,

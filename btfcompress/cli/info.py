@@ -25,6 +25,9 @@ def register(subparsers) -> None:
         "--format", dest="format", default=None, help="skip detection and read as this format"
     )
     p.add_argument("--view", default=None, help="UBO2003: the view to describe, e.g. tv000_pv000")
+    p.add_argument(
+        "--views", action="store_true", help="describe every view (multi-view BTFs; headers only)"
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -32,9 +35,13 @@ def register(subparsers) -> None:
 def run(args) -> dict:
     path = Path(args.path)
     if path.suffix.lower() == ".btfc":
-        from ..codec.header import describe  # the header only: no torch
+        from .multiview import describe_btfc
 
-        return describe(path)
+        return describe_btfc(path)
+    if path.suffix.lower() in (".btf", ".btfm") or args.views:
+        from ..io.multiview import describe_btf  # UBO2014 .btf, .btfm, every UBO2003 view
+
+        return describe_btf(path, **({"format": args.format} if args.format else {}))
     from ..io.describe import describe_stack
 
     options = {"assume_linear": args.assume_linear}

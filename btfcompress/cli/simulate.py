@@ -38,6 +38,13 @@ def register(subparsers) -> None:
         help="paper | fibonacci | NUMBER (default: paper for vgroove3d, fibonacci = 150 otherwise)",
     )
     overwrite_option(p)
+    p.add_argument(
+        "--views",
+        type=int,
+        default=None,
+        help="render N view directions (textures): a .btfm directory, or with a .zip "
+        "output a UBO2003-named archive whose lights are the same N directions",
+    )
     common_options(p)
     p.set_defaults(func=run)
 
@@ -47,6 +54,11 @@ def run(args: argparse.Namespace) -> dict:
     from ..io.native import is_btfd
     from ..outputs import check_dir
     from ..simulate import simulate
+
+    if args.views is not None:
+        from .multiview import simulate_views_command
+
+        return simulate_views_command(args)
 
     check_dir(args.output, command="simulate", overwrite=args.overwrite, recognise=is_btfd)
     btf = simulate(
