@@ -14,14 +14,33 @@ The small public API::
 16
 """
 
-from . import directions
-from .bases import available_bases, basis_from_config, get_basis
-from .btf import BTF
 from .errors import BtfError
-from .fit import fit, fit_operator, reconstruct
-from .io import open_stack, read
+from .lazy import lazy_package
 
 __version__ = "0.1.0"
+
+#: Public name -> the module that defines it. Imported on first use (PEP 562), so that
+#: ``btfcompress --help`` and ``btfcompress info`` start without importing torch.
+_LAZY = {
+    "directions": None,
+    "available_bases": ".bases",
+    "basis_from_config": ".bases",
+    "get_basis": ".bases",
+    "BTF": ".btf",
+    "fit": ".fit",
+    "fit_operator": ".fit",
+    "reconstruct": ".fit",
+    "open_stack": ".io",
+    "read": ".io",
+}
+
+
+__getattr__ = lazy_package(__name__, _LAZY)
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_LAZY])
+
 
 __all__ = [
     "BTF",

@@ -20,3 +20,7 @@ class IllConditionedWarning(UserWarning):
 
 class CodingLossWarning(UserWarning):
     """Quantisation or coding costs more PSNR than the threshold against the unquantised model."""
+
+
+class CaptureWarning(UserWarning):
+    """A capture had a quirk the reader resolved (the message says what it used)."""

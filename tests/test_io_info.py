@@ -11,7 +11,6 @@ from PIL import Image
 
 from btfcompress.cli import main
 from btfcompress.directions import fibonacci_hemisphere
-from btfcompress.errors import HorizonWarning
 from btfcompress.io import write_stack
 
 KEYS = {
@@ -91,10 +90,8 @@ def test_info_shared_sets(shared_data, capsys):
         f"realrti/item{i}" for i in range(1, 9)
     ]
     for name in sets:
-        if name.endswith("item7"):
-            with pytest.warns(HorizonWarning):
-                code, out, _ = _info(capsys, shared_data / name, "--json")
-        else:
-            code, out, _ = _info(capsys, shared_data / name, "--json")
+        code, out, err = _info(capsys, shared_data / name, "--json")
+        # the CLI prints warnings as one stderr line each
+        assert ("horizon" in err) == name.endswith("item7"), (name, err)
         assert code == 0, name
         assert KEYS <= set(json.loads(out))

@@ -18,15 +18,57 @@ import warnings
 from ..errors import BtfError
 
 #: Command modules, in help order.
-COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate", "export", "view"]
+COMMANDS = [
+    "simulate",
+    "spectrum",
+    "info",
+    "encode",
+    "decode",
+    "evaluate",
+    "export",
+    "view",
+    "bases",
+]
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Shows every option's default (unless its help already says it, or it is off/None)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            action.option_strings
+            and "default" not in text
+            and not any(default is v for v in (None, False, argparse.SUPPRESS))
+            and default != []
+        ):
+            text += " (default: %(default)s)"
+        return text
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` with :class:`HelpFormatter`."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from .. import __version__
+
+    parser = Parser(
         prog="btfcompress",
         description="Compress BTFs and multi-light image stacks (RTI, photometric stereo).",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"btfcompress {__version__}",
+        help="print the version",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
     for name in COMMANDS:
         importlib.import_module(f"{__name__}.{name}").register(sub)
@@ -38,6 +80,16 @@ def common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on error")
+
+
+def overwrite_option(parser: argparse.ArgumentParser) -> None:
+    """``--overwrite``: write over an output that is not a previous output of the command."""
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing output that is not a previous output of this command "
+        "(only the files this command writes; inputs are never written)",
+    )
 
 
 def linear_option(parser: argparse.ArgumentParser) -> None:
@@ -63,30 +115,54 @@ def print_result(result: dict, as_json: bool) -> None:
         print(f"{key}: {value}")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings go to stderr as one ``btfcompress: warning: ...`` line each."""
+    print(f"btfcompress: warning: {str(message).splitlines()[0]}", file=sys.stderr)
+
+
+def _os_message(exc: OSError, args) -> str:
+    """One line for an ``OSError`` that always names a file: its own, else the command's
+    output (a write with no file name: a full disk, a file-size limit), else its input."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.filename is not None:
+        other = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+        return f"{exc.filename}{other}: {reason}"
+    output = getattr(args, "output", None)
+    if output:
+        return f"{output}: cannot write ({reason})"
+    for key in ("input", "file", "path", "stack"):
+        value = getattr(args, key, None)
+        if isinstance(value, str):
+            return f"{value}: {reason}"
+    return reason
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .. import progress
+    from ..atomic import Terminated, terminate_on_sigterm
 
     progress.QUIET = bool(getattr(args, "quiet", False))
     debug = bool(getattr(args, "debug", False))
-    saved_format = warnings.formatwarning
     try:
-        with warnings.catch_warnings():
+        with terminate_on_sigterm(), warnings.catch_warnings():
             warnings.simplefilter("default")
-            warnings.formatwarning = lambda m, c, *a, **k: f"btfcompress: warning: {m}\n"
+            warnings.showwarning = _show_warning
             result = args.func(args)
     except (BtfError, OSError) as exc:
         if debug:
             raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        msg = _os_message(exc, args) if isinstance(exc, OSError) else str(exc)
+        msg = msg.splitlines()[0] if msg else type(exc).__name__
         print(f"btfcompress: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("btfcompress: interrupted", file=sys.stderr)
         return 130
-    finally:
-        warnings.formatwarning = saved_format
+    except Terminated:
+        print("btfcompress: terminated", file=sys.stderr)
+        return 143
     if isinstance(result, dict):
         print_result(result, bool(getattr(args, "json", False)))
     return 0

@@ -1,16 +1,25 @@
-"""``btfcompress decode FILE.btfc -o DIR [--lights FILE | --light X,Y,Z] [--format png|exr]``."""
+"""``btfcompress decode FILE.btfc -o DIR [--lights FILE | --light X,Y,Z] [--format png|png16|exr]``.
+
+Images look right in an ordinary viewer: for an sRGB source (8-bit JPEG/PNG
+captures) PNGs are sRGB-encoded and tagged (``sRGB``/``gAMA``/``cHRM``
+chunks); ``--linear-output`` writes linear samples tagged ``gAMA`` 1.0 instead
+(what a linear source, such as DiLiGenT or a ``.btfd``, gets by default). EXR
+is always linear float, tagged with sRGB/Rec. 709 chromaticities.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from ..errors import BtfError
-from . import common_options
+from . import common_options, overwrite_option
+
+if TYPE_CHECKING:
+    import torch
 
 #: ``--format`` -> the io writer's format name.
-FORMATS = {"png": "png16", "exr": "exr-float"}
+FORMATS = {"png": "png8", "png16": "png16", "exr": "exr-float"}
 
 
 def register(subparsers) -> None:
@@ -18,10 +27,12 @@ def register(subparsers) -> None:
         "decode",
         help="decode a .btfc file to an image stack",
         description="Write the decoded images plus lights.json (readable by every btfcompress "
-        "command). Default lights: the fitted ones; --lights / --light relight.",
+        "command). Default lights: the fitted ones; --lights / --light relight. For sRGB "
+        "sources the PNGs are sRGB-encoded and tagged, so viewers show them as the "
+        "original; lights.json's fields are described in README.md (Robustness).",
     )
-    p.add_argument("file", metavar="FILE.btfc")
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("file", metavar="FILE.btfc", help="the compressed file")
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="the output folder")
     lights = p.add_mutually_exclusive_group()
     lights.add_argument(
         "--lights", metavar="FILE", help="light directions: an RTI .lp file or rows of 'x y z'"
@@ -31,7 +42,12 @@ def register(subparsers) -> None:
         "--format",
         default="png",
         choices=sorted(FORMATS),
-        help="png: 16-bit linear PNG; exr: float32 OpenEXR",
+        help="png: 8-bit PNG; png16: 16-bit PNG; exr: float32 linear OpenEXR (default: png)",
+    )
+    p.add_argument(
+        "--linear-output",
+        action="store_true",
+        help="write linear PNG samples (gAMA 1.0) even for an sRGB source",
     )
     p.add_argument(
         "--region", metavar="Y0,Y1,X0,X1", default=None, help="decode only this texel region"
@@ -43,6 +59,7 @@ def register(subparsers) -> None:
         help="multi-view .btfc: the view to decode (degrees; between measured views it "
         "is interpolated)",
     )
+    overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
 
@@ -55,7 +72,9 @@ def read_lights(path: str) -> torch.Tensor:
     text = read_text(Path(path))
     first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     if first.rstrip(",; \t").isdigit():
-        vectors = parse_lp(text, path).vectors
+        lights = parse_lp(text, path)
+        lights.check_count(path)  # no images here to tell which reading is right
+        vectors = lights.vectors
     else:
         vectors = parse_rows(text, path, columns=3)[0]
     if len(vectors) == 0:
@@ -78,8 +97,11 @@ def run(args) -> dict:
     from ..codec import open_compressed
     from ..directions import normalize_lights
     from ..io.writers import write_stack
+    from ..outputs import check_dir
     from .multiview import is_multiview_file
 
+    inputs = [p for p in (args.file, args.lights) if p]
+    check_dir(args.output, command="decode", inputs=inputs, overwrite=args.overwrite)
     view = None if args.view is None else tuple(_ints(args.view, 2, "--view"))
     if is_multiview_file(args.file):
         from ..codec.multiview import open_multiview
@@ -100,7 +122,18 @@ def run(args) -> dict:
     if args.region:
         region = tuple(int(v) for v in _ints(args.region, 4, "--region"))
     btf = stack.decode(view, dirs, region=region) if view else stack.decode(dirs, region=region)
-    out = write_stack(btf, args.output, format=FORMATS[args.format], quiet=args.quiet or None)
+    space = getattr(stack, "color_space", None) or getattr(btf, "color_space", "linear")
+    srgb = space == "srgb" and not args.linear_output and args.format != "exr"
+    transfer = "srgb" if srgb else "linear"
+    out = write_stack(
+        btf,
+        args.output,
+        format=FORMATS[args.format],
+        quiet=args.quiet or None,
+        overwrite=args.overwrite,
+        inputs=inputs,
+        transfer=transfer,
+    )
     return {
         "path": str(out),
         "num_lights": btf.num_lights,
@@ -108,5 +141,6 @@ def run(args) -> dict:
         "width": btf.width,
         "channels": btf.channels,
         "format": FORMATS[args.format],
+        "color_space": transfer,
         "relit": dirs is not None,
     }

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from . import common_options, linear_option
+from ..errors import BtfError
+from . import common_options, linear_option, overwrite_option
 
 
 def register(subparsers) -> None:
@@ -15,9 +16,12 @@ def register(subparsers) -> None:
         "blocks, so stacks larger than memory work.",
     )
     p.add_argument("input", metavar="INPUT", help="a light stack (any readable format)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.btfc")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.btfc", help="the .btfc to write")
     p.add_argument(
-        "--basis", required=True, help="legendre-fourier, hsh, sh, ptm, pca, neural, ..."
+        "--basis",
+        required=True,
+        help="legendre-fourier, hsh, sh, ptm, ptm-lrgb, pca or neural (btfcompress bases "
+        "lists them with their options)",
     )
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--order", type=int, help="the basis order (all its functions)")
@@ -133,6 +137,7 @@ def register(subparsers) -> None:
         help="multi-view: spread the views over a local Dask cluster of N worker processes",
     )
     linear_option(p)
+    overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
 
@@ -140,22 +145,37 @@ def register(subparsers) -> None:
 def run(args) -> dict:
     from ..codec import encode
     from ..io import open_stack
+    from ..outputs import check_file, input_paths
+
+    check_file(args.output, kind="btfc", inputs=input_paths(args.input), overwrite=args.overwrite)
+    from .bases import check_options
 
     options = {"assume_linear": True} if args.assume_linear else {}
     model_options = parse_options(args.option)
+    check_options(args.basis, model_options)
     if args.constant:
+        if args.basis != "legendre-fourier":
+            raise BtfError(f"--constant: only legendre-fourier takes it, not {args.basis}")
         model_options["constant"] = True
     from .multiview import encode_views_command, wants_all_views
 
     if wants_all_views(args):
         return encode_views_command(args, options, model_options)
     source = open_stack(args.input, **options)
+    order, coeffs = args.order, args.coeffs
+    if args.basis == "ptm-lrgb" and order is not None:
+        if order != 2:
+            raise BtfError(
+                f"--order {order}: ptm-lrgb is the biquadratic (order 2) luminance PTM plus "
+                f"chroma; give --order 2 or --coeffs {6 + source.channels}"
+            )
+        order, coeffs = None, 6 + source.channels
     return encode(
         source,
         args.output,
         basis=args.basis,
-        order=args.order,
-        coeffs=args.coeffs,
+        order=order,
+        coeffs=coeffs,
         chroma_coeffs=args.chroma_coeffs,
         quant=args.quant,
         codec=args.codec,
@@ -183,8 +203,6 @@ def parse_options(items: list[str]) -> dict:
     {'even': True, 'config': 'tiny', 'steps': 10}
     """
     import json
-
-    from ..errors import BtfError
 
     out = {}
     for item in items:

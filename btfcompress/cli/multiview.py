@@ -39,7 +39,7 @@ def simulate_views_command(args: argparse.Namespace) -> dict:
             seed=args.seed,
             quiet=args.quiet,
         )
-        write_btfm(btf, out)
+        write_btfm(btf, out, overwrite=getattr(args, "overwrite", False))
     return {
         "output": str(out),
         "kind": args.kind,
@@ -117,8 +117,12 @@ def _encode(source, args, model_options, mapper) -> dict:
 
 def describe_btfc(path) -> dict:
     """``info`` of a ``.btfc``: single-view (the codec's ``describe``) or multi-view."""
-    from ..codec import describe
-    from ..codec.multiview import describe_multiview
-    from ..codec.multiview import is_multiview_file as check
+    from ..container import ContainerReader
 
-    return describe_multiview(path) if check(path) else describe(path)
+    if ContainerReader(path).meta.get("kind") == "btfc-multiview":
+        from ..codec.multiview import describe_multiview
+
+        return describe_multiview(path)
+    from ..codec.header import describe  # the header only: no torch
+
+    return describe(path)

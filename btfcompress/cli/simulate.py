@@ -10,20 +10,25 @@ from __future__ import annotations
 
 import argparse
 
-from . import common_options
+from . import common_options, overwrite_option
+
+#: The simulations ``simulate`` offers (:data:`btfcompress.simulate.KINDS`; a test keeps
+#: them equal), listed here so that building the parser imports no torch.
+KINDS = ("vgroove3d", "gravel", "moss", "sponge", "flat")
 
 
 def register(subparsers) -> None:
-    from ..simulate import KINDS
-
     p = subparsers.add_parser(
         "simulate",
         help="write a simulated light stack (.btfd)",
-        description=__doc__.splitlines()[0],
+        description="Write a simulated light stack as a .btfd folder: vgroove3d (the paper's "
+        "ensemble of V-grooves, binary visibility, the paper's 6,840 lights by default) or a "
+        "shaded height-field texture (gravel, moss, sponge, flat; size x size RGB under 150 "
+        "Fibonacci lights by default).",
     )
-    p.add_argument("kind", choices=KINDS)
+    p.add_argument("kind", choices=KINDS, help="what to simulate")
     p.add_argument("-o", "--output", required=True, help="output .btfd directory")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--size", type=int, default=64, help="texture size in pixels (textures)")
     p.add_argument("--grooves", type=int, default=1000, help="grooves (vgroove3d)")
     p.add_argument("--points", type=int, default=40, help="points per groove (vgroove3d)")
@@ -32,6 +37,7 @@ def register(subparsers) -> None:
         default=None,
         help="paper | fibonacci | NUMBER (default: paper for vgroove3d, fibonacci = 150 otherwise)",
     )
+    overwrite_option(p)
     p.add_argument(
         "--views",
         type=int,
@@ -45,6 +51,8 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     from ..io import write_native
+    from ..io.native import is_btfd
+    from ..outputs import check_dir
     from ..simulate import simulate
 
     if args.views is not None:
@@ -52,6 +60,7 @@ def run(args: argparse.Namespace) -> dict:
 
         return simulate_views_command(args)
 
+    check_dir(args.output, command="simulate", overwrite=args.overwrite, recognise=is_btfd)
     btf = simulate(
         args.kind,
         size=args.size,
@@ -61,7 +70,7 @@ def run(args: argparse.Namespace) -> dict:
         points=args.points,
         quiet=args.quiet,
     )
-    write_native(btf, args.output)
+    write_native(btf, args.output, overwrite=args.overwrite)
     return {
         "output": str(args.output),
         "kind": args.kind,

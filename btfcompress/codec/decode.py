@@ -20,6 +20,7 @@ import torch
 from ..btf import BTF
 from ..container import ContainerReader
 from ..errors import BtfError
+from ..limits import check_btfc_meta
 from ..models import LightModel, model_from_state
 from .header import FileHeader
 from .stages import Colour, Quantizer, SpatialPCA, Transfer
@@ -71,6 +72,7 @@ class CompressedStack:
                 f"{self.path}: a multi-view .btfc; open it with codec.multiview.open_multiview "
                 f"(CLI: decode --view THETA,PHI)"
             )
+        check_btfc_meta(self.reader.meta, self.reader.tensors, self.path)  # before any read
         self.header = h = FileHeader.from_json(self.reader.meta, str(self.path))
         src = h.source
         self.height, self.width = src.height, src.width

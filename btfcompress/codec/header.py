@@ -30,7 +30,6 @@ from typing import Any
 
 from ..container import FORMAT, ContainerReader
 from ..errors import BtfError
-from .stages import QUANT_MODES
 
 __all__ = ["HEADER_VERSION", "FileHeader", "SourceInfo", "describe"]
 
@@ -38,6 +37,8 @@ __all__ = ["HEADER_VERSION", "FileHeader", "SourceInfo", "describe"]
 HEADER_VERSION = 2
 #: Header versions this code reads.
 HEADER_VERSIONS = (1, 2)
+#: Storage of the coefficient planes (:class:`~btfcompress.codec.stages.Quantizer`).
+QUANT_MODES = ("f32", "f16", "u16", "u8")
 _TRANSFERS = ("srgb", "linear")
 
 

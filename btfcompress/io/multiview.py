@@ -103,9 +103,21 @@ def open_btfm(path: str | Path) -> NativeViewsSource:
     return src
 
 
-def write_btfm(btf: MultiViewBTF, path: str | Path) -> Path:
-    """Write ``btf`` as a ``.btfm`` directory, atomically."""
+def _is_btfm(path: Path) -> bool:
+    try:
+        return json.loads((Path(path) / "header.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def write_btfm(btf: MultiViewBTF, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write ``btf`` as a ``.btfm`` directory, atomically, under the output policy
+    (:func:`btfcompress.outputs.check_dir`: a previous ``.btfm`` or ``simulate`` output,
+    or ``overwrite``)."""
+    from ..outputs import check_dir
+
     path = Path(path)
+    check_dir(path, command="simulate", overwrite=overwrite, recognise=_is_btfm)
     header = {
         "format": FORMAT,
         "version": VERSION,
@@ -116,7 +128,7 @@ def write_btfm(btf: MultiViewBTF, path: str | Path) -> Path:
         "bit_depth": btf.bit_depth,
         "metadata": {k: v for k, v in btf.metadata.items() if _jsonable(v)},
     }
-    with atomic_dir(path) as tmp:
+    with atomic_dir(path, command="simulate") as tmp:
         np.save(tmp / "values.npy", btf.values.detach().to(torch.float32).contiguous().numpy())
         (tmp / "header.json").write_text(json.dumps(header))
     return path

@@ -15,18 +15,31 @@ from __future__ import annotations
 import json
 import mmap
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from ..atomic import atomic_dir
-from ..btf import BTF
-from ..directions import normalize_lights
 from ..errors import BtfError
+from ..horizon import normalize_light_array
+from ..outputs import check_dir
 from .source import StackSource
+
+if TYPE_CHECKING:
+    import torch
+
+    from ..btf import BTF
 
 FORMAT = "btfd"
 VERSION = 1
+
+
+def is_btfd(path: Path) -> bool:
+    """Whether ``path`` holds a ``.btfd`` header (a previous output of ``simulate``)."""
+    try:
+        return json.loads((Path(path) / "header.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def is_native(path: Path) -> bool:
@@ -39,6 +52,8 @@ class NativeSource(StackSource):
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         # Always a private copy: the memory map is read-only (torch warns on it).
         block = np.array(self._values[:, y0:y1], dtype=np.float32, order="C", copy=True)
+        import torch
+
         return torch.from_numpy(block)
 
     def release_rows(self, y0: int, y1: int) -> None:
@@ -56,10 +71,19 @@ def open_native(path: str | Path) -> NativeSource:
     header_path = path / "header.json"
     try:
         header = json.loads(header_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise BtfError(f"{header_path}: not a readable JSON header ({exc})") from None
-    if header.get("format") != FORMAT:
-        raise BtfError(f"{header_path}: expected format 'btfd', got {header.get('format')!r}")
+    except (OSError, ValueError, RecursionError) as exc:
+        reason = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+        raise BtfError(f"{header_path}: not a readable JSON header ({reason})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        got = header.get("format") if isinstance(header, dict) else header
+        raise BtfError(f"{header_path}: expected format 'btfd', got {got!r}"[:200])
+    version, shape = header.get("version", 0), header.get("shape")
+    if not isinstance(version, int) or not (
+        isinstance(shape, list) and all(isinstance(n, int) and n >= 0 for n in shape)
+    ):
+        raise BtfError(f"{header_path}: expected an integer version and a shape list")
+    if "light_dirs" not in header:
+        raise BtfError(f"{header_path}: no light_dirs")
     if int(header.get("version", 0)) > VERSION:
         raise BtfError(
             f"{header_path}: version {header.get('version')} is newer than this "
@@ -67,17 +91,41 @@ def open_native(path: str | Path) -> NativeSource:
         )
     try:
         values = np.load(path / "values.npy", mmap_mode="r")
-    except (OSError, ValueError) as exc:
-        raise BtfError(f"{path / 'values.npy'}: unreadable ({exc})") from None
+    except (OSError, ValueError, EOFError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise BtfError(f"{path / 'values.npy'}: unreadable ({reason})") from None
+    if values.dtype.kind != "f":
+        raise BtfError(f"{path / 'values.npy'}: dtype {values.dtype}; expected float32")
     shape = tuple(header.get("shape", ()))
     if values.ndim != 4 or tuple(values.shape) != shape:
         raise BtfError(f"{path / 'values.npy'}: expected shape {shape}, got {values.shape}")
-    dirs = normalize_lights(header["light_dirs"], source=str(header_path))
+    try:
+        dirs = normalize_light_array(header["light_dirs"], source=str(header_path), stacklevel=3)
+    except BtfError:
+        raise
+    except (TypeError, ValueError):
+        raise BtfError(f"{header_path}: light_dirs: expected a list of [x, y, z] numbers") from None
     if dirs.shape[0] != shape[0]:
         raise BtfError(f"{header_path}: {dirs.shape[0]} lights for {shape[0]} images")
     mask = None
     if (path / "mask.npy").is_file():
-        mask = torch.from_numpy(np.load(path / "mask.npy").astype(bool))
+        try:
+            mask = np.load(path / "mask.npy").astype(bool)
+        except (OSError, ValueError, EOFError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise BtfError(f"{path / 'mask.npy'}: unreadable ({reason})") from None
+        if tuple(mask.shape) != tuple(shape[1:3]):
+            raise BtfError(f"{path / 'mask.npy'}: shape {tuple(mask.shape)}; expected {shape[1:3]}")
+    space, depth, meta = (
+        header.get("color_space", "linear"),
+        header.get("bit_depth", 32),
+        header.get("metadata", {}),
+    )
+    if space not in ("linear", "srgb") or depth not in (8, 16, 32) or not isinstance(meta, dict):
+        raise BtfError(
+            f"{header_path}: expected color_space 'linear' or 'srgb', bit_depth 8, 16 or 32 "
+            f"and a metadata object"
+        )
     src = NativeSource(
         path=str(path),
         format=FORMAT,
@@ -85,17 +133,22 @@ def open_native(path: str | Path) -> NativeSource:
         height=shape[1],
         width=shape[2],
         channels=shape[3],
-        color_space=header.get("color_space", "linear"),
-        bit_depth=int(header.get("bit_depth", 32)),
-        metadata=dict(header.get("metadata", {})),
+        color_space=space,
+        bit_depth=depth,
+        metadata=dict(meta),
         mask=mask,
     )
     src._values = values
     return src
 
 
-def write_native(btf: BTF, path: str | Path) -> Path:
-    """Write ``btf`` as a ``.btfd`` directory, atomically."""
+def write_native(btf: BTF, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write ``btf`` as a ``.btfd`` directory, atomically.
+
+    An existing folder is written into only if it is a ``.btfd`` (or holds
+    the ``simulate`` marker) or with ``overwrite``; only the files written
+    here are replaced (:mod:`btfcompress.outputs`).
+    """
     path = Path(path)
     header = {
         "format": FORMAT,
@@ -106,7 +159,10 @@ def write_native(btf: BTF, path: str | Path) -> Path:
         "bit_depth": btf.bit_depth,
         "metadata": {k: v for k, v in btf.metadata.items() if _jsonable(v)},
     }
-    with atomic_dir(path) as tmp:
+    check_dir(path, command="simulate", overwrite=overwrite, recognise=is_btfd)
+    with atomic_dir(path, command="simulate") as tmp:
+        import torch
+
         np.save(tmp / "values.npy", btf.values.detach().to(torch.float32).numpy())
         if btf.mask is not None:
             np.save(tmp / "mask.npy", btf.mask.numpy().astype(bool))

@@ -22,27 +22,34 @@ shared 2-core machine under load, 1 worker measured faster than 2 (see
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from ..color import srgb_to_linear
-from ..directions import normalize_lights
-from ..errors import BtfError
+from ..errors import BtfError, CaptureWarning
+from ..horizon import normalize_light_array
 from ..progress import progress
+
+if TYPE_CHECKING:  # torch is imported where pixel values are produced
+    import torch
 from .images import ImageInfo, ImageRef, decode, probe
 from .source import StackSource
 
-__all__ = ["ImageStackSource", "open_image_stack", "resolve_color_space"]
+__all__ = ["ImageStackSource", "mask_from_image", "open_image_stack", "resolve_color_space"]
 
 _FULL_SCALE = {8: 255.0, 16: 65535.0}
 
 
 def _srgb_table(levels: int) -> np.ndarray:
+    import torch
+
+    from ..color import srgb_to_linear
+
     codes = torch.arange(levels, dtype=torch.float64) / (levels - 1)
     return srgb_to_linear(codes).to(torch.float32).numpy()
 
@@ -96,6 +103,10 @@ class ImageStackSource(StackSource):
         else:
             out[...] = rows
             if self.color_space == "srgb":
+                import torch
+
+                from ..color import srgb_to_linear
+
                 out[...] = srgb_to_linear(torch.from_numpy(out)).numpy()
         if self.divisors is not None:
             out /= self.divisors[index]
@@ -133,6 +144,8 @@ class ImageStackSource(StackSource):
             self._to_linear(self._decode_checked(i), i, y0, y1, out[i])
 
         self._run(work, desc="decoding images")
+        import torch
+
         return torch.from_numpy(out)
 
     def _run(self, work, *, desc: str) -> None:
@@ -165,6 +178,33 @@ class ImageStackSource(StackSource):
         return float(peaks.max()) if self.num_lights else 0.0
 
 
+def mask_from_image(samples: np.ndarray, name: str) -> np.ndarray:
+    """An ``(H, W)`` bool numpy mask from a mask image's samples ``(H, W, C)``.
+
+    A two-level image (0 and one other value, e.g. 0/255 or 0/1) marks every
+    non-zero texel valid. An image with grey levels (anti-aliased edges, a
+    JPEG-compressed mask) is cut at half its largest value, with a warning.
+    An all-zero mask is refused.
+
+    >>> mask_from_image(np.array([[0, 1], [1, 0]], np.uint8)[..., None], "m.png").tolist()
+    [[False, True], [True, False]]
+    """
+    grey = samples.max(axis=2)
+    peak = grey.max() if grey.size else 0
+    if not peak > 0:
+        raise BtfError(f"{name}: the mask is all zero; expected non-zero texels to keep")
+    levels = np.unique(grey)
+    if len(levels) <= 2:
+        return np.ascontiguousarray(grey > 0)
+    warnings.warn(
+        f"{name}: the mask has {len(levels)} grey levels, not just 0 and one value; texels "
+        f">= half of its largest value ({float(peak) / 2:g}) are kept",
+        CaptureWarning,
+        stacklevel=2,
+    )
+    return np.ascontiguousarray(grey >= peak / 2)
+
+
 def open_image_stack(
     *,
     path: Path,
@@ -175,11 +215,12 @@ def open_image_stack(
     color_space: str | None = None,
     assume_linear: bool = False,
     divisors: np.ndarray | None = None,
-    mask: torch.Tensor | None = None,
+    mask: np.ndarray | torch.Tensor | None = None,
     metadata: dict | None = None,
     below_horizon: str = "clamp",
     list_lines: Sequence[str] | None = None,
     workers: int = 1,
+    notes: Sequence[str] = (),
 ) -> ImageStackSource:
     """Validate an image list and its lights and return the lazy source.
 
@@ -193,6 +234,9 @@ def open_image_stack(
         The file the lights came from (named in errors).
     list_lines : list of str, optional
         Per image, ``"file:line"`` where it was listed (named in errors).
+    notes : list of str
+        What the reader resolved leniently; issued as :class:`CaptureWarning`
+        together with what the image headers show (EXIF orientation, alpha).
     """
     vectors = np.asarray(light_vectors, dtype=np.float64).reshape(-1, 3)
     if len(images) != vectors.shape[0]:
@@ -202,13 +246,20 @@ def open_image_stack(
         )
     if not images:
         raise BtfError(f"{lights_source}: no images listed; expected at least one")
-    dirs = normalize_lights(vectors, below_horizon=below_horizon, source=lights_source)
+    dirs = normalize_light_array(
+        vectors, below_horizon=below_horizon, source=lights_source, stacklevel=3
+    )
     first: ImageInfo | None = None
+    rotated, alpha = [], []
     for i, ref in enumerate(images):
         where = f"{list_lines[i]}: " if list_lines is not None else ""
         if not ref.exists():
             raise BtfError(f"{where}image listed but missing: {ref.name}")
         info = probe(ref)
+        if info.orientation != 1:
+            rotated.append((ref.name, info.orientation))
+        if info.alpha:
+            alpha.append(ref.name)
         if first is None:
             first = info
             first_name = ref.name
@@ -220,6 +271,20 @@ def open_image_stack(
                 f"(mixed resolutions or formats)"
             )
     assert first is not None
+    notes = list(notes)
+    if rotated:
+        notes.append(
+            f"{len(rotated)} image(s) carry an EXIF orientation other than 1 (first: "
+            f"{rotated[0][0]}, orientation {rotated[0][1]}); not applied: the stored pixel grid "
+            "is used, as relight and RTIBuilder do, so the lights stay in the stored frame"
+        )
+    if alpha:
+        notes.append(
+            f"{len(alpha)} image(s) have an alpha channel (first: {alpha[0]}); it is ignored "
+            "(give a mask file to exclude texels)"
+        )
+    for note in notes:
+        warnings.warn(note, CaptureWarning, stacklevel=3)
     space = resolve_color_space(
         first.bit_depth, color_space, assume_linear=assume_linear, source=lights_source
     )
