@@ -82,7 +82,9 @@ def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
         raise BtfError(f"{path}: header tiles: expected a list of [y0, y1] row ranges")
     y = 0
     spatial = meta.get("spatial") if isinstance(meta.get("spatial"), dict) else {}
-    plain = spatial.get("kind", "none") == "none"
+    # Coded files (header version 2) store a tile as its codestreams, whose lengths the
+    # header lists (FileHeader.validate checks them); only raw planes have a fixed shape.
+    plain = spatial.get("kind", "none") == "none" and meta.get("coding") is None
     for i, t in enumerate(tiles):
         if not (isinstance(t, list) and len(t) == 2 and t[0] == y):
             raise BtfError(f"{path}: header tiles[{i}] = {t!r}; expected [{y}, y1]"[:200])

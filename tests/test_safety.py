@@ -40,10 +40,33 @@ def _cli(capsys, *argv):
 
 @pytest.fixture
 def good(tmp_path) -> Path:
+    """A raw-plane (``--quant u8``, header version 1) file: its tiles have a fixed shape."""
     src = _btfd(tmp_path / "s.btfd")
     out = tmp_path / "good.btfc"
+    encode(open_stack_quiet(src), out, basis="ptm", order=2, quant="u8", quiet=True)
+    return out
+
+
+@pytest.fixture
+def coded(tmp_path) -> Path:
+    """An image-coded (header version 2) file."""
+    src = _btfd(tmp_path / "c.btfd")
+    out = tmp_path / "coded.btfc"
     encode(open_stack_quiet(src), out, basis="ptm", order=2, quiet=True)
     return out
+
+
+def test_coded_file_passes_the_limits_and_absurd_sizes_are_refused(coded, tmp_path):
+    from btfcompress.codec import open_compressed
+
+    open_compressed(coded)  # the limits accept a well-formed coded file
+
+    def huge(meta):
+        meta["source"]["height"] = 10**6
+        meta["source"]["width"] = 10**6
+
+    with pytest.raises(BtfError, match="texels"):
+        open_compressed(_rewrite(coded, tmp_path / "huge.btfc", meta=huge))
 
 
 def open_stack_quiet(path):

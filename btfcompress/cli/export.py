@@ -13,8 +13,8 @@ def register(subparsers) -> None:
         description="Write the file's RGB coefficients for a renderer or viewer "
         "(--list names the targets). DIR must not exist.",
     )
-    p.add_argument("file", nargs="?", metavar="FILE.btfc")
-    p.add_argument("-o", "--output", metavar="DIR")
+    p.add_argument("file", nargs="?", metavar="FILE.btfc", help="the compressed file to export")
+    p.add_argument("-o", "--output", metavar="DIR", help="a new directory for the export")
     p.add_argument("--target", metavar="NAME", help="see --list")
     p.add_argument("--list", action="store_true", help="name the targets and exit")
     p.add_argument("--half", action="store_true", help="exr: half-float textures")

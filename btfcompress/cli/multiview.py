@@ -103,7 +103,7 @@ def _encode(source, args, model_options, mapper) -> dict:
         order=args.order,
         coeffs=args.coeffs,
         chroma_coeffs=args.chroma_coeffs,
-        quant=args.quant,
+        quant=args.quant or "u8",  # multi-view planes are quantised, not image-coded (yet)
         color=args.color,
         domain=args.domain,
         ridge=args.ridge,

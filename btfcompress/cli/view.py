@@ -16,7 +16,7 @@ def register(subparsers) -> None:
         description="Export FILE.btfc for the web viewer into a temporary directory, "
         "serve it on 127.0.0.1 and print the URL; Ctrl-C stops.",
     )
-    p.add_argument("file", metavar="FILE.btfc")
+    p.add_argument("file", metavar="FILE.btfc", help="the compressed file to view")
     p.add_argument("--port", type=int, default=0, help="TCP port (default: a free one)")
     common_options(p)
     p.set_defaults(func=run)

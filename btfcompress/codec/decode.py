@@ -153,7 +153,7 @@ class CompressedStack:
         y1 = self.height if y1 is None else y1
         if not 0 <= y0 < y1 <= self.height:
             raise BtfError(f"rows [{y0}, {y1}): expected 0 <= y0 < y1 <= {self.height}")
-        if self.spatial is None:  # dequantise each tile straight into the result
+        if self.spatial is None and self.coder is None:  # dequantise straight into the result
             out = torch.empty(self.num_latents, y1 - y0, self.width, dtype=torch.float32)
             for i, (t0, t1) in enumerate(self.tiles):
                 if t1 <= y0 or t0 >= y1:

@@ -64,6 +64,6 @@ def export(path: str | Path, output: str | Path, target: str, **options) -> dict
             f"{path}: --target {target} needs a {' or '.join(bases)} basis, the file has "
             f"{exp.spec['id']!r}"
         )
-    with atomic_dir(output, overwrite=False) as tmp:
+    with atomic_dir(output, command="export") as tmp:
         summary = module.write(exp, Path(tmp), **options)
     return {"target": target, "path": str(output), "basis": exp.spec["id"], **summary}
