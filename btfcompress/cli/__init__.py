@@ -3,7 +3,8 @@
 Each command is a module in this package with ``register(subparsers)``, which
 adds its parser and sets ``func`` to a function ``(args) -> dict | None``.
 A dict result is printed as one JSON object with ``--json``, or as
-``key: value`` lines otherwise. Errors print one line on stderr and exit 2;
+``key: value`` lines otherwise. ``--threads N`` sets the thread budget
+(:mod:`btfcompress.threads`) before the command runs. Errors print one line on stderr and exit 2;
 ``--debug`` shows the traceback.
 """
 
@@ -38,6 +39,12 @@ def common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on error")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="threads for torch and image decoding (default: torch's, the usable cores)",
+    )
 
 
 def linear_option(parser: argparse.ArgumentParser) -> None:
@@ -71,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     progress.QUIET = bool(getattr(args, "quiet", False))
     debug = bool(getattr(args, "debug", False))
     try:
+        if getattr(args, "threads", None) is not None:
+            from ..threads import set_threads
+
+            set_threads(args.threads)
         with warnings.catch_warnings():
             warnings.simplefilter("default")
             warnings.formatwarning = lambda m, c, *a, **k: f"btfcompress: warning: {m}\n"

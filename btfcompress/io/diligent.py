@@ -52,7 +52,7 @@ def open_diligent(
     assume_linear: bool = True,
     below_horizon: str = "clamp",
     normalize_intensities: bool = True,
-    workers: int = 1,
+    workers: int = 0,
 ) -> ImageStackSource:
     """Open a DiLiGenT object folder lazily (values divided by the light intensities)."""
     path = Path(path)

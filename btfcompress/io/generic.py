@@ -211,7 +211,7 @@ def _parse(lights: Path) -> dict:
 
 
 def open_stack_folder(
-    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 1
+    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 0
 ) -> ImageStackSource:
     """Open a generic image stack (images + ``lights.json``/``lights.csv``) lazily."""
     path = Path(path)

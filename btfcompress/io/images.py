@@ -135,6 +135,10 @@ def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
             raise BtfError(f"{ref.name}: image listed but missing") from None
         except OSError as exc:
             raise BtfError(f"{ref.name}: cannot read ({_reason(exc)})") from None
+    if data.startswith(b"\xff\xd8"):
+        fast = _decode_jpeg_fast(data)
+        if fast is not None:
+            return fast
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -156,6 +160,32 @@ def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
         struct.error,
     ) as exc:
         raise BtfError(f"{ref.name}: unreadable or truncated image ({_reason(exc)})") from None
+
+
+def _decode_jpeg_fast(data: bytes) -> np.ndarray | None:
+    """A grey or RGB JPEG through imagecodecs' libjpeg-turbo, else None (Pillow then decodes).
+
+    The same library and settings as Pillow's decoder (islow IDCT, fancy
+    upsampling): the samples are bit-identical (tested), about 1.4x faster.
+    Any other JPEG (CMYK, YCCK, 12-bit), any error and any file that does not
+    end with the end-of-image marker go to Pillow, whose messages name the
+    problem (libjpeg-turbo alone fills a truncated file with grey).
+    """
+    if not data.endswith(b"\xff\xd9"):
+        return None
+    try:
+        import imagecodecs
+    except ImportError:
+        return None
+    try:
+        arr = imagecodecs.jpeg8_decode(data)
+    except Exception:  # noqa: BLE001 - Pillow decodes again and explains
+        return None
+    if arr.dtype != np.uint8:
+        return None
+    if arr.ndim == 2:
+        return arr[..., None]
+    return arr if arr.ndim == 3 and arr.shape[2] == 3 else None
 
 
 def _decode_pil(im) -> np.ndarray:

@@ -55,7 +55,7 @@ def _resolve(folder: Path, name: str) -> Path:
 
 
 def open_lp(
-    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 1
+    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 0
 ) -> ImageStackSource:
     """Open an RTI ``.lp`` stack lazily."""
     path = Path(path)

@@ -11,17 +11,20 @@ linear (``assume_linear=True`` or the format says so); 16-bit are divided by
 65535; EXR float/half are as stored. Optional per-light, per-channel divisors
 (DiLiGenT's light intensities) are applied last.
 
-Memory: :meth:`ImageStackSource.read_rows` decodes each whole image (JPEG and
-PNG cannot be decoded by rows) but keeps only the requested rows; nothing is
-cached. Images are decoded one after the other by default; ``workers=N``
-decodes with a pool of N threads (Pillow and numpy release the GIL). On the
-shared 2-core machine under load, 1 worker measured faster than 2 (see
-``python -m eval.bench load``), hence the default.
+Memory: JPEG and PNG cannot be decoded by rows, so the first
+:meth:`ImageStackSource.read_rows` decodes every whole image once and keeps its
+stored samples (``uint8`` / ``uint16``, a quarter or half of the float32 values)
+when the stack fits in ``cache_bytes`` (default :data:`CACHE_BYTES`); later
+reads (an encode reads the stack three times, a row block at a time) convert
+rows from that cache. A larger stack is decoded again for every row block and
+only the requested rows are kept. Images are decoded on a pool of
+``workers`` threads (default ``0``: the process's thread budget,
+:func:`btfcompress.threads.get_threads`); the decoders and numpy release the GIL.
 """
 
 from __future__ import annotations
 
-import os
+import math
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -34,12 +37,16 @@ from ..color import srgb_to_linear
 from ..directions import normalize_lights
 from ..errors import BtfError
 from ..progress import progress
-from .images import ImageInfo, ImageRef, decode, probe
+from ..threads import get_threads
+from .images import EXR_SUFFIXES, ImageInfo, ImageRef, decode, probe
 from .source import StackSource
 
 __all__ = ["ImageStackSource", "open_image_stack", "resolve_color_space"]
 
 _FULL_SCALE = {8: 255.0, 16: 65535.0}
+
+#: Stacks whose stored samples fit in this many bytes are decoded once (see above).
+CACHE_BYTES = 512 * 2**20
 
 
 def _srgb_table(levels: int) -> np.ndarray:
@@ -72,10 +79,38 @@ class ImageStackSource(StackSource):
 
     images: list[ImageRef] = field(default_factory=list)
     divisors: np.ndarray | None = None  # (L, C) float32, applied after normalisation
-    workers: int = 1  # decoding threads; 0: one per CPU
+    workers: int = 0  # decoding threads; 0: the thread budget (btfcompress.threads)
+    cache_bytes: int | None = None  # stored-sample cache budget; None: CACHE_BYTES
 
     def _pool_size(self) -> int:
-        return self.workers if self.workers > 0 else max(1, os.cpu_count() or 1)
+        return self.workers if self.workers > 0 else get_threads()
+
+    def _cache(self) -> np.ndarray | None:
+        """``(L, H, W, C)`` stored samples (filled as images are decoded), or None."""
+        if not hasattr(self, "_stored"):
+            budget = CACHE_BYTES if self.cache_bytes is None else self.cache_bytes
+            exr = any(ref.suffix in EXR_SUFFIXES for ref in self.images)
+            dtype = None if exr else {8: np.uint8, 16: np.uint16}.get(self.bit_depth)
+            shape = (self.num_lights, self.height, self.width, self.channels)
+            fits = dtype is not None and math.prod(shape) * np.dtype(dtype).itemsize <= budget
+            self._stored = np.empty(shape, dtype) if fits else None
+            self._decoded = np.zeros(self.num_lights, bool)
+        return self._stored
+
+    def _stored_image(self, index: int, cache: np.ndarray | None) -> np.ndarray:
+        """Image ``index``'s stored samples, decoded at most once when cached."""
+        if cache is None:
+            return self._decode_checked(index)
+        if not self._decoded[index]:
+            arr = self._decode_checked(index)
+            if arr.dtype != cache.dtype:  # a mixed-depth stack: no cache for it
+                raise BtfError(
+                    f"{self.images[index].name}: {arr.dtype} samples, expected "
+                    f"{cache.dtype} like the first image (mixed bit depths)"
+                )
+            cache[index] = arr
+            self._decoded[index] = True
+        return cache[index]
 
     def _to_linear(self, stored: np.ndarray, index: int, y0: int, y1: int, out: np.ndarray) -> None:
         """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``."""
@@ -124,8 +159,10 @@ class ImageStackSource(StackSource):
         if self.color_space == "srgb":
             _ = self._table  # build once, before the threads start
 
+        cache = self._cache()
+
         def work(i: int) -> None:
-            self._to_linear(self._decode_checked(i), i, y0, y1, out[i])
+            self._to_linear(self._stored_image(i, cache), i, y0, y1, out[i])
 
         self._run(work, desc="decoding images")
         return torch.from_numpy(out)
@@ -145,9 +182,10 @@ class ImageStackSource(StackSource):
         """Decode every image; raise on the first problem. Returns the largest stored
         sample on the stored full scale (255 -> 1.0 for 8-bit)."""
         peaks = np.zeros(self.num_lights)
+        cache = self._cache()
 
         def work(i: int) -> None:
-            arr = self._decode_checked(i)
+            arr = self._stored_image(i, cache)
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                 raise BtfError(f"{self.images[i].name}: non-finite samples")
             peaks[i] = (
@@ -174,7 +212,7 @@ def open_image_stack(
     metadata: dict | None = None,
     below_horizon: str = "clamp",
     list_lines: Sequence[str] | None = None,
-    workers: int = 1,
+    workers: int = 0,
 ) -> ImageStackSource:
     """Validate an image list and its lights and return the lazy source.
 

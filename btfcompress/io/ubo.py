@@ -87,7 +87,7 @@ def open_ubo(
     view=None,
     assume_linear: bool = False,
     below_horizon: str = "clamp",
-    workers: int = 1,
+    workers: int = 0,
 ) -> ImageStackSource:
     """Open one view of a UBO2003 folder or zip lazily."""
     path = Path(path)

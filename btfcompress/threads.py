@@ -1,0 +1,36 @@
+"""The thread budget of the process: torch's intra-op threads and the image-decoding pool.
+
+One number, ``N`` (``--threads N`` on every command): torch runs its kernels on
+``N`` threads, and :mod:`btfcompress.io` decodes images on a pool of ``N``
+threads. The two never run at the same time (a read finishes before the
+projection that uses it starts), so the process keeps at most ``N`` busy
+threads. zstd codes each tile on the calling thread. By default ``N`` is
+torch's own default (the cores it may use, or ``OMP_NUM_THREADS``).
+
+>>> set_threads(1); get_threads()
+1
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .errors import BtfError
+
+__all__ = ["get_threads", "set_threads"]
+
+_threads: int | None = None
+
+
+def set_threads(n: int) -> None:
+    """Use ``n >= 1`` threads for torch and for image decoding."""
+    global _threads
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise BtfError(f"--threads: expected an integer >= 1, got {n!r}")
+    torch.set_num_threads(n)
+    _threads = n
+
+
+def get_threads() -> int:
+    """The budget: what :func:`set_threads` set, else torch's current thread count."""
+    return _threads if _threads is not None else max(1, torch.get_num_threads())

@@ -1,0 +1,193 @@
+"""Where an encode's time goes: ``python -m eval.profile_encode [INPUT] [--basis pca --coeffs 9]``.
+
+Runs one :func:`btfcompress.codec.encode` in this process with timers wrapped
+around the functions of each stage and prints a table (and ``--json``):
+
+* ``open``: opening the input (header probes);
+* ``read``: decoding images / reading rows (``StackSource.read_rows`` of every pass);
+* ``colour``: the transfer and colour transforms of the input values;
+* ``learn``: a data-driven model's ``learn``;
+* ``project``: the projection onto the light model (``codec.project``);
+* ``code``: quantisation and zstd coding of the tiles and the file's write-out;
+* ``psnr``: the pass that reconstructs every fitted light to measure PSNR
+  (reconstruction and the stored-scale transfer of both sides);
+* ``other``: the rest of ``encode`` (sampling, bookkeeping).
+
+Times are exclusive (a stage's time excludes the stages it calls), wall clock,
+best of ``--repeats`` (per stage, from the fastest whole run). The whole-process
+cost (``python -m btfcompress encode``) adds the interpreter and imports, printed
+as ``import_seconds`` (``python -c "import btfcompress.cli, torch"`` timed as
+a process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT = REPO / ".." / "shared" / "data" / "realrti" / "item3"
+
+#: (stage, module, attribute path) wrapped with a timer; missing ones are skipped,
+#: so the table survives refactors of the codec (add the new names here).
+TARGETS = [
+    ("read", "btfcompress.io.source", "StackSource.read_rows"),
+    ("read", "btfcompress.io.stack", "ImageStackSource.read_rows"),
+    ("read", "btfcompress.io.native", "NativeSource.read_rows"),
+    ("colour", "btfcompress.codec", "transfer_forward"),
+    ("colour", "btfcompress.codec", "color_forward"),
+    ("learn", "btfcompress.lightmodel", "LightModel.learn"),
+    ("learn", "btfcompress.bases.pca", "PCAModel.learn"),
+    ("learn", "btfcompress.bases.neural", "NeuralModel.learn"),
+    ("project", "btfcompress.codec", "project"),
+    ("code", "btfcompress.codec", "PlaneQuantizer.quantize"),
+    ("code", "btfcompress.codec", "PlaneQuantizer.dequantize"),
+    ("code", "btfcompress.container", "ContainerWriter.add"),
+    ("code", "btfcompress.container", "ContainerWriter.__exit__"),
+    ("psnr", "btfcompress.codec", "reconstruct_planes"),
+    ("psnr", "btfcompress.codec", "_stored_scale"),
+]
+STAGES = ["open", "read", "colour", "learn", "project", "code", "psnr", "other"]
+
+
+class _Clock:
+    """Exclusive wall time per stage, for nested wrapped calls."""
+
+    def __init__(self):
+        self.totals = dict.fromkeys(STAGES, 0.0)
+        self.calls = dict.fromkeys(STAGES, 0)
+        self._stack: list[list] = []  # [stage, start, child_time]
+
+    def wrap(self, stage: str, fn):
+        clock = self
+
+        def timed(*args, **kwargs):
+            clock._stack.append([stage, time.perf_counter(), 0.0])
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                st, start, child = clock._stack.pop()
+                spent = time.perf_counter() - start
+                clock.totals[st] += spent - child
+                clock.calls[st] += 1
+                if clock._stack:
+                    clock._stack[-1][2] += spent
+
+        timed.__wrapped__ = fn
+        return timed
+
+
+@contextlib.contextmanager
+def _instrumented(clock: _Clock):
+    undo = []
+    for stage, module_name, attr in TARGETS:
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError:
+            continue
+        owner, *rest = attr.split(".")
+        obj = getattr(module, owner, None)
+        if obj is None:
+            continue
+        if rest:
+            holder, name = obj, rest[0]
+            if name not in vars(holder):  # only where it is defined, not inherited
+                continue
+        else:
+            holder, name = module, owner
+        original = getattr(holder, name)
+        setattr(holder, name, clock.wrap(stage, original))
+        undo.append((holder, name, original))
+    try:
+        yield
+    finally:
+        for holder, name, original in reversed(undo):
+            setattr(holder, name, original)
+
+
+def import_seconds(repeats: int = 3) -> float:
+    """Best wall time of a fresh interpreter importing the CLI and torch."""
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-c", "import btfcompress.cli, btfcompress.codec, torch"], check=True
+        )
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def profile(input_path: str, *, repeats: int = 1, **encode_args) -> dict:
+    """One profiled encode per repeat; the fastest run's stage table."""
+    from btfcompress import codec
+    from btfcompress.io import open_stack
+
+    best = None
+    for _ in range(repeats):
+        clock = _Clock()
+        with tempfile.TemporaryDirectory() as tmp, _instrumented(clock):
+            t0 = time.perf_counter()
+            source = open_stack(input_path)
+            t1 = time.perf_counter()
+            report = codec.encode(source, Path(tmp) / "x.btfc", quiet=True, **encode_args)
+            total = time.perf_counter() - t0
+        clock.totals["open"] = t1 - t0
+        clock.totals["other"] = total - sum(v for k, v in clock.totals.items() if k != "other")
+        run = {"total_seconds": total, "encode_seconds": report["encode_seconds"]}
+        run["stages"] = {k: {"seconds": clock.totals[k], "calls": clock.calls[k]} for k in STAGES}
+        run["psnr_db"], run["bytes"] = report["psnr_db"], report["bytes"]
+        if best is None or total < best["total_seconds"]:
+            best = run
+    return best
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m eval.profile_encode", description=__doc__)
+    parser.add_argument("input", nargs="?", default=str(DEFAULT))
+    parser.add_argument("--basis", default="pca")
+    parser.add_argument("--coeffs", type=int, default=9)
+    parser.add_argument("--quant", default="u8")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = profile(
+        args.input, repeats=args.repeats, basis=args.basis, coeffs=args.coeffs, quant=args.quant
+    )
+    result.update(
+        {
+            "input": args.input,
+            "basis": args.basis,
+            "coeffs": args.coeffs,
+            "quant": args.quant,
+            "torch_threads": torch.get_num_threads(),
+            "import_seconds": import_seconds(),
+        }
+    )
+    if args.json:
+        print(json.dumps(result, allow_nan=False))
+        return 0
+    total = result["total_seconds"]
+    print(f"{'stage':<8} {'seconds':>8} {'share':>6} {'calls':>6}")
+    for k in STAGES:
+        s = result["stages"][k]
+        print(f"{k:<8} {s['seconds']:8.3f} {s['seconds'] / total:6.1%} {s['calls']:6d}")
+    print(f"{'total':<8} {total:8.3f}  (encode_seconds {result['encode_seconds']:.3f})")
+    print(f"import   {result['import_seconds']:8.3f}  (a fresh interpreter, not in total)")
+    print(f"psnr_db {result['psnr_db']:.4f}, bytes {result['bytes']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
