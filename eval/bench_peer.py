@@ -1,0 +1,122 @@
+"""Against the field's tool: relight-cli and ``btfcompress encode`` as whole processes.
+
+``python -m eval.bench peer [--input DIR] [--repeats 3]``
+
+relight-cli (https://github.com/cnr-isti-vclab/relight, the fitter behind
+RelightLab and OpenLIME) is not part of this project and is not built by it:
+build it yourself and point ``RELIGHT_CLI`` at the binary (or put
+``relight-cli`` on ``PATH``). Without it the benchmark prints
+``{"skipped": true, "reason": ...}``.
+
+In the same run, alternately (so load drift hits both alike), best of
+``--repeats``:
+
+* relight: ``relight-cli -b rbf -p 9 -q 75 -I srgb INPUT OUT/`` (9 RBF-PCA
+  planes, JPEG quality 75);
+* ours: ``python -m btfcompress encode INPUT -o X.btfc --basis pca --coeffs 9
+  --quant u8 --json`` (9 joint-RGB PCA latents per texel, 8 bits each).
+
+Reported: both wall times and ``speedup`` = relight wall / ours (the target
+is ``>= 0.5``: within 2x), our ``encode_seconds`` (inside the process), both
+outputs' bytes, and PSNR on every captured light on the stored 8-bit scale:
+ours from the encode report (every light is fitted, so this equals
+``btfcompress eval``), relight's from :mod:`eval.relight_format`, which renders
+its folder as the web viewer does (``relight-cli -e`` prints NaN at the
+commit this was written against).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT = REPO / ".." / "shared" / "data" / "realrti" / "item3"
+RELIGHT_ARGS = ["-b", "rbf", "-p", "9", "-q", "75", "-I", "srgb"]
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--input", default=str(DEFAULT), help="an RTI .lp folder")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--coeffs", type=int, default=9)
+
+
+def find_relight() -> tuple[str | None, str]:
+    """``(path, how)`` of relight-cli: ``$RELIGHT_CLI``, else ``PATH``; None when absent."""
+    env = os.environ.get("RELIGHT_CLI")
+    if env:
+        if Path(env).is_file() and os.access(env, os.X_OK):
+            return env, "RELIGHT_CLI"
+        return None, f"RELIGHT_CLI={env} is not an executable file"
+    found = shutil.which("relight-cli")
+    if found:
+        return found, "PATH"
+    return None, "relight-cli not found: set RELIGHT_CLI to the binary or put it on PATH"
+
+
+def _timed(cmd: list[str], **kwargs) -> tuple[float, subprocess.CompletedProcess]:
+    t = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, **kwargs)
+    return time.perf_counter() - t, done
+
+
+def run(args) -> dict:
+    from eval.relight_format import score
+
+    relight, how = find_relight()
+    if relight is None:
+        return {"skipped": True, "reason": how, "speedup": None}
+    from btfcompress.io import open_stack
+
+    images = [Path(n) for n in open_stack(args.input).metadata["images"]]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    ours_cmd = [sys.executable, "-m", "btfcompress", "encode", args.input]
+    model = ["--basis", "pca", "--coeffs", str(args.coeffs), "--quant", "u8", "--json", "--quiet"]
+    relight_times, ours_times, encode_seconds = [], [], []
+    with tempfile.TemporaryDirectory(prefix="btfc-peer-") as tmp:
+        tmp = Path(tmp)
+        for k in range(args.repeats):
+            out_dir = tmp / f"relight{k}"
+            seconds, done = _timed([relight, *RELIGHT_ARGS, args.input, str(out_dir)])
+            if done.returncode != 0 or not (out_dir / "info.json").is_file():
+                tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
+                return {"skipped": True, "reason": f"relight-cli failed: {tail}", "speedup": None}
+            relight_times.append(seconds)
+            out_file = tmp / f"ours{k}.btfc"
+            seconds, done = _timed([*ours_cmd, "-o", str(out_file), *model], env=env, cwd=REPO)
+            if done.returncode != 0:
+                raise RuntimeError(f"btfcompress encode failed: {done.stderr.strip()}")
+            ours_times.append(seconds)
+            report = json.loads(done.stdout)
+            encode_seconds.append(report["encode_seconds"])
+        relight_score = score(tmp / "relight0", images)
+    best_relight, best_ours = min(relight_times), min(ours_times)
+    return {
+        "speedup": best_relight / best_ours,
+        "target_speedup": 0.5,
+        "relight_seconds": best_relight,
+        "ours_seconds": best_ours,
+        "ours_encode_seconds": min(encode_seconds),
+        "encode_seconds_below_relight_wall": min(encode_seconds) < best_relight,
+        "relight_seconds_all": relight_times,
+        "ours_seconds_all": ours_times,
+        "relight_bytes": relight_score["bytes"],
+        "ours_bytes": report["bytes"],
+        "relight_psnr_db": relight_score["psnr_db"],
+        "ours_psnr_db": report["psnr_db"],
+        "num_lights": relight_score["num_lights"],
+        "psnr_scale": "stored 8-bit sRGB values / 255, every captured light",
+        "relight_cli": relight,
+        "relight_found_via": how,
+        "relight_args": RELIGHT_ARGS,
+        "ours_args": ["--basis", "pca", "--coeffs", str(args.coeffs), "--quant", "u8"],
+        "input": args.input,
+        "repeats": args.repeats,
+        "timing": "whole processes, wall clock, alternating, best of repeats",
+    }
