@@ -37,8 +37,9 @@ import math
 import numpy as np
 import torch
 
+from ..directions import UnitFrame
 from ..errors import BtfError
-from .base import Basis, check_dirs, register_basis
+from .base import Basis, check_order, register_basis
 from .legendre import legendre_table
 
 __all__ = ["LegendreFourier", "lf_labels", "lf_index"]
@@ -72,6 +73,12 @@ def azimuth_table(phi: torch.Tensor, order: int) -> torch.Tensor:
     return torch.cat([sin, const, torch.cos(angle)], dim=1)
 
 
+# Highest order with even terms: at order 17 the Gram-Schmidt remainder of the highest
+# even term falls to ~1e-12 of its norm (an odd polynomial of degree 35 approximates
+# it on [0, 1]), so whether it passes a threshold depends on the BLAS kernel.
+MAX_EVEN_ORDER = 16
+
+
 @register_basis
 class LegendreFourier(Basis):
     """Odd-Legendre x Fourier basis of eq. (14), optionally with a constant or even terms.
@@ -91,12 +98,16 @@ class LegendreFourier(Basis):
     name = "legendre-fourier"
 
     def __init__(self, order: int = 4, *, constant: bool = False, even: bool = False):
-        if not isinstance(order, int) or isinstance(order, bool) or order < 0:
-            raise BtfError(f"legendre-fourier: order must be an integer >= 0, got {order!r}")
+        check_order(order, self.name)
         if constant and even:
             raise BtfError(
                 "legendre-fourier: even=True already contains the constant; "
                 "pass only one of constant, even"
+            )
+        if even and order > MAX_EVEN_ORDER:
+            raise BtfError(
+                f"legendre-fourier: even terms are numerically dependent on the odd ones "
+                f"above order {MAX_EVEN_ORDER}; got order {order}"
             )
         self.order = order
         self.constant = bool(constant)
@@ -134,22 +145,9 @@ class LegendreFourier(Basis):
             "even": self.even,
         }
 
-    def evaluate(self, dirs: torch.Tensor) -> torch.Tensor:
-        """Values at ``dirs``.
-
-        Parameters
-        ----------
-        dirs : (N, 3) torch.Tensor
-            Directions (normalised here); the output has their dtype.
-
-        Returns
-        -------
-        values : (N, num_coeffs) torch.Tensor
-        """
-        dirs = check_dirs(dirs, self.name)
-        norm = torch.linalg.vector_norm(dirs, dim=-1)
-        x = torch.clamp(dirs[:, 2] / norm, -1.0, 1.0)
-        phi = torch.atan2(dirs[:, 1], dirs[:, 0])
+    def _evaluate(self, f: UnitFrame) -> torch.Tensor:
+        """Values ``(N, num_coeffs)`` on the frame ``f``."""
+        dirs, x, phi = f.dirs, f.cos, f.phi
         legendre = legendre_table(x, 2 * self.order + 1)
         az = azimuth_table(phi, self.order)
         scale = self._core_scale.to(dirs.dtype)
