@@ -38,21 +38,21 @@ DEFAULT = REPO / ".." / "shared" / "data" / "realrti" / "item3"
 #: (stage, module, attribute path) wrapped with a timer; missing ones are skipped,
 #: so the table survives refactors of the codec (add the new names here).
 TARGETS = [
-    ("read", "btfcompress.io.source", "StackSource.read_rows"),
     ("read", "btfcompress.io.stack", "ImageStackSource.read_rows"),
+    ("read", "btfcompress.io.stack", "ImageStackSource.read_stored_rows"),
     ("read", "btfcompress.io.native", "NativeSource.read_rows"),
-    ("colour", "btfcompress.codec", "transfer_forward"),
-    ("colour", "btfcompress.codec", "color_forward"),
-    ("learn", "btfcompress.lightmodel", "LightModel.learn"),
-    ("learn", "btfcompress.bases.pca", "PCAModel.learn"),
-    ("learn", "btfcompress.bases.neural", "NeuralModel.learn"),
-    ("project", "btfcompress.codec", "project"),
-    ("code", "btfcompress.codec", "PlaneQuantizer.quantize"),
-    ("code", "btfcompress.codec", "PlaneQuantizer.dequantize"),
+    ("colour", "btfcompress.codec.stages", "Transfer.forward"),
+    ("colour", "btfcompress.codec.stages", "Colour.forward"),
+    ("learn", "btfcompress.models.pca", "PCAModel.learn"),
+    ("learn", "btfcompress.models.neural", "NeuralModel.learn"),
+    ("project", "btfcompress.codec.encode", "project"),
+    ("code", "btfcompress.codec.stages", "Quantizer.forward"),
+    ("code", "btfcompress.codec.stages", "Quantizer.inverse"),
     ("code", "btfcompress.container", "ContainerWriter.add"),
     ("code", "btfcompress.container", "ContainerWriter.__exit__"),
-    ("psnr", "btfcompress.codec", "reconstruct_planes"),
-    ("psnr", "btfcompress.codec", "_stored_scale"),
+    ("psnr", "btfcompress.codec.encode", "reconstruct_planes"),
+    ("psnr", "btfcompress.codec.encode", "stored_scale"),
+    ("psnr", "btfcompress.codec.encode", "_stored_error"),
 ]
 STAGES = ["open", "read", "colour", "learn", "project", "code", "psnr", "other"]
 

@@ -61,13 +61,50 @@ class _Pipeline:
     rows: int
     tiles: list[list[int]] = field(default_factory=list)
 
+    @property
+    def reads_stored(self) -> bool:
+        """Whether blocks are read on the stored scale, which is then the fitting domain.
+
+        With the sRGB transfer the source's own samples are the fitting domain: read
+        them as stored (``byte / 255`` for 8-bit) instead of decoding to linear and
+        encoding back.
+        """
+        return self.transfer.name == "srgb"
+
     def forward(self, values: torch.Tensor) -> torch.Tensor:
-        return project(self.model, self.dirs, self.colour.forward(self.transfer.forward(values)))
+        """Planes of a block read by :meth:`blocks` (already in the fitting domain)."""
+        return project(self.model, self.dirs, self.colour.forward(values))
+
+    def blocks(self):
+        return self.source.iter_row_blocks(self.rows, stored=self.reads_stored)
 
     def inverse(self, planes: torch.Tensor) -> torch.Tensor:
         return reconstruct_planes(
             self.model, planes, self.dirs, self.colour.mode, self.transfer.name
         )
+
+    def stored_error(self, planes: torch.Tensor, y0: int, y1: int) -> tuple[float, int]:
+        """Squared error and count of decoded ``planes`` against rows ``[y0, y1)``, stored scale.
+
+        For the sRGB transfer the stored scale is the fitting domain, where
+        ``stored_scale(Transfer.inverse(x))`` is ``x`` clipped to [0, 1] (to 0 from
+        below for float sources): no sRGB curve is evaluated.
+        """
+        source = self.source
+        kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+        if self.reads_stored:
+            out = reconstruct_planes(self.model, planes, self.dirs, self.colour.mode, "linear")
+            out = out.clamp_(0.0, 1.0) if source.bit_depth in (8, 16) else out.clamp_(min=0.0)
+            ref = source.read_stored_rows(y0, y1)
+            if source.bit_depth in (8, 16):
+                ref = ref.clamp(0.0, 1.0)
+            diff = out.sub_(ref)
+        else:
+            out = self.inverse(planes)
+            ref = source.read_rows(y0, y1)
+            diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
+        release(source, y0, y1)
+        return float(diff.square_().sum(dtype=torch.float64)), diff.numel()
 
 
 def encode(
@@ -150,7 +187,9 @@ def encode(
     )
     model.check_fit(dirs)  # refuses ill-posed fits before any work
     if model.data_driven:
-        model.learn(dirs, sample_texels(source, learn_texels, colour, transfer))
+        texels = sample_texels(source, learn_texels, colour, transfer)
+        model.learn(dirs, texels)
+        del texels
     block = spatial_block if spatial else 1
     pipe = _Pipeline(source, dirs, transfer, colour, model, block, _rows(source, block, tile_rows))
     spill_dir = str(path.parent) if str(path.parent) else "."
@@ -192,9 +231,7 @@ def _project_pass(pipe, latents, spills, spatial_samples, spatial, quiet):
     gen = torch.Generator().manual_seed(0)
     total_patches = -(-source.height // pipe.block) * -(-source.width // pipe.block)
     num_tiles = -(-source.height // pipe.rows)
-    for y0, y1, values in progress(
-        source.iter_row_blocks(pipe.rows), desc="project", total=num_tiles, quiet=quiet
-    ):
+    for y0, y1, values in progress(pipe.blocks(), desc="project", total=num_tiles, quiet=quiet):
         planes = pipe.forward(values)
         del values
         release(source, y0, y1)
@@ -245,14 +282,10 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
             rec = quantizer.inverse(q)
             if pca is not None:
                 rec = pca.inverse(rec, planes=p, height=y1 - y0, width=source.width)
-            out = pipe.inverse(rec)
-            ref = source.read_rows(y0, y1)
-            release(source, y0, y1)
-            kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
-            diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
-            sse += float(diff.square_().sum(dtype=torch.float64))
-            count += diff.numel()
-            del out, ref, diff
+            tile_sse, tile_count = pipe.stored_error(rec, y0, y1)
+            sse += tile_sse
+            count += tile_count
+            del rec
         header = FileHeader(
             source=_source_info(source, pipe.dirs),
             color=pipe.colour.state(),

@@ -103,7 +103,8 @@ def sample_texels(
         num_rows = min(source.height, max(1, math.ceil(count / source.width) * 4))
         wanted = set(np.linspace(0, source.height - 1, num_rows).round().astype(int).tolist())
     parts = []
-    for y0, y1, block in source.iter_row_blocks(tile_rows(source, 1, None)):
+    stored = transfer.name == "srgb"  # the stored samples are the fitting domain
+    for y0, y1, block in source.iter_row_blocks(tile_rows(source, 1, None), stored=stored):
         release(source, y0, y1)
         keep = [y - y0 for y in range(y0, y1) if y in wanted]
         if keep:
@@ -113,7 +114,9 @@ def sample_texels(
     if texels.shape[0] > count:
         texels = texels[torch.randperm(texels.shape[0], generator=gen)[:count]]
     check_finite(texels, "input values")
-    texels = transfer.forward(texels.permute(0, 2, 1))
+    texels = texels.permute(0, 2, 1)
+    if not stored:
+        texels = transfer.forward(texels)
     return colour.forward(texels).permute(0, 2, 1).contiguous()
 
 

@@ -51,11 +51,28 @@ class StackSource:
         """Linear float32 values of image rows ``[y0, y1)``: ``(L, y1 - y0, W, C)``."""
         raise NotImplementedError
 
-    def iter_row_blocks(self, rows: int) -> Iterator[tuple[int, int, torch.Tensor]]:
-        """Yield ``(y0, y1, values)`` blocks of at most ``rows`` image rows."""
+    def read_stored_rows(self, y0: int, y1: int) -> torch.Tensor:
+        """Rows ``[y0, y1)`` on the stored scale: sRGB-encoded for sRGB sources, else linear.
+
+        Readers of encoded samples override this to skip the decode-encode round
+        trip (8-bit sRGB: ``byte / 255``).
+        """
+        from ..color import linear_to_srgb
+
+        values = self.read_rows(y0, y1)
+        return linear_to_srgb(values) if self.color_space == "srgb" else values
+
+    def iter_row_blocks(
+        self, rows: int, *, stored: bool = False
+    ) -> Iterator[tuple[int, int, torch.Tensor]]:
+        """Yield ``(y0, y1, values)`` blocks of at most ``rows`` image rows.
+
+        ``stored=True``: on the stored scale (:meth:`read_stored_rows`).
+        """
+        read = self.read_stored_rows if stored else self.read_rows
         for y0 in range(0, self.height, rows):
             y1 = min(self.height, y0 + rows)
-            yield y0, y1, self.read_rows(y0, y1)
+            yield y0, y1, read(y0, y1)
 
     def read(self) -> BTF:
         """The whole stack as a :class:`~btfcompress.btf.BTF`."""

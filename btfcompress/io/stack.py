@@ -112,20 +112,33 @@ class ImageStackSource(StackSource):
             self._decoded[index] = True
         return cache[index]
 
-    def _to_linear(self, stored: np.ndarray, index: int, y0: int, y1: int, out: np.ndarray) -> None:
-        """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``."""
+    def _to_linear(
+        self,
+        stored: np.ndarray,
+        index: int,
+        y0: int,
+        y1: int,
+        out: np.ndarray,
+        *,
+        keep_srgb: bool = False,
+    ) -> None:
+        """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``.
+
+        ``keep_srgb``: integer samples scaled to [0, 1] without sRGB decoding.
+        """
         rows = stored[y0:y1]
+        srgb = self.color_space == "srgb" and not keep_srgb
         if rows.dtype == np.uint8:
-            table = self._table if self.color_space == "srgb" else self._linear8
+            table = self._table if srgb else self._linear8
             np.take(table, rows, out=out, mode="clip")  # "raise" buffers `out`
         elif rows.dtype == np.uint16:
-            if self.color_space == "srgb":
+            if srgb:
                 np.take(self._table, rows, out=out, mode="clip")
             else:
                 np.multiply(rows, np.float32(1.0 / 65535.0), out=out)
         else:
             out[...] = rows
-            if self.color_space == "srgb":
+            if srgb:
                 out[...] = srgb_to_linear(torch.from_numpy(out)).numpy()
         if self.divisors is not None:
             out /= self.divisors[index]
@@ -153,16 +166,29 @@ class ImageStackSource(StackSource):
 
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         """Linear float32 values of image rows ``[y0, y1)``: ``(L, y1 - y0, W, C)``."""
+        return self._read(y0, y1, keep_srgb=False)
+
+    def read_stored_rows(self, y0: int, y1: int) -> torch.Tensor:
+        """Rows on the stored scale: integer samples / full scale, no sRGB decoding.
+
+        Float (EXR) samples are returned as stored; per-light divisors take the
+        general path (they divide linear values).
+        """
+        if self.color_space != "srgb" or self.divisors is not None:
+            return super().read_stored_rows(y0, y1)
+        return self._read(y0, y1, keep_srgb=True)
+
+    def _read(self, y0: int, y1: int, *, keep_srgb: bool) -> torch.Tensor:
         if not 0 <= y0 <= y1 <= self.height:
             raise BtfError(f"{self.path}: rows [{y0}, {y1}) outside [0, {self.height})")
         out = np.empty((self.num_lights, y1 - y0, self.width, self.channels), np.float32)
-        if self.color_space == "srgb":
+        if self.color_space == "srgb" and not keep_srgb:
             _ = self._table  # build once, before the threads start
-
         cache = self._cache()
 
         def work(i: int) -> None:
-            self._to_linear(self._stored_image(i, cache), i, y0, y1, out[i])
+            image = self._stored_image(i, cache)
+            self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb)
 
         self._run(work, desc="decoding images")
         return torch.from_numpy(out)
