@@ -122,11 +122,24 @@ class BasisModel(LightModel):
         return planes.view(self.num_latents, h, w)
 
     def decode_planes(self, flat: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """One float32 product ``design (N, K) @ planes (K, T C)`` into ``(N, T, C)``.
+
+        The planes are first interleaved by texel and channel (channels with fewer
+        than ``K = max(counts)`` terms padded with zeros), so the product writes the
+        output in its final layout: one copy of the planes instead of one of the
+        (larger) output.
+        """
         design = self.basis.evaluate(dirs.to(torch.float64)).to(torch.float32)
-        parts = [
-            torch.matmul(design[:, :k], flat[o : o + k]) for o, k in zip(self.offsets, self.counts)
-        ]
-        return torch.stack(parts, dim=-1)  # (N, T, C)
+        kmax, c, t = max(self.counts), len(self.counts), flat.shape[1]
+        flat = flat.to(torch.float32)
+        if all(k == kmax for k in self.counts):
+            inter = flat.view(c, kmax, t).permute(1, 2, 0).contiguous()
+        else:
+            inter = torch.zeros(kmax, t, c, dtype=torch.float32)
+            for ch, (o, k) in enumerate(zip(self.offsets, self.counts)):
+                inter[:k, :, ch] = flat[o : o + k]
+        out = torch.matmul(design[:, :kmax], inter.view(kmax, t * c))
+        return out.view(design.shape[0], t, c)
 
     def error_bound(self, dirs: torch.Tensor, latent_error: torch.Tensor) -> torch.Tensor:
         """``sum_k |A[l, k]| e_(c, k)`` per light and channel, ``A`` the design matrix."""

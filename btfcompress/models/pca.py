@@ -448,6 +448,79 @@ class PCAModel(LightModel):
         chosen = lat[label, :, torch.arange(t)]  # (T, B, k)
         return torch.cat([chosen.reshape(t, b * k), label[:, None].to(torch.float64)], dim=1)
 
+    def _full_match(self, dirs: torch.Tensor) -> bool:
+        """Whether ``dirs`` are exactly the learned lights (any order)."""
+        _, exact = self._match(dirs)
+        return bool(exact.all()) and dirs.shape[0] == self.light_dirs.shape[0]
+
+    def encode_planes(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """Latent planes ``(P, H, W)`` of ``values`` ``(L, H, W, C)`` at the learned lights.
+
+        One float32 product ``(C k, L) @ (L, H W C)`` on the block as it lies in
+        memory, then the channel diagonal summed (joint) or picked (per channel):
+        no transposed copy of the block. Clustered models and other lights take
+        the general path (float64, per texel).
+        """
+        dirs = check_dirs(dirs, "pca")
+        self._check_learned()
+        num_lights, h, w, c = values.shape
+        if self.clusters != 1 or c != self._channels or not self._full_match(dirs):
+            return super().encode_planes(dirs, values)
+        mean, comps = self.functions_at(dirs)  # float64, ordered as dirs
+        k, b, cb = self.k, self.blocks, self.block_channels
+        comps, mean = comps[:, 0], mean[:, 0]  # (B, k, Cb N), (B, Cb N)
+        bias = (comps * mean[:, None, :]).sum(-1)  # (B, k): the centring, folded in
+        per = comps.reshape(b, k, cb, num_lights)
+        stack = per[0].permute(1, 0, 2) if self.joint else per[:, :, 0]  # (C, k, L)
+        flat = values.reshape(num_lights, h * w * c).to(torch.float32)
+        out = torch.matmul(stack.reshape(c * k, num_lights).to(torch.float32), flat)
+        out = out.view(c, k, h * w, c)
+        if self.joint:
+            lat = out[0, :, :, 0].clone()
+            for ch in range(1, c):
+                lat += out[ch, :, :, ch]
+            lat -= bias[0].to(torch.float32)[:, None]
+        else:
+            lat = torch.empty(c * k, h * w, dtype=torch.float32)
+            for ch in range(c):
+                lat[ch * k : (ch + 1) * k] = out[ch, :, :, ch] - bias[ch].to(torch.float32)[:, None]
+        if not math.isfinite(float(lat.sum())):  # NaN / Inf propagate through the sum
+            check_finite(values, "input values")
+            raise BtfError("input values: the projection overflowed float32")
+        return lat.view(self.num_latents, h, w)
+
+    def decode_planes(self, flat: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """Values ``(N, T, C)`` float32 of latent planes ``(P, T)`` at ``dirs``.
+
+        One float32 product ``(N, (P + 1) C) @ ((P + 1) C, T C)``: the latents
+        spread over the channels (a Kronecker product with the identity, plus
+        one row of ones per channel for the mean), so the output is written in
+        its final layout. Clustered models take the general path.
+        """
+        if self.clusters != 1:
+            return super().decode_planes(flat, dirs)
+        dirs = check_dirs(dirs, "pca")
+        mean, comps = self.functions_at(dirs, dtype=torch.float32)
+        n, c, k, b, cb = dirs.shape[0], self._channels, self.k, self.blocks, self.block_channels
+        t, p = flat.shape[1], self.num_latents
+        weights = torch.zeros(n, p + 1, c, dtype=torch.float32)  # [n, latent (+ mean), channel]
+        per = comps[:, 0].reshape(b, k, cb, n)
+        means = mean[:, 0].reshape(b, cb, n)
+        if self.joint:
+            weights[:, :k, :] = per[0].permute(2, 0, 1)
+            weights[:, p, :] = means[0].T
+        else:
+            for ch in range(c):
+                weights[:, ch * k : (ch + 1) * k, ch] = per[ch, :, 0].T
+                weights[:, p, ch] = means[ch, 0]
+        spread = torch.zeros(p + 1, c, t, c, dtype=torch.float32)  # [latent, channel, t, c]
+        lat = flat.to(torch.float32)
+        for ch in range(c):
+            spread[:p, ch, :, ch] = lat
+            spread[p, ch, :, ch] = 1.0
+        out = torch.matmul(weights.view(n, (p + 1) * c), spread.view((p + 1) * c, t * c))
+        return out.view(n, t, c)
+
     def decode(
         self, latents: torch.Tensor, dirs: torch.Tensor, *, dtype: torch.dtype = torch.float32
     ) -> torch.Tensor:
