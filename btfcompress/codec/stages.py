@@ -256,9 +256,13 @@ class RangeMeter:
         self.high = torch.full((planes,), -math.inf, dtype=torch.float64)
 
     def update(self, planes: torch.Tensor) -> None:
+        """Fold in a tile; NaN or Inf planes (amin / amax propagate them) are refused."""
         flat = planes.reshape(planes.shape[0], -1)
-        self.low = torch.minimum(self.low, flat.amin(1).to(torch.float64))
-        self.high = torch.maximum(self.high, flat.amax(1).to(torch.float64))
+        low, high = flat.amin(1).to(torch.float64), flat.amax(1).to(torch.float64)
+        if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise BtfError("input values: the projection is not finite (overflowed float32)")
+        self.low = torch.minimum(self.low, low)
+        self.high = torch.maximum(self.high, high)
 
 
 def check_quant(mode: str) -> str:
@@ -316,12 +320,12 @@ class Quantizer:
 
     def inverse(self, stored: np.ndarray) -> torch.Tensor:
         """Stored planes -> float32 planes."""
-        x = torch.from_numpy(np.asarray(stored).astype(np.float32))
-        if self.mode in _LEVELS:
-            x64 = x.to(torch.float64)
-            x = x64 * self._shape(self.scale, x.ndim) + self._shape(self.offset, x.ndim)
-            x = x.to(torch.float32)
-        return x
+        stored = np.asarray(stored)
+        if self.mode in _LEVELS:  # exact in float64, rounded once to float32
+            x64 = torch.from_numpy(stored).to(torch.float64)
+            x64.mul_(self._shape(self.scale, x64.ndim)).add_(self._shape(self.offset, x64.ndim))
+            return x64.to(torch.float32)
+        return torch.from_numpy(stored.astype(np.float32))
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
         """Bound ``(Q,)`` float64 on ``|inverse(forward(x)) - x|`` per plane.

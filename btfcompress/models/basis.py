@@ -106,17 +106,22 @@ class BasisModel(LightModel):
         if flat.dtype != torch.float32:
             flat = flat.to(torch.float32)
         planes = torch.empty(self.num_latents, h * w, dtype=torch.float32)
+        total = 0.0
         for count in sorted(set(self.counts)):
             matrix = self.operator(dirs, count).matrix.to(torch.float32)
-            out = torch.matmul(matrix, flat).view(count, h * w, c)
+            # one more row, the operator's column sums: its output sums all planes (up to
+            # rounding) and is NaN / Inf when an input is: a pass over 1/count of the
+            # output instead of all of it (the encoder's range meter catches the rest)
+            check = torch.cat([matrix, matrix.sum(0, keepdim=True)])
+            out = torch.matmul(check, flat).view(count + 1, h * w, c)
+            total += float(out[count].sum())
             if all(k == count for k in self.counts):  # one reordering copy, not C
-                planes.view(c, count, h * w).copy_(out.permute(2, 0, 1))
+                planes.view(c, count, h * w).copy_(out[:count].permute(2, 0, 1))
                 break
             for ch, k in enumerate(self.counts):
                 if k == count:
-                    planes[self.offsets[ch] : self.offsets[ch] + k] = out[:, :, ch]
-        # NaN and Inf propagate through a sum: one cheap pass instead of isfinite()
-        if not math.isfinite(float(planes.sum())):
+                    planes[self.offsets[ch] : self.offsets[ch] + k] = out[:count, :, ch]
+        if not math.isfinite(total):
             check_finite(values, "input values")
             raise BtfError("input values: the projection overflowed float32")
         return planes.view(self.num_latents, h, w)
