@@ -13,7 +13,6 @@ Channels are the **last** dimension everywhere in this module.
 
 from __future__ import annotations
 
-import kornia.color
 import torch
 
 from .errors import BtfError
@@ -60,6 +59,8 @@ def to_decorrelated(rgb: torch.Tensor, mode: str) -> torch.Tensor:
     if mode == "rgb":
         return rgb
     if mode == "ycbcr":
+        import kornia.color  # imported on use: it adds seconds to every command's start
+
         return _kornia_channels_last(kornia.color.rgb_to_ycbcr, rgb)
     if mode == "ycocg":
         r, g, b = rgb.unbind(-1)
@@ -77,6 +78,8 @@ def from_decorrelated(values: torch.Tensor, mode: str) -> torch.Tensor:
     if mode == "rgb":
         return values
     if mode == "ycbcr":
+        import kornia.color
+
         return _kornia_channels_last(kornia.color.ycbcr_to_rgb, values)
     if mode == "ycocg":
         y, co, cg = values.unbind(-1)
