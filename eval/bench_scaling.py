@@ -42,6 +42,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--full", action="store_true", help="1e4..1e7 texels, 12..1000 lights")
     parser.add_argument("--plot", default=None, help="write the figure (PNG) here")
     parser.add_argument("--repeats", type=int, default=2, help="best of N per point")
+    parser.add_argument("--note", default="", help="a second title line for the figure")
 
 
 def _sweeps(full: bool) -> dict[str, list[dict]]:
@@ -141,7 +142,7 @@ def slope(x, y) -> float:
     return float(np.polyfit(lx, ly, 1)[0])
 
 
-def plot(results: dict, path: str) -> None:
+def plot(results: dict, path: str, *, note: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,7 +195,8 @@ def plot(results: dict, path: str) -> None:
             )
     axes[0, 0].set_ylabel("seconds (best of repeats)")
     axes[1, 0].set_ylabel("peak memory above start (MB)")
-    fig.suptitle("btfcompress encode / decode cost (legendre-fourier, u8; 2 CPUs)", fontsize=10)
+    title = "btfcompress encode / decode cost (legendre-fourier, u8; 2 CPUs)"
+    fig.suptitle(title + (f"\n{note}" if note else ""), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -212,7 +214,7 @@ def run(args) -> dict:
             },
         }
     if args.plot:
-        plot(results, args.plot)
+        plot(results, args.plot, note=args.note)
     texel_exp = results["texels"]["exponents"]["encode_seconds"]
     return {
         "speedup": 1.0 / texel_exp,
