@@ -321,11 +321,24 @@ class Quantizer:
     def inverse(self, stored: np.ndarray) -> torch.Tensor:
         """Stored planes -> float32 planes."""
         stored = np.asarray(stored)
+        if self.mode == "u8" and stored.ndim >= 1 and stored.shape[0] == self.scale.shape[0]:
+            # a table per plane of the 256 values, made by the same float64 formula
+            # as below: the same float32 results, in one pass over the planes
+            table = self._table().numpy()
+            out = np.empty(stored.shape, np.float32)
+            for p in range(stored.shape[0]):
+                np.take(table[p], stored[p], out=out[p])
+            return torch.from_numpy(out)
         if self.mode in _LEVELS:  # exact in float64, rounded once to float32
             x64 = torch.from_numpy(stored).to(torch.float64)
             x64.mul_(self._shape(self.scale, x64.ndim)).add_(self._shape(self.offset, x64.ndim))
             return x64.to(torch.float32)
         return torch.from_numpy(stored.astype(np.float32))
+
+    def _table(self) -> torch.Tensor:
+        """``(Q, 256)`` float32: ``q * scale + offset`` in float64 for every u8 code."""
+        codes = torch.arange(256, dtype=torch.float64)[None, :]
+        return (codes * self.scale[:, None] + self.offset[:, None]).to(torch.float32)
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
         """Bound ``(Q,)`` float64 on ``|inverse(forward(x)) - x|`` per plane.
