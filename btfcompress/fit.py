@@ -159,7 +159,7 @@ def check_finite(values: torch.Tensor, name: str) -> None:
     """Raise a :class:`BtfError` naming how many values are NaN/Inf, and the first one."""
     if values.is_floating_point():
         # NaN and Inf propagate through a sum: one pass, no mask, in the usual case
-        if math.isfinite(float(values.detach().sum(dtype=torch.float64))):
+        if math.isfinite(float(values.detach().sum())):  # an overflow only costs the mask
             return
         bad = ~torch.isfinite(values)
         if bad.any():
