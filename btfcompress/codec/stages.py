@@ -269,9 +269,13 @@ class RangeMeter:
         self.high = torch.full((planes,), -math.inf, dtype=torch.float64)
 
     def update(self, planes: torch.Tensor) -> None:
+        """Fold in a tile; NaN or Inf planes (amin / amax propagate them) are refused."""
         flat = planes.reshape(planes.shape[0], -1)
-        self.low = torch.minimum(self.low, flat.amin(1).to(torch.float64))
-        self.high = torch.maximum(self.high, flat.amax(1).to(torch.float64))
+        low, high = flat.amin(1).to(torch.float64), flat.amax(1).to(torch.float64)
+        if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise BtfError("input values: the projection is not finite (overflowed float32)")
+        self.low = torch.minimum(self.low, low)
+        self.high = torch.maximum(self.high, high)
 
 
 def check_quant(mode: str) -> str:

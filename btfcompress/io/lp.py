@@ -94,7 +94,7 @@ def resolve_count(lights, refs: list[ImageRef], source: str, notes: list[str]) -
 
 
 def open_lp(
-    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 1
+    path: str | Path, *, assume_linear: bool = False, below_horizon: str = "clamp", workers: int = 0
 ) -> ImageStackSource:
     """Open an RTI ``.lp`` stack lazily."""
     path = Path(path)

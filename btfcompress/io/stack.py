@@ -11,17 +11,20 @@ linear (``assume_linear=True`` or the format says so); 16-bit are divided by
 65535; EXR float/half are as stored. Optional per-light, per-channel divisors
 (DiLiGenT's light intensities) are applied last.
 
-Memory: :meth:`ImageStackSource.read_rows` decodes each whole image (JPEG and
-PNG cannot be decoded by rows) but keeps only the requested rows; nothing is
-cached. Images are decoded one after the other by default; ``workers=N``
-decodes with a pool of N threads (Pillow and numpy release the GIL). On the
-shared 2-core machine under load, 1 worker measured faster than 2 (see
-``python -m eval.bench load``), hence the default.
+Memory: JPEG and PNG cannot be decoded by rows, so the first
+:meth:`ImageStackSource.read_rows` decodes every whole image once and keeps its
+stored samples (``uint8`` / ``uint16``, a quarter or half of the float32 values)
+when the stack fits in ``cache_bytes`` (default :data:`CACHE_BYTES`); later
+reads (an encode reads the stack three times, a row block at a time) convert
+rows from that cache. A larger stack is decoded again for every row block and
+only the requested rows are kept. Images are decoded on a pool of
+``workers`` threads (default ``0``: the process's thread budget,
+:func:`btfcompress.threads.get_threads`); the decoders and numpy release the GIL.
 """
 
 from __future__ import annotations
 
-import os
+import math
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -34,15 +37,19 @@ import numpy as np
 from ..errors import BtfError, CaptureWarning
 from ..horizon import normalize_light_array
 from ..progress import progress
+from ..threads import get_threads
+from .images import EXR_SUFFIXES, ImageInfo, ImageRef, decode, probe
 
 if TYPE_CHECKING:  # torch is imported where pixel values are produced
     import torch
-from .images import ImageInfo, ImageRef, decode, probe
 from .source import StackSource
 
 __all__ = ["ImageStackSource", "mask_from_image", "open_image_stack", "resolve_color_space"]
 
 _FULL_SCALE = {8: 255.0, 16: 65535.0}
+
+#: Stacks whose stored samples fit in this many bytes are decoded once (see above).
+CACHE_BYTES = 512 * 2**20
 
 
 def _srgb_table(levels: int) -> np.ndarray:
@@ -79,7 +86,8 @@ class ImageStackSource(StackSource):
 
     images: list[ImageRef] = field(default_factory=list)
     divisors: np.ndarray | None = None  # (L, C) float32, applied after normalisation
-    workers: int = 1  # decoding threads; 0: one per CPU
+    workers: int = 0  # decoding threads; 0: the thread budget (btfcompress.threads)
+    cache_bytes: int | None = None  # stored-sample cache budget; None: CACHE_BYTES
 
     def files_bytes(self) -> int | None:
         """Bytes on disk of the image files (a zip holding them counted once)."""
@@ -87,22 +95,62 @@ class ImageStackSource(StackSource):
         return sum(p.stat().st_size for p in paths if p.is_file()) if paths else None
 
     def _pool_size(self) -> int:
-        return self.workers if self.workers > 0 else max(1, os.cpu_count() or 1)
+        return self.workers if self.workers > 0 else get_threads()
 
-    def _to_linear(self, stored: np.ndarray, index: int, y0: int, y1: int, out: np.ndarray) -> None:
-        """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``."""
+    def _cache(self) -> np.ndarray | None:
+        """``(L, H, W, C)`` stored samples (filled as images are decoded), or None."""
+        if not hasattr(self, "_stored"):
+            budget = CACHE_BYTES if self.cache_bytes is None else self.cache_bytes
+            exr = any(ref.suffix in EXR_SUFFIXES for ref in self.images)
+            dtype = None if exr else {8: np.uint8, 16: np.uint16}.get(self.bit_depth)
+            shape = (self.num_lights, self.height, self.width, self.channels)
+            fits = dtype is not None and math.prod(shape) * np.dtype(dtype).itemsize <= budget
+            self._stored = np.empty(shape, dtype) if fits else None
+            self._decoded = np.zeros(self.num_lights, bool)
+        return self._stored
+
+    def _stored_image(self, index: int, cache: np.ndarray | None) -> np.ndarray:
+        """Image ``index``'s stored samples, decoded at most once when cached."""
+        if cache is None:
+            return self._decode_checked(index)
+        if not self._decoded[index]:
+            arr = self._decode_checked(index)
+            if arr.dtype != cache.dtype:  # a mixed-depth stack: no cache for it
+                raise BtfError(
+                    f"{self.images[index].name}: {arr.dtype} samples, expected "
+                    f"{cache.dtype} like the first image (mixed bit depths)"
+                )
+            cache[index] = arr
+            self._decoded[index] = True
+        return cache[index]
+
+    def _to_linear(
+        self,
+        stored: np.ndarray,
+        index: int,
+        y0: int,
+        y1: int,
+        out: np.ndarray,
+        *,
+        keep_srgb: bool = False,
+    ) -> None:
+        """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``.
+
+        ``keep_srgb``: integer samples scaled to [0, 1] without sRGB decoding.
+        """
         rows = stored[y0:y1]
+        srgb = self.color_space == "srgb" and not keep_srgb
         if rows.dtype == np.uint8:
-            table = self._table if self.color_space == "srgb" else self._linear8
+            table = self._table if srgb else self._linear8
             np.take(table, rows, out=out, mode="clip")  # "raise" buffers `out`
         elif rows.dtype == np.uint16:
-            if self.color_space == "srgb":
+            if srgb:
                 np.take(self._table, rows, out=out, mode="clip")
             else:
                 np.multiply(rows, np.float32(1.0 / 65535.0), out=out)
         else:
             out[...] = rows
-            if self.color_space == "srgb":
+            if srgb:
                 import torch
 
                 from ..color import srgb_to_linear
@@ -134,14 +182,29 @@ class ImageStackSource(StackSource):
 
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         """Linear float32 values of image rows ``[y0, y1)``: ``(L, y1 - y0, W, C)``."""
+        return self._read(y0, y1, keep_srgb=False)
+
+    def read_stored_rows(self, y0: int, y1: int) -> torch.Tensor:
+        """Rows on the stored scale: integer samples / full scale, no sRGB decoding.
+
+        Float (EXR) samples are returned as stored; per-light divisors take the
+        general path (they divide linear values).
+        """
+        if self.color_space != "srgb" or self.divisors is not None:
+            return super().read_stored_rows(y0, y1)
+        return self._read(y0, y1, keep_srgb=True)
+
+    def _read(self, y0: int, y1: int, *, keep_srgb: bool) -> torch.Tensor:
         if not 0 <= y0 <= y1 <= self.height:
             raise BtfError(f"{self.path}: rows [{y0}, {y1}) outside [0, {self.height})")
         out = np.empty((self.num_lights, y1 - y0, self.width, self.channels), np.float32)
-        if self.color_space == "srgb":
+        if self.color_space == "srgb" and not keep_srgb:
             _ = self._table  # build once, before the threads start
+        cache = self._cache()
 
         def work(i: int) -> None:
-            self._to_linear(self._decode_checked(i), i, y0, y1, out[i])
+            image = self._stored_image(i, cache)
+            self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb)
 
         self._run(work, desc="decoding images")
         import torch
@@ -163,9 +226,10 @@ class ImageStackSource(StackSource):
         """Decode every image; raise on the first problem. Returns the largest stored
         sample on the stored full scale (255 -> 1.0 for 8-bit)."""
         peaks = np.zeros(self.num_lights)
+        cache = self._cache()
 
         def work(i: int) -> None:
-            arr = self._decode_checked(i)
+            arr = self._stored_image(i, cache)
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                 raise BtfError(f"{self.images[i].name}: non-finite samples")
             peaks[i] = (
@@ -219,7 +283,7 @@ def open_image_stack(
     metadata: dict | None = None,
     below_horizon: str = "clamp",
     list_lines: Sequence[str] | None = None,
-    workers: int = 1,
+    workers: int = 0,
     notes: Sequence[str] = (),
 ) -> ImageStackSource:
     """Validate an image list and its lights and return the lazy source.
