@@ -16,15 +16,20 @@ Specification (every key optional except ``datasets`` and ``configs``)::
                  {"basis": "pca", "coeffs": [4, 8], "quant": ["u8", "f16"],
                   "color": ["rgb", "ycbcr"]}],
      "quant": ["u8"], "color": ["rgb"], "ridge": 0.0,
-     "holdout": {"every": 5, "offset": 2},
+     "holdout": {"scheme": "stratified", "folds": 5},
      "repeats": 3, "encode_repeats": 1, "ssim_max_lights": 12}
 
 * ``crop``: a centred window of at most ``crop x crop`` texels (full
   resolution: per-texel light functions are unchanged); ``downscale``: an
   integer box filter in linear space (smoother texels: easier to fit).
-* ``holdout``: ``null`` fits every light (no held-out fields); otherwise the
-  fitted subset (``index % every != offset``) is encoded and the file is
-  decoded at the held-out directions too.
+* ``holdout``: ``null`` fits every light (no held-out fields); otherwise a
+  :mod:`btfcompress.lightfolds` specification. The default,
+  ``{"scheme": "stratified", "folds": 5}``, encodes every fold's fitted
+  lights and decodes at its held-out ones, so every light is held out once;
+  the row's fitted and held-out figures pool the folds, and
+  ``heldout_psnr_mean_db`` / ``heldout_psnr_worst_db`` give the mean and
+  worst fold. ``{"every": 5, "offset": 2}`` is the old single split
+  (``index % 5 == 2``), kept to compare with published numbers.
 * ``ssim_max_lights``: SSIM (:func:`btfcompress.metrics.ssim`) is averaged over
   at most this many evenly spaced lights of each set (``null``: all); PSNR
   and RMSE always use every light.
@@ -65,6 +70,7 @@ import torch
 
 from btfcompress.btf import BTF
 from btfcompress.errors import BtfError, IllConditionedWarning
+from btfcompress.lightfolds import DEFAULT_HOLDOUT, normalize_spec, split_btf, summarize
 from btfcompress.progress import progress
 
 __all__ = [
@@ -74,6 +80,7 @@ __all__ = [
     "dataset_identity",
     "default_sweep",
     "encode_file",
+    "evaluate_folds",
     "expand_configs",
     "load_dataset",
     "open_file",
@@ -122,6 +129,10 @@ ROW_FIELDS: dict[str, tuple[type, ...]] = {
     "heldout_ssim": _OPT_NUM,
     "heldout_rmse": _OPT_NUM,
     "all_psnr_db": _OPT_NUM,
+    "heldout_folds": (int,),
+    "heldout_psnr_mean_db": _OPT_NUM,
+    "heldout_psnr_worst_db": _OPT_NUM,
+    "heldout_beats_fitted": (bool, type(None)),
     "encode_psnr_db": _OPT_NUM,
     "encode_seconds": _NUM,
     "encode_seconds_spread": _NUM,
@@ -456,7 +467,7 @@ def default_sweep(
         "configs": configs,
         "quant": ["u8"],
         "color": ["rgb"],
-        "holdout": {"every": 5, "offset": 2},
+        "holdout": {"scheme": "stratified", "folds": 5},
         "repeats": 3,
         "encode_repeats": 1,
         "ssim_max_lights": 12,
@@ -488,7 +499,7 @@ def quick_sweep(*, datasets: list[dict[str, Any]] | None = None) -> dict[str, An
         ],
         "quant": ["u8"],
         "color": ["rgb"],
-        "holdout": {"every": 5, "offset": 2},
+        "holdout": {"scheme": "stratified", "folds": 5},
         "repeats": 3,
         "encode_repeats": 2,
         "ssim_max_lights": 8,
@@ -688,6 +699,91 @@ def evaluate_config(
     }
 
 
+def evaluate_folds(
+    pairs: list[tuple[BTF, BTF | None]],
+    cfg: dict[str, Any],
+    workdir: Path,
+    *,
+    dataset: str,
+    repeats: int = 3,
+    encode_repeats: int = 1,
+    ssim_max_lights: int | None = 12,
+    keep: str | Path | None = None,
+) -> dict[str, Any]:
+    """One result row over every fold: :func:`evaluate_config` per fold, pooled.
+
+    Sizes, timings, notes and the design diagnostics are fold 0's (timed with
+    ``repeats``; the other folds decode once). ``psnr_db``/``rmse`` and the
+    ``heldout_*`` figures pool the folds' squared errors; SSIM is their mean.
+    """
+    rows = [
+        evaluate_config(
+            fitted,
+            held,
+            cfg,
+            workdir,
+            dataset=dataset,
+            repeats=repeats if i == 0 else 1,
+            encode_repeats=encode_repeats if i == 0 else 1,
+            ssim_max_lights=ssim_max_lights,
+            keep=keep if i == 0 else None,
+        )
+        for i, (fitted, held) in enumerate(pairs)
+    ]
+    row = dict(rows[0])
+    if pairs[0][1] is None:
+        row.update(
+            heldout_folds=0,
+            heldout_psnr_mean_db=None,
+            heldout_psnr_worst_db=None,
+            heldout_beats_fitted=None,
+        )
+        return row
+    s = summarize(
+        [r["rmse"] ** 2 for r in rows],
+        [r["heldout_rmse"] ** 2 for r in rows],
+        [r["heldout_lights"] for r in rows],
+        fitted_counts=[r["fitted_lights"] for r in rows],
+    )
+    fit_mse = sum(r["rmse"] ** 2 * r["fitted_lights"] for r in rows) / sum(
+        r["fitted_lights"] for r in rows
+    )
+    held_mse = sum(r["heldout_rmse"] ** 2 * r["heldout_lights"] for r in rows) / sum(
+        r["heldout_lights"] for r in rows
+    )
+
+    def mean_of(key):
+        vals = [r[key] for r in rows if r[key] is not None]
+        return sum(vals) / len(vals) if vals else None
+
+    beats = bool(
+        s["heldout_psnr_db"] is not None
+        and s["fitted_psnr_db"] is not None
+        and s["heldout_psnr_db"] > s["fitted_psnr_db"]
+    )
+    notes = list(row["notes"])
+    if beats:
+        notes.append(
+            f"held-out beats fitted: {s['heldout_psnr_db']:.2f} dB held-out against "
+            f"{s['fitted_psnr_db']:.2f} dB fitted (pooled over {len(rows)} folds)"
+        )
+    row.update(
+        psnr_db=s["fitted_psnr_db"],
+        rmse=math.sqrt(fit_mse),
+        ssim=mean_of("ssim"),
+        heldout_psnr_db=s["heldout_psnr_db"],
+        heldout_rmse=math.sqrt(held_mse),
+        heldout_ssim=mean_of("heldout_ssim"),
+        heldout_lights=sum(r["heldout_lights"] for r in rows),
+        heldout_folds=len(rows),
+        heldout_psnr_mean_db=s["heldout_psnr_mean_db"],
+        heldout_psnr_worst_db=s["heldout_psnr_worst_db"],
+        heldout_beats_fitted=beats,
+        notes=notes,
+    )
+    return row
+
+
 # --------------------------------------------------------------------------- metadata
 
 
@@ -757,7 +853,7 @@ def run_sweep(
     start = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     configs = expand_configs(spec)
-    holdout = spec.get("holdout", {"every": 5, "offset": 2})
+    holdout = normalize_spec(spec.get("holdout", DEFAULT_HOLDOUT))
     repeats = int(spec.get("repeats", 3))
     encode_repeats = int(spec.get("encode_repeats", 1))
     ssim_max = spec.get("ssim_max_lights", 12)
@@ -779,12 +875,7 @@ def run_sweep(
                 )
                 continue
             load_s = time.perf_counter() - t0
-            if holdout:
-                fitted, held = btf.split_lights(
-                    every=int(holdout["every"]), offset=int(holdout["offset"])
-                )
-            else:
-                fitted, held = btf, None
+            pairs = split_btf(btf, holdout) if holdout else [(btf, None)]
             t_ds = time.perf_counter()
             for i, cfg in enumerate(progress(configs, desc=dspec.name, quiet=quiet)):
                 label = config_label(
@@ -810,9 +901,8 @@ def run_sweep(
                 if keep_dir is not None:
                     keep = Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc"
                 try:
-                    row = evaluate_config(
-                        fitted,
-                        held,
+                    row = evaluate_folds(
+                        pairs,
                         cfg,
                         tmp,
                         dataset=dspec.name,
@@ -890,7 +980,7 @@ def validate_results(doc: dict[str, Any]) -> None:
             raise BtfError(f"results row {i}: missing {sorted(missing)}")
         for key, types in ROW_FIELDS.items():
             value = row[key]
-            if isinstance(value, bool) or not isinstance(value, types):
+            if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
                 raise BtfError(
                     f"results row {i}: {key} = {value!r}, expected "
                     f"{' or '.join(t.__name__ for t in types)}"

@@ -35,6 +35,8 @@ import torch
 
 from btfcompress.atomic import atomic_dir
 from btfcompress.errors import BtfError
+from btfcompress.lightfolds import describe as describe_holdout
+from btfcompress.lightfolds import split_btf
 
 from . import harness
 
@@ -363,7 +365,7 @@ def dataset_images(
         if best is None:
             continue
         if holdout:
-            fitted, shown = btf.split_lights(every=holdout["every"], offset=holdout["offset"])
+            fitted, shown = split_btf(btf, holdout)[0]  # fold 0
             which = "held-out"
         else:
             fitted, shown = btf, btf
@@ -421,8 +423,7 @@ def build_document(
         [
             "Each dataset is a fixed-view light stack. "
             + (
-                f"Every {holdout['every']}th light (index % {holdout['every']} == "
-                f"{holdout['offset']}) is held out: the codec encodes only the other (fitted) "
+                f"{describe_holdout(holdout)}: the codec encodes only the other (fitted) "
                 "lights and the file is then decoded at the held-out directions. Held-out PSNR "
                 "is what a user relighting at a new direction gets; fitted PSNR is what the "
                 "file reproduces of what it saw."

@@ -73,7 +73,8 @@ def test_every_field_and_type(heldout_doc):
     assert len(doc["results"]) == 4
     for row in doc["results"]:
         for key, types in harness.ROW_FIELDS.items():
-            assert isinstance(row[key], types) and not isinstance(row[key], bool), key
+            assert isinstance(row[key], types), key
+            assert not isinstance(row[key], bool) or bool in types, key
         assert (row["fitted_lights"], row["heldout_lights"]) == (32, 8)
         assert row["raw_bytes"] == 32 * 12 * 10 * 1 * 4  # float32 source, fitted subset
         assert row["ratio"] == pytest.approx(row["raw_bytes"] / row["bytes"], rel=1e-12)
