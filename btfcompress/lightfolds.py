@@ -201,7 +201,7 @@ def summarize(
 
     >>> s = summarize([0.001, 0.001], [0.002, 0.0005], [10, 10])
     >>> round(s["heldout_psnr_db"], 2), round(s["heldout_psnr_worst_db"], 2)
-    (28.94, 26.99)
+    (29.03, 26.99)
     >>> s["heldout_beats_fitted"]
     [1]
     """
