@@ -18,7 +18,7 @@ import warnings
 from ..errors import BtfError
 
 #: Command modules, in help order.
-COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "evaluate"]
+COMMANDS = ["simulate", "spectrum", "info", "encode", "decode", "relight", "evaluate"]
 
 
 def build_parser() -> argparse.ArgumentParser:

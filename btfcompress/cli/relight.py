@@ -1,0 +1,106 @@
+"""``btfcompress relight FILE.btfc (--light X,Y,Z | --envmap MAP.exr | --scene S.json) -o OUT``."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..errors import BtfError
+from . import common_options
+
+OUTPUT_SUFFIXES = (".png", ".exr")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "relight",
+        help="render a .btfc file under new lighting (lights, environment map, scene)",
+        description="One image of the compressed texture under directional lights, a lat-long "
+        "EXR environment map or a scene file. Linear-domain files use precomputed lighting "
+        "coefficients (one dot product per texel); sRGB-domain files sum decoded images. "
+        "PNG output is 16-bit on the capture's stored scale (sRGB for 8-bit captures), "
+        "clipped to [0, 1]; EXR output is linear float32.",
+    )
+    p.add_argument("file", metavar="FILE.btfc")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.(png|exr)")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument(
+        "--light", action="append", metavar="X,Y,Z", help="a directional light (repeatable)"
+    )
+    what.add_argument("--envmap", metavar="MAP.exr", help="a lat-long OpenEXR environment map")
+    what.add_argument("--scene", metavar="SCENE.json", help="a btfcompress scene file")
+    p.add_argument("--rotate", type=float, default=0.0, metavar="DEG", help="turn the envmap")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply the lighting")
+    p.add_argument(
+        "--method",
+        default="auto",
+        choices=["auto", "coefficients", "direct"],
+        help="auto: lighting coefficients for linear-domain files, else direct sums",
+    )
+    common_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> dict:
+    from ..codec import open_compressed
+    from ..relight import relight, resolve_method
+    from ..scene import directional_lighting, envmap_lighting, load_scene, read_envmap
+    from .decode import _ints
+
+    out = Path(args.output)
+    if out.suffix.lower() not in OUTPUT_SUFFIXES:
+        raise BtfError(f"{out}: expected an output ending in .png or .exr")
+    if out.exists() and out.resolve() == Path(args.file).resolve():
+        raise BtfError(f"{out}: is the input file; choose another output")
+    if args.rotate != 0.0 and not args.envmap:
+        raise BtfError("--rotate: only with --envmap (a scene file has its own rotate_deg)")
+    stack = open_compressed(args.file)
+    if args.light:
+        dirs = [_ints(text, 3, "--light") for text in args.light]
+        lighting = directional_lighting(dirs, name="--light")
+    elif args.envmap:
+        lighting = envmap_lighting(read_envmap(args.envmap), rotate_deg=args.rotate)
+    else:
+        lighting = load_scene(args.scene).lighting()
+    if args.scale != 1.0:
+        if not args.scale >= 0:
+            raise BtfError(f"--scale: expected a number >= 0, got {args.scale}")
+        base, s = lighting, float(args.scale)
+        lighting = type(base)(base.name, lambda n: ((d, w * s) for d, w in base.chunks(n)))
+    method = resolve_method(stack, lighting, args.method)
+    start = time.perf_counter()
+    image = relight(stack, lighting, method=method)
+    seconds = time.perf_counter() - start
+    clipped = write_image(image, out, stack.color_space)
+    return {
+        "path": str(out),
+        "height": int(image.shape[0]),
+        "width": int(image.shape[1]),
+        "channels": int(image.shape[2]),
+        "lighting": lighting.name,
+        "method": method,
+        "transfer": stack.transfer,
+        "mean": float(image.mean()),
+        "max": float(image.max()),
+        "clipped_samples": clipped,
+        "relight_seconds": seconds,
+    }
+
+
+def write_image(image, path: Path, color_space: str) -> int | None:
+    """Write ``(H, W, C)`` linear values: PNG 16-bit on the stored scale, or EXR float32."""
+    import numpy as np
+
+    from ..atomic import atomic_file
+    from ..color import linear_to_srgb
+    from ..io.writers import write_exr, write_png16
+
+    with atomic_file(path) as tmp:
+        if path.suffix.lower() == ".exr":
+            write_exr(tmp, image.float().numpy(), half=False)
+            return None
+        stored = linear_to_srgb(image.clamp(min=0)) if color_space == "srgb" else image
+        clipped = int(((stored < 0) | (stored > 1)).sum())
+        samples = np.ascontiguousarray(np.round(stored.clamp(0, 1).numpy() * 65535), np.uint16)
+        write_png16(tmp, samples)
+        return clipped
