@@ -5,7 +5,7 @@ Importing the family modules registers them: bases "legendre-fourier", "ptm",
 light models "ptm-lrgb", "pca" and "neural" (with their DATA_DRIVEN builders).
 """
 
-from . import hsh, legendre_fourier, neural, pca, ptm, sh  # noqa: F401  (registration)
+from . import hsh, legendre_fourier, neural, pca, ptm, sh, subset  # noqa: F401  (registration)
 from .base import Basis, available_bases, basis_from_config, get_basis, register_basis
 
 __all__ = ["Basis", "available_bases", "basis_from_config", "get_basis", "register_basis"]

@@ -83,6 +83,20 @@ def register(subparsers) -> None:
         default=None,
         help="rows per random-access tile (default: ~32 MB of input, at most 64)",
     )
+    p.add_argument(
+        "--scene",
+        metavar="SCENE.json",
+        default=None,
+        help="keep only the basis functions this scene's lighting can excite "
+        "(btfcompress.scene format); reports the error under it and the bytes saved",
+    )
+    p.add_argument(
+        "--scene-tol",
+        type=float,
+        default=None,
+        help="with --scene: drop functions below this fraction of the largest scene energy "
+        "(default 0.001)",
+    )
     linear_option(p)
     common_options(p)
     p.set_defaults(func=run)
@@ -97,6 +111,31 @@ def run(args) -> dict:
     if args.constant:
         model_options["constant"] = True
     source = open_stack(args.input, **options)
+    if args.scene is not None:
+        from ..scene import load_scene
+        from ..truncation import DEFAULT_TOL, encode_for_scene
+
+        if args.spatial_rank is not None or args.spatial_energy is not None:
+            from ..errors import BtfError
+
+            raise BtfError("encode --scene: spatial PCA is not supported with a scene")
+        return encode_for_scene(
+            source,
+            args.output,
+            load_scene(args.scene),
+            basis=args.basis,
+            order=args.order,
+            coeffs=args.coeffs,
+            chroma_coeffs=args.chroma_coeffs,
+            tol=DEFAULT_TOL if args.scene_tol is None else args.scene_tol,
+            model_options=model_options or None,
+            ridge=args.ridge,
+            quant=args.quant,
+            color=args.color,
+            domain=args.domain,
+            tile_rows=args.tile_rows,
+            quiet=args.quiet or None,
+        )
     return encode(
         source,
         args.output,
