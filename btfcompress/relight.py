@@ -42,6 +42,7 @@ __all__ = [
     "LightingCoefficients",
     "brute_force",
     "cell_lighting",
+    "color_matrix",
     "lighting_coefficients",
     "relight",
 ]
@@ -59,12 +60,27 @@ class LightingCoefficients:
     offset: torch.Tensor
 
 
-def _color_matrix(stack) -> torch.Tensor:
-    from .codec import color_inverse
+def color_matrix(color: str, channels: int = 3) -> torch.Tensor:
+    """``M`` ``(C, C)``: the inverse colour stage as a matrix, ``rgb = M y``.
 
-    if stack.color == "rgb":
-        return torch.eye(stack.channels, dtype=torch.float64)
-    return color_inverse(torch.eye(3, dtype=torch.float64), stack.color).T
+    The inverse of the (linear) forward stage; ``codec.color_inverse`` also
+    clips YCbCr's RGB to [0, 1], which no matrix does.
+
+    >>> y = torch.tensor([0.5, 0.1, -0.2], dtype=torch.float64)
+    >>> from btfcompress.codec import color_forward
+    >>> bool(torch.allclose(color_forward(color_matrix("ycbcr") @ y, "ycbcr"), y))
+    True
+    """
+    from .codec import color_forward
+
+    if color == "rgb":
+        return torch.eye(channels, dtype=torch.float64)
+    forward = color_forward(torch.eye(3, dtype=torch.float64), color).T
+    return torch.linalg.inv(forward)
+
+
+def _color_matrix(stack) -> torch.Tensor:
+    return color_matrix(stack.color, stack.channels)
 
 
 def _affine_parts(model, dirs: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -17,9 +17,31 @@ def register(subparsers) -> None:
     p.add_argument("input", metavar="INPUT", help="a light stack (any readable format)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.btfc")
     p.add_argument(
-        "--basis", required=True, help="legendre-fourier, hsh, sh, ptm, pca, neural, ..."
+        "--basis",
+        default="auto",
+        help="auto (default: chosen by cross-validation over the lights), legendre-fourier, "
+        "hsh, sh, ptm, pca, neural, ...",
     )
-    size = p.add_mutually_exclusive_group(required=True)
+    p.add_argument(
+        "--target-psnr",
+        type=float,
+        default=None,
+        metavar="DB",
+        help="auto: the smallest file whose PSNR on the fitted lights meets DB",
+    )
+    p.add_argument(
+        "--cv",
+        action="store_true",
+        help="with --target-psnr: meet it on the cross-validated estimate of unseen lights",
+    )
+    p.add_argument(
+        "--max-bytes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="auto: the best cross-validated quality whose file fits in N bytes",
+    )
+    size = p.add_mutually_exclusive_group()
     size.add_argument("--order", type=int, help="the basis order (all its functions)")
     size.add_argument(
         "--coeffs",
@@ -104,6 +126,7 @@ def register(subparsers) -> None:
 
 def run(args) -> dict:
     from ..codec import encode
+    from ..errors import BtfError
     from ..io import open_stack
 
     options = {"assume_linear": True} if args.assume_linear else {}
@@ -111,13 +134,37 @@ def run(args) -> dict:
     if args.constant:
         model_options["constant"] = True
     source = open_stack(args.input, **options)
+    auto = args.basis == "auto"
+    if not auto and (args.target_psnr is not None or args.max_bytes is not None or args.cv):
+        raise BtfError("--target-psnr, --cv and --max-bytes: only with --basis auto")
+    if auto:
+        if args.order is not None or args.coeffs is not None or args.chroma_coeffs is not None:
+            raise BtfError("--basis auto chooses the order: drop --order/--coeffs/--chroma-coeffs")
+        if args.scene is not None or model_options:
+            raise BtfError("--basis auto: --scene, --constant and --option need a fixed --basis")
+        from ..autobasis import encode_auto
+
+        return encode_auto(
+            source,
+            args.output,
+            target_psnr=args.target_psnr,
+            cv=args.cv,
+            max_bytes=args.max_bytes,
+            quant=args.quant,
+            domain=args.domain,
+            ridge=args.ridge,
+            spatial_rank=args.spatial_rank,
+            spatial_energy=args.spatial_energy,
+            spatial_block=args.spatial_block,
+            tile_rows=args.tile_rows,
+        )
+    if args.order is None and args.coeffs is None:
+        raise BtfError(f"--basis {args.basis}: give --order K or --coeffs K")
     if args.scene is not None:
         from ..scene import load_scene
         from ..truncation import DEFAULT_TOL, encode_for_scene
 
         if args.spatial_rank is not None or args.spatial_energy is not None:
-            from ..errors import BtfError
-
             raise BtfError("encode --scene: spatial PCA is not supported with a scene")
         return encode_for_scene(
             source,

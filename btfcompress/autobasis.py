@@ -1,0 +1,470 @@
+"""Automatic choice of basis, order, constant term and colour by cross-validation.
+
+``encode --basis auto`` (the default) scores every candidate of
+:data:`FAMILIES` x orders x :data:`COLORS` on the lights it is given, by the
+stratified K-fold protocol of :mod:`btfcompress.lightfolds` (never on lights a
+user keeps back), and encodes the best.
+
+Nested QR: the candidates of one family are the prefixes of one design matrix
+``B = [b_1 .. b_K]`` (legendre-fourier order k is its first ``(k + 1)^2``
+columns; with the constant, the column ``1`` comes first, which spans the same
+space as the file's orthogonalised constant, so the fits are identical). With
+``B_fit = Q R`` on a fold's fitted lights, the least-squares prediction at the
+held-out lights from the first ``p`` columns is ``(B_held R^-1)[:, :p] (Q^T y)[:p]``
+because the leading block of ``R^-1`` is the inverse of the leading block of
+``R``. One QR per family and fold thus serves every order; predictions grow
+by one rank-``Delta p`` update per order.
+
+Scores are on the capture's stored scale (as :mod:`btfcompress.metrics`),
+with decoded values clipped to [0, 1] for integer captures, over an even
+sample of :data:`SAMPLE_TEXELS` texels. The ``u8`` quantisation error is added
+as an estimate: a plane of range ``r`` has uniform error of variance
+``(r / 255)^2 / 12``, reaching light ``l`` through ``B[l, k]^2`` and the inverse
+colour transform.
+
+Choice rules (:func:`choose`): ``"best"`` (no target) takes the candidate with
+the fewest coefficients whose CV PSNR is within :data:`KNEE_DB` of the best;
+``target_psnr`` the fewest coefficients meeting it (fitted-light estimate, or
+CV with ``cv=True``); byte budgets are met by real encodes (:func:`encode_auto`).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .errors import BtfError
+
+__all__ = [
+    "COLORS",
+    "FAMILIES",
+    "Candidate",
+    "choose",
+    "cross_validate",
+    "encode_auto",
+]
+
+#: (basis, options, orders) searched; legendre-fourier with and without the constant.
+FAMILIES: list[tuple[str, dict[str, Any], list[int]]] = [
+    ("legendre-fourier", {}, [1, 2, 3, 4, 5, 6]),
+    ("legendre-fourier", {"constant": True}, [1, 2, 3, 4, 5, 6]),
+    ("hsh", {}, [1, 2, 3, 4, 5]),
+    ("ptm", {}, [2]),
+]
+#: Colour candidates: (color, chroma count rule); None keeps luma's count.
+#: (color, chroma order): None gives chroma luma's coefficients; an int, that order's count.
+#: (YCbCr with luma's count spans the same space as RGB, so it is not a candidate.)
+COLORS: list[tuple[str, int | None]] = [("rgb", None), ("ycbcr", 1), ("ycbcr", 2)]
+SAMPLE_TEXELS = 2048
+KNEE_DB = 0.25
+#: A design whose R diagonal falls below this fraction of its largest is rank-deficient.
+RANK_TOL = 1e-7
+
+
+@dataclass
+class Candidate:
+    """One scored configuration."""
+
+    basis: str
+    order: int
+    options: dict[str, Any]
+    color: str
+    chroma_coeffs: int | None
+    num_coeffs: int  # per texel, all channels
+    cv_psnr_db: float | None = None
+    fit_psnr_db: float | None = None
+    quant_mse: float = 0.0
+    cv_fold_psnr_db: list = field(default_factory=list)
+
+    def label(self) -> str:
+        const = " +const" if self.options.get("constant") else ""
+        col = "" if self.color == "rgb" else f" {self.color}"
+        chroma = f" chroma={self.chroma_coeffs}" if self.chroma_coeffs is not None else ""
+        return f"{self.basis} K={self.order}{const}{col}{chroma}"
+
+    def encode_kwargs(self) -> dict[str, Any]:
+        return {
+            "basis": self.basis,
+            "order": self.order,
+            "model_options": dict(self.options) or None,
+            "color": self.color,
+            "chroma_coeffs": self.chroma_coeffs,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"label": self.label(), **asdict(self)}
+
+
+def _family_design(basis: str, options: dict, orders: list[int]):
+    """``design(dirs) -> (L, K)`` for the largest order, and the prefix length per order."""
+    from .bases import get_basis
+
+    top = max(orders)
+    if basis == "legendre-fourier" and options.get("constant"):
+        core = get_basis(basis, order=top)
+
+        def design(d):
+            return torch.cat([torch.ones(d.shape[0], 1, dtype=d.dtype), core.evaluate(d)], 1)
+
+        prefixes = [1 + (k + 1) ** 2 for k in orders]
+        return design, prefixes
+    fn = get_basis(basis, order=top, **options)
+    if basis == "ptm":
+        from .bases.ptm import ptm_terms
+
+        prefixes = [len(ptm_terms(k)) for k in orders]
+    else:
+        prefixes = [get_basis(basis, order=k, **options).num_coeffs for k in orders]
+    return fn.evaluate, prefixes
+
+
+def _sample(source, texels: int) -> torch.Tensor:
+    """``(L, T, C)`` linear values of an even sample of at most ``texels`` texels."""
+    h, w = source.height, source.width
+    n = h * w
+    if n <= texels:
+        rows = list(range(h))
+        step = 1
+    else:
+        rows_wanted = max(1, min(h, int(math.sqrt(texels * h / w))))
+        rows = sorted({int(round(v)) for v in torch.linspace(0, h - 1, rows_wanted).tolist()})
+        step = max(1, math.ceil(w * len(rows) / texels))
+    parts = [source.read_rows(y, y + 1)[:, 0, ::step] for y in rows]
+    return torch.cat(parts, dim=1).to(torch.float64)  # (L, T, C)
+
+
+def _to_stored(pred: torch.Tensor, color: str, transfer: str, cs: str, bd: int) -> torch.Tensor:
+    """Fitting-domain values ``(..., C)`` to the stored scale, as decoding + metrics do."""
+    from .codec import color_inverse, transfer_inverse
+    from .metrics import to_stored_scale
+
+    fitted = pred if color == "rgb" else pred @ _color_matrix(color).T.to(pred.dtype)
+    if (transfer == "srgb") == (cs == "srgb"):  # the fitting domain is the stored scale
+        return fitted.clamp(0.0, 1.0) if bd in (8, 16) else fitted
+    lin = transfer_inverse(color_inverse(pred, color), transfer)
+    return to_stored_scale(lin, color_space=cs, bit_depth=bd)
+
+
+def _color_matrix(color: str) -> torch.Tensor:
+    from .relight import color_matrix
+
+    return color_matrix(color)
+
+
+def _color_gain(color: str) -> torch.Tensor:
+    """``(C',)``: squared-error gain from decorrelated channel ``c'`` to the RGB sum."""
+    if color == "rgb":
+        return torch.ones(3, dtype=torch.float64)
+    return _color_matrix(color).square().sum(0)
+
+
+def cross_validate(
+    data,
+    *,
+    folds: int = 5,
+    texels: int = SAMPLE_TEXELS,
+    domain: str = "stored",
+    quant: str = "u8",
+    families: list | None = None,
+    colors: list | None = None,
+) -> tuple[list[Candidate], dict[str, Any]]:
+    """Score every candidate; return them (unsorted) and facts about the run.
+
+    Parameters
+    ----------
+    data : BTF or StackSource
+        Only its lights are used: cross-validation folds are over them.
+    """
+    from .codec import as_source, color_forward, resolve_transfer, transfer_forward
+    from .lightfolds import stratified_folds
+
+    start = time.perf_counter()
+    source = as_source(data)
+    dirs = source.light_dirs.to(torch.float64)
+    n_lights = dirs.shape[0]
+    k = min(folds, n_lights)
+    if k < 2:
+        raise BtfError(
+            f"--basis auto: needs at least 2 lights for cross-validation, got {n_lights}"
+        )
+    transfer = resolve_transfer(domain, source.color_space)
+    cs, bd = source.color_space, source.bit_depth
+    values = _sample(source, texels)  # (L, T, C) linear
+    channels = values.shape[2]
+    truth = _to_stored(transfer_forward(values, transfer), "rgb", transfer, cs, bd).float()
+    color_list = [c for c in (colors or COLORS) if channels == 3 or c[0] == "rgb"]
+    fam_list = families or FAMILIES
+    fold_list = stratified_folds(dirs, k)
+    all_fold = (list(range(n_lights)), list(range(n_lights)))
+    fitted_y = {c: color_forward(transfer_forward(values, transfer), c) for c, _ in color_list}
+    cands: list[Candidate] = []
+    for basis, options, orders in fam_list:
+        design, prefixes = _family_design(basis, options, orders)
+        b_all = design(dirs)
+        # per fold (the last entry: every light fitted and scored)
+        fam_sse: dict[tuple, list[float]] = {}
+        fam_counts: list[int] = []
+        valid_prefix = set(prefixes)
+        ranges: dict[tuple[str, int], torch.Tensor] = {}
+        for fi, (fit_idx, held_idx) in enumerate([*fold_list, all_fold]):
+            bf, bh = b_all[fit_idx], b_all[held_idx]
+            top = (
+                max(p for p in prefixes if p <= len(fit_idx))
+                if any(p <= len(fit_idx) for p in prefixes)
+                else 0
+            )
+            if top == 0:
+                valid_prefix = set()
+                break
+            q, r = torch.linalg.qr(bf[:, :top], mode="reduced")
+            diag = r.diagonal().abs()
+            ok = diag > RANK_TOL * float(diag.max())
+            good = int(ok.cumprod(0).sum())
+            valid_prefix &= {p for p in prefixes if p <= good}
+            if not valid_prefix:
+                break
+            use = max(valid_prefix)
+            q, r = q[:, :use], r[:use, :use]
+            hmat = torch.linalg.solve_triangular(r, bh[:, :use], upper=True, left=False)
+            preds: dict[tuple[str, int], torch.Tensor] = {}
+            for col, _ in color_list:
+                if (col, 0) in preds:
+                    continue
+                y = fitted_y[col][fit_idx]  # (Lf, T, C)
+                lf, t, c = y.shape
+                qty = q.T @ y.reshape(lf, t * c)  # (use, T C)
+                acc = torch.zeros(len(held_idx), t * c, dtype=torch.float32)
+                done = 0
+                for p in sorted(valid_prefix):
+                    acc = acc + (hmat[:, done:p] @ qty[done:p]).to(torch.float32)
+                    done = p
+                    preds[(col, p)] = acc.reshape(len(held_idx), t, c).clone()
+                    if fi == len(fold_list):  # all lights: coefficient ranges for quantisation
+                        coef = torch.linalg.solve_triangular(r[:p, :p], qty[:p], upper=True)
+                        coef = coef.reshape(p, t, c)
+                        ranges[(col, p)] = coef.amax(1) - coef.amin(1)  # (p, C)
+                preds[(col, 0)] = torch.empty(0)
+            held_truth = truth[held_idx]
+            for col, chroma in color_list:
+                for p in sorted(valid_prefix):
+                    pc = _chroma_prefix(chroma, p, options, orders, prefixes, valid_prefix)
+                    if pc is None:
+                        continue
+                    pr = preds[(col, p)]
+                    if pc != p:
+                        pr = pr.clone()
+                        pr[..., 1:] = preds[(col, pc)][..., 1:]
+                    stored = _to_stored(pr, col, transfer, cs, bd)
+                    sse = float((stored - held_truth).square().sum(dtype=torch.float64))
+                    fam_sse.setdefault((col, chroma, p), []).append(sse)
+            fam_counts.append(held_truth.numel())
+        if not valid_prefix:
+            continue
+        for (col, chroma, p), sses in fam_sse.items():
+            if len(sses) != len(fold_list) + 1:
+                continue
+            order = orders[prefixes.index(p)]
+            pc = _chroma_prefix(chroma, p, options, orders, prefixes, valid_prefix)
+            nco = p + (channels - 1) * pc
+            cand = Candidate(basis, order, dict(options), col, None if chroma is None else pc, nco)
+            cv = sum(sses[:-1]) / sum(fam_counts[:-1])
+            fit = sses[-1] / fam_counts[-1]
+            qm = _quant_mse(quant, ranges, col, p, pc, b_all, channels)
+            cand.quant_mse = qm
+            cand.cv_psnr_db = _psnr(cv + qm)
+            cand.fit_psnr_db = _psnr(fit + qm)
+            cand.cv_fold_psnr_db = [_psnr(s / n + qm) for s, n in zip(sses[:-1], fam_counts[:-1])]
+            cands.append(cand)
+    if not cands:
+        raise BtfError(
+            f"--basis auto: no candidate can be fitted to {n_lights} lights "
+            "(every design is rank-deficient)"
+        )
+    info = {
+        "folds": k,
+        "texels": int(values.shape[1]),
+        "candidates": len(cands),
+        "seconds": time.perf_counter() - start,
+        "quant": quant,
+        "domain": domain,
+    }
+    return cands, info
+
+
+def _chroma_prefix(chroma, p, options, orders, prefixes, valid) -> int | None:
+    """Chroma coefficient count for a luma prefix ``p``; None if the variant does not apply.
+
+    ``chroma`` is None (chroma keeps ``p``) or a chroma *order* below luma's. The
+    codec keeps the first K functions for chroma, which is a prefix here only
+    without the constant (the file's constant is its last function).
+    """
+    if chroma is None:
+        return p
+    if options.get("constant") or chroma not in orders:
+        return None
+    pc = prefixes[orders.index(chroma)]
+    return pc if pc < p and pc in valid else None
+
+
+def _quant_mse(quant, ranges, col, p, pc, b_all, channels) -> float:
+    if quant in ("f32", "f16"):
+        return 0.0
+    levels = 255 if quant == "u8" else 65535
+    r = ranges.get((col, p))
+    if r is None:
+        return 0.0
+    msq = b_all[:, :p].square().mean(0)  # (p,)
+    var = (r / levels).square() / 12.0  # (p, C)
+    gain = _color_gain(col) if channels == 3 else torch.ones(channels, dtype=torch.float64)
+    total = 0.0
+    for ch in range(channels):
+        n = p if ch == 0 or col == "rgb" else pc
+        total += float(gain[ch] * (var[:n, ch] * msq[:n]).sum())
+    return total / channels
+
+
+def _psnr(mse: float) -> float | None:
+    from .metrics import psnr_from_mse
+
+    return psnr_from_mse(mse)
+
+
+def _key(c: Candidate, cv: bool = True) -> float:
+    v = c.cv_psnr_db if cv else c.fit_psnr_db
+    return -math.inf if v is None else v
+
+
+def choose(
+    cands: list[Candidate], *, target_psnr: float | None = None, cv: bool = False
+) -> tuple[Candidate, Candidate | None]:
+    """The chosen candidate and the runner-up (see the module docstring)."""
+    if target_psnr is not None:
+        meets = [c for c in cands if _key(c, cv) >= target_psnr]
+        if not meets:
+            best = max(cands, key=lambda c: _key(c, cv))
+            which = "cross-validated" if cv else "fitted-light"
+            raise BtfError(
+                f"--target-psnr {target_psnr}: impossible; the best {which} estimate is "
+                f"{_key(best, cv):.2f} dB ({best.label()})"
+            )
+        ranked = sorted(meets, key=lambda c: (c.num_coeffs, -_key(c, True)))
+        return ranked[0], (ranked[1] if len(ranked) > 1 else None)
+    best = max(_key(c) for c in cands)
+    near = [c for c in cands if _key(c) >= best - KNEE_DB]
+    ranked = sorted(near, key=lambda c: (c.num_coeffs, -_key(c)))
+    chosen = ranked[0]
+    others = sorted((c for c in cands if c is not chosen), key=lambda c: -_key(c))
+    return chosen, (others[0] if others else None)
+
+
+def encode_auto(
+    data,
+    path: str | Path,
+    *,
+    target_psnr: float | None = None,
+    cv: bool = False,
+    max_bytes: int | None = None,
+    quant: str = "u8",
+    domain: str = "stored",
+    folds: int = 5,
+    texels: int = SAMPLE_TEXELS,
+    families: list | None = None,
+    colors: list | None = None,
+    **encode_options: Any,
+) -> dict[str, Any]:
+    """Choose by cross-validation and encode; the report gains ``"auto"``.
+
+    ``max_bytes``: candidates in order of CV PSNR are encoded (to a temporary
+    file) until one fits in ``max_bytes``; ``target_psnr`` (fitted lights) is
+    checked against the real encode and the next larger candidate tried if
+    the estimate was optimistic.
+    """
+    from . import codec
+
+    if target_psnr is not None and max_bytes is not None:
+        raise BtfError("--target-psnr and --max-bytes: give only one")
+    if cv and target_psnr is None:
+        raise BtfError("--cv: only with --target-psnr")
+    if max_bytes is not None and (not isinstance(max_bytes, int) or max_bytes < 1):
+        raise BtfError(f"--max-bytes: expected a positive integer, got {max_bytes!r}")
+    if target_psnr is not None and not math.isfinite(target_psnr):
+        raise BtfError(f"--target-psnr: expected a finite number of dB, got {target_psnr!r}")
+    source = codec.as_source(data)
+    path = Path(path)
+    cands, info = cross_validate(
+        source,
+        folds=folds,
+        texels=texels,
+        domain=domain,
+        quant=quant,
+        families=families,
+        colors=colors,
+    )
+    common = dict(quant=quant, domain=domain, quiet=True, **encode_options)
+    tries = 0
+    if max_bytes is None:
+        chosen, runner = choose(cands, target_psnr=target_psnr, cv=cv)
+        order = [chosen]
+        if target_psnr is not None and not cv:
+            meets = sorted(
+                (c for c in cands if c.num_coeffs >= chosen.num_coeffs and c is not chosen),
+                key=lambda c: (c.num_coeffs, -_key(c, False)),
+            )
+            order += [c for c in meets if _key(c, False) >= target_psnr][:4]
+    else:
+        order = sorted(cands, key=lambda c: -_key(c))
+        chosen, runner = order[0], (order[1] if len(order) > 1 else None)
+    report = None
+    with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
+        trial = Path(tmp) / "trial.btfc"
+        for cand in order:
+            tries += 1
+            trial.unlink(missing_ok=True)
+            rep = codec.encode(source, trial, **cand.encode_kwargs(), **common)
+            if max_bytes is not None and rep["bytes"] > max_bytes:
+                continue
+            if target_psnr is not None and not cv and (rep["psnr_db"] or math.inf) < target_psnr:
+                continue
+            report, chosen = rep, cand
+            break
+        if report is None:
+            if max_bytes is not None:
+                small = min(cands, key=lambda c: c.num_coeffs)
+                raise BtfError(
+                    f"--max-bytes {max_bytes}: impossible; no candidate fits (the smallest, "
+                    f"{small.label()}, needs more)"
+                )
+            raise BtfError(
+                f"--target-psnr {target_psnr}: impossible; no candidate reached it on a real encode"
+            )
+        if max_bytes is not None:
+            rest = [c for c in order if c is not chosen]
+            runner = rest[0] if rest else None
+        from .atomic import atomic_file
+
+        with atomic_file(path) as out:
+            out.write_bytes(trial.read_bytes())
+    report["path"] = str(path)
+    report["auto"] = {
+        "choice": chosen.to_dict(),
+        "cv_psnr_db": chosen.cv_psnr_db,
+        "fit_psnr_estimate_db": chosen.fit_psnr_db,
+        "runner_up": None if runner is None else runner.to_dict(),
+        "rule": (
+            f"max-bytes {max_bytes}"
+            if max_bytes is not None
+            else f"target-psnr {target_psnr}{' (cv)' if cv else ''}"
+            if target_psnr is not None
+            else f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR"
+        ),
+        "encodes": tries,
+        **info,
+        "seconds": info["seconds"],
+    }
+    return report
