@@ -1,0 +1,115 @@
+"""--basis auto: nested-QR cross-validation against plain per-fold fits, choices, targets."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import pytest
+import torch
+
+from btfcompress import autobasis, codec, get_basis, lightfolds, metrics
+from btfcompress.cli import main as cli_main
+from btfcompress.directions import fibonacci_hemisphere
+from btfcompress.errors import BtfError
+from btfcompress.io import write_native
+from btfcompress.simulate.ensemble import vgroove_btf
+
+
+@pytest.fixture(scope="module")
+def grooves():
+    btf = vgroove_btf(fibonacci_hemisphere(90), grooves=10, points=10, seed=4)
+    # three channels with different albedo, so colour candidates exist
+    btf.values = (btf.values * torch.tensor([0.9, 0.6, 0.3])).contiguous()
+    return btf
+
+
+def _plain_cv(btf, basis, order, options, chroma=None, color="rgb"):
+    """Per-fold least squares with the library's own fit, RGB or YCbCr, clipped like decoding."""
+    from btfcompress.relight import color_matrix
+
+    fn = get_basis(basis, order=order, **options)
+    m = color_matrix(color)
+    y_all = btf.values.to(torch.float64) @ torch.linalg.inv(m).T  # decorrelated
+    sse, n = 0.0, 0
+    for fit_idx, held_idx in lightfolds.stratified_folds(btf.light_dirs, 5):
+        a = fn.evaluate(btf.light_dirs[fit_idx])
+        b = fn.evaluate(btf.light_dirs[held_idx])
+        pred = torch.empty(len(held_idx), *y_all.shape[1:], dtype=torch.float64)
+        for c in range(3):
+            k = fn.num_coeffs if (chroma is None or c == 0) else chroma
+            y = y_all[fit_idx][..., c].reshape(len(fit_idx), -1)
+            coef = torch.linalg.lstsq(a[:, :k], y).solution
+            pred[..., c] = (b[:, :k] @ coef).reshape(len(held_idx), *y_all.shape[1:3])
+        rgb = pred @ m.T
+        sse += float((rgb - btf.values[held_idx].to(torch.float64)).square().sum())
+        n += rgb.numel()
+    return metrics.psnr_from_mse(sse / n)
+
+
+def test_nested_qr_matches_plain_fits(grooves):
+    cands, info = autobasis.cross_validate(grooves, quant="f32", texels=10_000)
+    assert info["texels"] == 100 and info["folds"] == 5
+    by = {c.label(): c for c in cands}
+    checks = [
+        ("legendre-fourier K=2", ("legendre-fourier", 2, {}, None, "rgb")),
+        ("legendre-fourier K=3 +const", ("legendre-fourier", 3, {"constant": True}, None, "rgb")),
+        ("hsh K=3", ("hsh", 3, {}, None, "rgb")),
+        ("ptm K=2", ("ptm", 2, {}, None, "rgb")),
+        ("hsh K=3 ycbcr chroma=4", ("hsh", 3, {}, 4, "ycbcr")),
+    ]
+    for label, (basis, order, opts, chroma, color) in checks:
+        want = _plain_cv(grooves, basis, order, opts, chroma, color)
+        assert by[label].cv_psnr_db == pytest.approx(want, abs=1e-3), label
+        assert by[label].quant_mse == 0.0
+
+
+def test_choose_rules(grooves):
+    cands, _ = autobasis.cross_validate(grooves)
+    chosen, runner = autobasis.choose(cands)
+    best = max(c.cv_psnr_db for c in cands)
+    assert chosen.cv_psnr_db >= best - autobasis.KNEE_DB
+    assert all(
+        c.num_coeffs >= chosen.num_coeffs for c in cands if c.cv_psnr_db >= best - autobasis.KNEE_DB
+    )
+    assert runner is not None and runner is not chosen
+    target = sorted(c.fit_psnr_db for c in cands)[len(cands) // 2]
+    pick, _ = autobasis.choose(cands, target_psnr=target)
+    assert pick.fit_psnr_db >= target
+    assert all(c.num_coeffs >= pick.num_coeffs for c in cands if c.fit_psnr_db >= target)
+    with pytest.raises(BtfError, match="impossible"):
+        autobasis.choose(cands, target_psnr=99.0, cv=True)
+
+
+def test_encode_auto_targets_and_budget(grooves, tmp_path):
+    rep = autobasis.encode_auto(grooves, tmp_path / "a.btfc")
+    a = rep["auto"]
+    assert a["choice"]["label"] and a["runner_up"]["label"] != a["choice"]["label"]
+    assert codec.open_compressed(tmp_path / "a.btfc").num_latents == a["choice"]["num_coeffs"]
+    rep = autobasis.encode_auto(grooves, tmp_path / "t.btfc", target_psnr=a["fit_psnr_estimate_db"])
+    assert rep["psnr_db"] >= a["fit_psnr_estimate_db"]
+    budget = rep["bytes"] - 1
+    rep = autobasis.encode_auto(grooves, tmp_path / "m.btfc", max_bytes=budget)
+    assert rep["bytes"] <= budget and (tmp_path / "m.btfc").stat().st_size == rep["bytes"]
+    with pytest.raises(BtfError, match="max-bytes 10: impossible"):
+        autobasis.encode_auto(grooves, tmp_path / "x.btfc", max_bytes=10)
+    with pytest.raises(BtfError, match="target-psnr 99.0: impossible"):
+        autobasis.encode_auto(grooves, tmp_path / "x.btfc", target_psnr=99.0)
+    assert not (tmp_path / "x.btfc").exists()
+
+
+def test_cli_default_is_auto(grooves, tmp_path):
+    src = tmp_path / "g.btfd"
+    write_native(grooves, src)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli_main(["encode", str(src), "-o", str(tmp_path / "a.btfc"), "--json"])
+    assert code == 0, err.getvalue()
+    rep = json.loads(out.getvalue())
+    assert rep["auto"]["cv_psnr_db"] is not None and rep["auto"]["candidates"] > 10
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli_main(
+            ["encode", str(src), "-o", str(tmp_path / "b.btfc"), "--basis", "hsh", "--cv"]
+        )
+    assert code == 2 and "only with --basis auto" in err.getvalue()
