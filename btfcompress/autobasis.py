@@ -376,6 +376,7 @@ def encode_auto(
     texels: int = SAMPLE_TEXELS,
     families: list | None = None,
     colors: list | None = None,
+    scored: tuple[list[Candidate], dict[str, Any]] | None = None,
     **encode_options: Any,
 ) -> dict[str, Any]:
     """Choose by cross-validation and encode; the report gains ``"auto"``.
@@ -397,7 +398,7 @@ def encode_auto(
         raise BtfError(f"--target-psnr: expected a finite number of dB, got {target_psnr!r}")
     source = codec.as_source(data)
     path = Path(path)
-    cands, info = cross_validate(
+    cands, info = scored or cross_validate(
         source,
         folds=folds,
         texels=texels,
@@ -423,10 +424,15 @@ def encode_auto(
     report = None
     with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
         trial = Path(tmp) / "trial.btfc"
+        per_coeff = None  # smallest bytes per coefficient seen: skips hopeless encodes
         for cand in order:
+            if max_bytes is not None and per_coeff and cand.num_coeffs * per_coeff > max_bytes:
+                continue
             tries += 1
             trial.unlink(missing_ok=True)
             rep = codec.encode(source, trial, **cand.encode_kwargs(), **common)
+            ratio = rep["bytes"] / cand.num_coeffs
+            per_coeff = ratio if per_coeff is None else min(per_coeff, ratio)
             if max_bytes is not None and rep["bytes"] > max_bytes:
                 continue
             if target_psnr is not None and not cv and (rep["psnr_db"] or math.inf) < target_psnr:
