@@ -1,4 +1,4 @@
-"""``python -m eval.auto_check [--crop N] [--datasets a,b] [--json]``: the issue's measures for auto.
+"""``python -m eval.auto_check [--crop N] [--datasets a,b] [--json]``: the measures for auto.
 
 On every shared capture (a centred ``crop x crop`` window, default 128, as in
 the default sweep), stratified fold 0 of :mod:`btfcompress.lightfolds` (a
@@ -63,7 +63,6 @@ def _held_psnr(path, held) -> float:
 def check_dataset(name: str, btf, workdir: Path) -> dict:
     from btfcompress import autobasis, codec
     from btfcompress.lightfolds import split_btf
-
     from btfcompress.metrics import psnr_from_mse
 
     pairs = split_btf(btf, {"scheme": "stratified", "folds": 5})
@@ -174,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{r['dataset']}: auto {a['choice']} cv {a['cv_psnr_db']:.2f} held-out "
                     f"{a['heldout_psnr_db']:.2f} (fold 0); all folds cv "
-                    f"{a['cv_psnr_all_folds_db']:.2f} held-out {a['heldout_psnr_all_folds_db']:.2f} "
+                    f"{a['cv_psnr_all_folds_db']:.2f} held-out "
+                    f"{a['heldout_psnr_all_folds_db']:.2f} "
                     f"(cv error {a['cv_error_db']:+.2f} dB), "
                     f"CV {r['cv_seconds']:.1f} s; target {r['target']['target_psnr_db']:.2f} "
                     f"met={r['target']['met']}",
