@@ -101,7 +101,6 @@ def check_dataset(name: str, btf, workdir: Path) -> dict:
     }
     p.unlink(missing_ok=True)
     target = rep["psnr_db"] - 1.0
-    p.unlink()
     try:
         trep = autobasis.encode_auto(fitted, p, target_psnr=target, scored=scored)
         out["target"] = {
