@@ -449,8 +449,9 @@ def encode_auto(
             raise BtfError(
                 f"--target-psnr {target_psnr}: impossible; no candidate reached it on a real encode"
             )
-        if max_bytes is not None:
-            rest = [c for c in order if c is not chosen]
+        if max_bytes is not None:  # the next best that is no larger
+            at = order.index(chosen)
+            rest = [c for c in order[at + 1 :] if c.num_coeffs <= chosen.num_coeffs]
             runner = rest[0] if rest else None
         from .atomic import atomic_file
 

@@ -83,11 +83,15 @@ def _color_matrix(stack) -> torch.Tensor:
     return color_matrix(stack.color, stack.channels)
 
 
-def _affine_parts(model, dirs: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _affine_parts(
+    model, dirs: torch.Tensor, p: int, *, check: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``A`` ``(C, N, P)`` and ``b`` ``(C, N)`` with ``decode(z) = A z + b`` at ``dirs``."""
     b = model.decode(torch.zeros(1, p, dtype=torch.float64), dirs, dtype=torch.float64)[0]
     a = model.decode(torch.eye(p, dtype=torch.float64), dirs, dtype=torch.float64) - b[None]
     a = a.permute(1, 2, 0)  # (C, N, P)
+    if not check:
+        return a, b
     gen = torch.Generator().manual_seed(0)
     z = torch.randn(2, p, generator=gen, dtype=torch.float64)
     got = model.decode(z, dirs, dtype=torch.float64)  # (2, C, N)
@@ -116,12 +120,24 @@ def lighting_coefficients(stack, lighting: Lighting) -> LightingCoefficients:
         ``matrix`` ``(C, P)``, ``offset`` ``(C,)``, float64, in the file's fitting
         domain after the inverse colour transform (linear for linear-domain files).
     """
+    from .lightmodel import BasisModel
+
     model, p, c = stack.model, stack.num_latents, stack.channels
     m = _color_matrix(stack)  # (C, C')
     ell = torch.zeros(c, c, p, dtype=torch.float64)  # [c out, c' model, p]
     off = torch.zeros(c, c, dtype=torch.float64)
-    for dirs, w in lighting.chunks(16384):
-        a, b = _affine_parts(model, dirs, p)
+    if isinstance(model, BasisModel):  # A is the design itself: integrate each function once
+        k = max(model.counts)
+        g = torch.zeros(c, k, dtype=torch.float64)
+        for dirs, w in lighting.chunks(65536):
+            g += _channel_weights(w, c).T @ model.basis.evaluate(dirs)[:, :k]
+        for ch, (o, n) in enumerate(zip(model.offsets, model.counts)):
+            ell[:, ch, o : o + n] = g[:, :n]
+        chunks = []
+    else:
+        chunks = lighting.chunks(16384)
+    for i, (dirs, w) in enumerate(chunks):
+        a, b = _affine_parts(model, dirs, p, check=i == 0)
         wc = _channel_weights(w, c)  # (N, C)
         ell += torch.einsum("nc,knp->ckp", wc, a)
         off += torch.einsum("nc,kn->ck", wc, b)
@@ -136,15 +152,6 @@ def _channel_weights(w: torch.Tensor, channels: int) -> torch.Tensor:
     if channels == 1:
         return (w @ torch.tensor(LUMA, dtype=torch.float64))[:, None]
     raise BtfError(f"relight: files with {channels} channels are not supported (1 or 3)")
-
-
-def _is_directional(lighting: Lighting, limit: int = 4096) -> bool:
-    n = 0
-    for d, _ in lighting.chunks(limit + 1):
-        n += d.shape[0]
-        if n > limit:
-            return False
-    return True
 
 
 def resolve_method(stack, lighting: Lighting, method: str = "auto") -> str:
@@ -221,7 +228,7 @@ def relight(
         planes = stack.planes(y0, y1)[:, :, x0:x1].to(torch.float64)  # (P, h, w)
         img = torch.einsum("cp,phw->hwc", coeffs.matrix, planes) + coeffs.offset
         return img
-    lit = lighting if _is_directional(lighting) else cell_lighting(lighting, cells)
+    lit = lighting if lighting.directional else cell_lighting(lighting, cells)
     dirs, w = lit.gather()
     out = None
     for s in range(0, dirs.shape[0], 64):

@@ -109,6 +109,8 @@ class Lighting:
 
     name: str
     source: Any = field(repr=False)
+    #: True when the lighting is a few directional lights (not a quadrature).
+    directional: bool = False
 
     def chunks(self, max_nodes: int = 65536) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
         yield from self.source(max_nodes)
@@ -130,7 +132,9 @@ class Lighting:
             yield from self.chunks(n)
             yield from other.chunks(n)
 
-        return Lighting(f"{self.name} + {other.name}", source)
+        return Lighting(
+            f"{self.name} + {other.name}", source, self.directional and other.directional
+        )
 
 
 def _rgb(value: Any, where: str) -> torch.Tensor:
@@ -186,7 +190,7 @@ def directional_lighting(dirs, intensities=None, *, name: str = "lights") -> Lig
     def source(_max):
         yield d, w
 
-    return Lighting(name, source)
+    return Lighting(name, source, directional=True)
 
 
 # --------------------------------------------------------------------------- environment maps

@@ -108,9 +108,15 @@ def test_srgb_domain_file_uses_direct_and_refuses_coefficients(tmp_path):
 
 def test_neural_like_nonlinear_model_refused(grooves, tmp_path):
     stack = _encode(grooves, tmp_path / "n.btfc", "hsh", order=1)
-    model = stack.model
-    real = model.decode
-    stack.model.decode = lambda z, d, dtype=torch.float32: real(z, d, dtype=dtype) ** 2
+    real = stack.model.decode
+
+    class Squared:  # a light model that is not affine in its latents
+        kind = "squared"
+
+        def decode(self, z, d, dtype=torch.float32):
+            return real(z, d, dtype=dtype) ** 2
+
+    stack.model = Squared()
     with pytest.raises(BtfError, match="not linear"):
         relight.lighting_coefficients(stack, scene.directional_lighting([[0, 0, 1.0]]))
 

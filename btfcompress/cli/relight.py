@@ -66,7 +66,9 @@ def run(args) -> dict:
         if not args.scale >= 0:
             raise BtfError(f"--scale: expected a number >= 0, got {args.scale}")
         base, s = lighting, float(args.scale)
-        lighting = type(base)(base.name, lambda n: ((d, w * s) for d, w in base.chunks(n)))
+        lighting = type(base)(
+            base.name, lambda n: ((d, w * s) for d, w in base.chunks(n)), base.directional
+        )
     method = resolve_method(stack, lighting, args.method)
     start = time.perf_counter()
     image = relight(stack, lighting, method=method)
