@@ -2,7 +2,7 @@
 
 ``encode --basis auto`` (the default) scores every candidate of
 :data:`FAMILIES` x orders x :data:`COLORS` on the lights it is given, by the
-stratified K-fold protocol of :mod:`btfcompress.lightfolds` (never on lights a
+stratified K-fold protocol of :mod:`btfcompress.protocol` (never on lights a
 user keeps back), and encodes the best.
 
 Nested QR: the candidates of one family are the prefixes of one design matrix
@@ -142,7 +142,7 @@ def _sample(source, texels: int) -> torch.Tensor:
 def _to_stored(pred: torch.Tensor, color: str, transfer: str, cs: str, bd: int) -> torch.Tensor:
     """Fitting-domain values ``(..., C)`` to the stored scale, as decoding + metrics do."""
     from .codec import color_inverse, transfer_inverse
-    from .metrics import to_stored_scale
+    from .protocol import stored_scale as to_stored_scale
 
     fitted = pred if color == "rgb" else pred @ _color_matrix(color).T.to(pred.dtype)
     if (transfer == "srgb") == (cs == "srgb"):  # the fitting domain is the stored scale
@@ -182,7 +182,7 @@ def cross_validate(
         Only its lights are used: cross-validation folds are over them.
     """
     from .codec import as_source, color_forward, resolve_transfer, transfer_forward
-    from .lightfolds import stratified_folds
+    from .protocol import stratified_folds
 
     start = time.perf_counter()
     source = as_source(data)
@@ -330,7 +330,7 @@ def _quant_mse(quant, ranges, col, p, pc, b_all, channels) -> float:
 
 
 def _psnr(mse: float) -> float | None:
-    from .metrics import psnr_from_mse
+    from .protocol import psnr_from_mse
 
     return psnr_from_mse(mse)
 

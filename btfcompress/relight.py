@@ -120,7 +120,7 @@ def lighting_coefficients(stack, lighting: Lighting) -> LightingCoefficients:
         ``matrix`` ``(C, P)``, ``offset`` ``(C,)``, float64, in the file's fitting
         domain after the inverse colour transform (linear for linear-domain files).
     """
-    from .lightmodel import BasisModel
+    from .models import BasisModel
 
     model, p, c = stack.model, stack.num_latents, stack.channels
     m = _color_matrix(stack)  # (C, C')

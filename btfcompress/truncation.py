@@ -45,6 +45,7 @@ from typing import Any
 import torch
 
 from .errors import BtfError
+from .models import BasisModel, register_model
 from .scene import LUMA, Scene
 
 __all__ = ["DEFAULT_TOL", "MATCH_DEG", "encode_for_scene", "scene_energy"]
@@ -82,34 +83,47 @@ def scene_energy(basis, scene: Scene) -> torch.Tensor:
     return (num / den) / hemi.clamp(min=1e-300)
 
 
-class _ProjectedSubset:
-    """Light model builder: full least squares, then the scene projection ``T`` (rows ``S``)."""
+@register_model
+class SceneProjectedModel(BasisModel):
+    """A subset basis whose coefficients are the scene projection ``T`` of the full fit.
 
-    @staticmethod
-    def build(
-        *, channels: int, num_coeffs: int, full: dict, columns: int, indices, transfer, ridge=0.0
-    ):
+    Encoding: the full least-squares operator, then ``T`` (rows ``S``). The file
+    stores a plain analytic model (kind ``"basis"``, a ``"subset"`` basis): decoding
+    needs nothing of this class.
+    """
+
+    kind = "scene-subset"
+
+    def __init__(self, basis, counts, *, ridge=0.0, full_basis=None, transfer=None):
+        super().__init__(basis, counts, ridge=ridge)
+        self.full_basis, self.transfer = full_basis, transfer
+
+    @classmethod
+    def build(cls, *, channels, num_coeffs, full, columns, indices, transfer, ridge=0.0):
         from .bases import basis_from_config, get_basis
-        from .fit import FitOperator
-        from .lightmodel import BasisModel, _FirstColumns
+        from .models.basis import _FirstColumns
 
         full_basis = basis_from_config(full)
         if columns < full_basis.num_coeffs:
             full_basis = _FirstColumns(full_basis, columns)
         subset = get_basis("subset", basis=full, indices=indices)
         t = torch.as_tensor(transfer, dtype=torch.float64)
+        return cls(subset, [num_coeffs] * channels, ridge=ridge, full_basis=full_basis, transfer=t)
 
-        class ProjectedSubsetModel(BasisModel):
-            def operator(self, dirs, count):
-                key = (count, dirs.shape[0], hash(dirs.to(torch.float64).numpy().tobytes()))
-                if key not in self._operators:
-                    op = FitOperator(full_basis, dirs, ridge=self.ridge)
-                    op.matrix = t[:count] @ op.matrix
-                    op.design, op.basis = subset.evaluate(dirs.to(torch.float64)), subset
-                    self._operators[key] = op
-                return self._operators[key]
+    def operator(self, dirs, count):
+        from .fit import FitOperator
 
-        return ProjectedSubsetModel(subset, [num_coeffs] * channels, ridge=ridge)
+        key = (count, dirs.shape[0], hash(dirs.to(torch.float64).numpy().tobytes()))
+        if key not in self._operators:
+            op = FitOperator(self.full_basis, dirs, ridge=self.ridge)
+            op.matrix = self.transfer[:count] @ op.matrix
+            op.design, op.basis = self.basis.evaluate(dirs.to(torch.float64)), self.basis
+            self._operators[key] = op
+        return self._operators[key]
+
+    def state(self):
+        config, tensors = super().state()
+        return {**config, "kind": BasisModel.kind}, tensors
 
 
 def scene_projection(basis, kept: list[int], scene: Scene, count: int) -> torch.Tensor:
@@ -129,9 +143,9 @@ def scene_projection(basis, kept: list[int], scene: Scene, count: int) -> torch.
 
 
 def _stored(values: torch.Tensor, color_space: str, bit_depth: int) -> torch.Tensor:
-    from .metrics import to_stored_scale
+    from .protocol import stored_scale
 
-    return to_stored_scale(values.to(torch.float64), color_space=color_space, bit_depth=bit_depth)
+    return stored_scale(values.to(torch.float64), color_space=color_space, bit_depth=bit_depth)
 
 
 def _renders(stack, conditions) -> torch.Tensor:
@@ -192,8 +206,7 @@ def encode_for_scene(
         The truncated file's encode report plus ``"scene"`` (see the module docstring).
     """
     from . import codec
-    from .lightmodel import BasisModel
-    from .metrics import psnr_from_mse
+    from .protocol import psnr_from_mse
 
     if not (isinstance(tol, (int, float)) and 0 < tol < 1):
         raise BtfError(f"--scene-tol: expected a number in (0, 1), got {tol!r}")
@@ -231,9 +244,6 @@ def encode_for_scene(
             model_options=model_options,
             **common,
         )
-        from .lightmodel import DATA_DRIVEN
-
-        DATA_DRIVEN.setdefault("scene-subset", _ProjectedSubset.build)
         sub_options = {
             "full": full_model.basis.to_config(),
             "columns": count,
@@ -247,7 +257,7 @@ def encode_for_scene(
             report = codec.encode(
                 source,
                 trial,
-                basis="scene-subset",
+                basis=SceneProjectedModel.kind,
                 coeffs=len(kept),
                 model_options=sub_options,
                 **common,

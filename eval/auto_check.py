@@ -1,7 +1,7 @@
 """``python -m eval.auto_check [--crop N] [--datasets a,b] [--json]``: the measures for auto.
 
 On every shared capture (a centred ``crop x crop`` window, default 128, as in
-the default sweep), stratified fold 0 of :mod:`btfcompress.lightfolds` (a
+the default sweep), stratified fold 0 of :mod:`btfcompress.protocol` (a
 fifth of the lights, spanning the dome) is **withheld from every encode**.
 On the other lights:
 
@@ -62,8 +62,8 @@ def _held_psnr(path, held) -> float:
 
 def check_dataset(name: str, btf, workdir: Path) -> dict:
     from btfcompress import autobasis, codec
-    from btfcompress.lightfolds import split_btf
     from btfcompress.metrics import psnr_from_mse
+    from btfcompress.protocol import split_btf
 
     pairs = split_btf(btf, {"scheme": "stratified", "folds": 5})
     fitted, held = pairs[0]

@@ -1,7 +1,7 @@
 """``python -m eval.folds CAPTURE [--folds K] [--json]``: where each fold's held-out lights lie.
 
 Prints, for the old fixed split (``index % 5 == 2``) and for the stratified
-K-fold protocol of :mod:`btfcompress.lightfolds`, each fold's number of
+K-fold protocol of :mod:`btfcompress.protocol`, each fold's number of
 held-out lights, their elevation span and their azimuth coverage (the largest
 azimuth gap, degrees), next to the whole dome's.
 """
@@ -17,7 +17,7 @@ import torch
 
 def fold_table(dirs: torch.Tensor, k: int = 5) -> dict:
     """Elevation span and largest azimuth gap of every fold, old split and stratified."""
-    from btfcompress import lightfolds
+    from btfcompress import protocol
     from btfcompress.directions import dirs_to_angles, elevation_deg
 
     elev = elevation_deg(dirs)
@@ -34,8 +34,8 @@ def fold_table(dirs: torch.Tensor, k: int = 5) -> dict:
             "azimuth_max_gap_deg": round(float(gaps.max()), 1),
         }
 
-    old = lightfolds.folds(dirs, {"scheme": "index", "every": 5, "offset": 2})
-    new = lightfolds.folds(dirs, {"scheme": "stratified", "folds": k})
+    old = protocol.light_folds(dirs, {"scheme": "index", "every": 5, "offset": 2})
+    new = protocol.light_folds(dirs, {"scheme": "stratified", "folds": k})
     return {
         "dome": stats(list(range(dirs.shape[0]))),
         "index % 5 == 2": [stats(h) for _, h in old],

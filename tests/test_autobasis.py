@@ -9,7 +9,7 @@ import json
 import pytest
 import torch
 
-from btfcompress import autobasis, codec, get_basis, lightfolds, metrics
+from btfcompress import autobasis, codec, get_basis, metrics, protocol
 from btfcompress.cli import main as cli_main
 from btfcompress.directions import fibonacci_hemisphere
 from btfcompress.errors import BtfError
@@ -33,7 +33,7 @@ def _plain_cv(btf, basis, order, options, chroma=None, color="rgb"):
     m = color_matrix(color)
     y_all = btf.values.to(torch.float64) @ torch.linalg.inv(m).T  # decorrelated
     sse, n = 0.0, 0
-    for fit_idx, held_idx in lightfolds.stratified_folds(btf.light_dirs, 5):
+    for fit_idx, held_idx in protocol.stratified_folds(btf.light_dirs, 5):
         a = fn.evaluate(btf.light_dirs[fit_idx])
         b = fn.evaluate(btf.light_dirs[held_idx])
         pred = torch.empty(len(held_idx), *y_all.shape[1:], dtype=torch.float64)

@@ -1,11 +1,11 @@
-"""The held-out protocol (btfcompress.lightfolds) and its use in eval.harness."""
+"""The held-out protocol (btfcompress.protocol) and its use in eval.harness."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from btfcompress import codec, lightfolds, metrics
+from btfcompress import codec, metrics, protocol
 from btfcompress.btf import heldout_indices
 from btfcompress.directions import elevation_deg, fibonacci_hemisphere
 from btfcompress.errors import BtfError
@@ -20,7 +20,7 @@ def test_every_light_held_out_exactly_once(n, k):
     torch.manual_seed(n)
     d = torch.nn.functional.normalize(torch.randn(n, 3, dtype=torch.float64), dim=1)
     d[:, 2] = d[:, 2].abs()
-    f = lightfolds.stratified_folds(d, k)
+    f = protocol.stratified_folds(d, k)
     assert len(f) == k
     held = sorted(i for _, h in f for i in h)
     assert held == list(range(n))
@@ -34,16 +34,16 @@ def test_folds_are_stratified_by_elevation():
     d = fibonacci_hemisphere(100)
     elev = elevation_deg(d)
     order = torch.argsort(elev).tolist()
-    for _, h in lightfolds.stratified_folds(d, 5):
+    for _, h in protocol.stratified_folds(d, 5):
         strata = sorted(order.index(i) // 5 for i in h)
         assert strata == list(range(20))
 
 
 def test_deterministic_and_old_split_kept():
     d = fibonacci_hemisphere(33)
-    assert lightfolds.stratified_folds(d, 5) == lightfolds.stratified_folds(d.clone(), 5)
-    assert lightfolds.folds(d, {"every": 5, "offset": 2}) == [heldout_indices(33)]
-    assert lightfolds.folds(d) == lightfolds.stratified_folds(d, 5)
+    assert protocol.stratified_folds(d, 5) == protocol.stratified_folds(d.clone(), 5)
+    assert protocol.light_folds(d, {"every": 5, "offset": 2}) == [heldout_indices(33)]
+    assert protocol.light_folds(d) == protocol.stratified_folds(d, 5)
 
 
 @pytest.mark.parametrize(
@@ -52,7 +52,7 @@ def test_deterministic_and_old_split_kept():
 )
 def test_bad_specs(spec, match):
     with pytest.raises(BtfError, match=match):
-        lightfolds.folds(fibonacci_hemisphere(20), spec)
+        protocol.light_folds(fibonacci_hemisphere(20), spec)
 
 
 def test_item3_folds_span_the_dome_unlike_the_old_split(shared_data):
@@ -67,7 +67,7 @@ def test_item3_folds_span_the_dome_unlike_the_old_split(shared_data):
 
 
 def test_summarize_pools_and_flags():
-    s = lightfolds.summarize([1e-3, 1e-3], [4e-3, 1e-4], [3, 1], fitted_counts=[1, 3])
+    s = protocol.summarize_folds([1e-3, 1e-3], [4e-3, 1e-4], [3, 1], fitted_counts=[1, 3])
     assert s["heldout_psnr_db"] == pytest.approx(metrics.psnr_from_mse((12e-3 + 1e-4) / 4))
     assert s["heldout_psnr_worst_db"] == pytest.approx(metrics.psnr_from_mse(4e-3))
     assert s["heldout_psnr_mean_db"] == pytest.approx(
@@ -92,7 +92,7 @@ def test_harness_kfold_row_equals_independent_folds(tmp_path):
     src = open_stack(path).read()
     sse, n = 0.0, 0
     fold_db = []
-    for fit_idx, held_idx in lightfolds.stratified_folds(src.light_dirs, 4):
+    for fit_idx, held_idx in protocol.stratified_folds(src.light_dirs, 4):
         out = tmp_path / "f.btfc"
         out.unlink(missing_ok=True)
         codec.encode(

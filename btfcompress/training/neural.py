@@ -1,4 +1,4 @@
-"""Training loop of the neural light model (:mod:`btfcompress.bases.neural`).
+"""Training loop of the neural light model (:mod:`btfcompress.models.neural`).
 
 Seeded (every batch is drawn from a generator seeded by ``(seed, epoch)``),
 resumable (a checkpoint holds the decoder, latents, optimiser states, step and
@@ -18,11 +18,11 @@ from typing import Any
 
 import torch
 
-from btfcompress.atomic import atomic_file
-from btfcompress.bases.neural import NeuralDecoder, rbf_width, storage_dtype
-from btfcompress.errors import BtfError
-from btfcompress.progress import progress
-
+from ..atomic import atomic_file
+from ..errors import BtfError
+from ..models.neural import NeuralDecoder, rbf_width, storage_dtype
+from ..progress import progress
+from ..protocol import psnr_from_mse
 from .config import NeuralTrainConfig, get_config
 from .pca_init import joint_pca
 
@@ -119,7 +119,7 @@ def fit_tables(
 
 
 def _psnr(mse: float) -> float:
-    return -10.0 * math.log10(max(mse, 1e-20))
+    return psnr_from_mse(max(mse, 1e-20))  # capped at 200 dB: the log needs a number
 
 
 def _mse_clipped(

@@ -1,30 +1,36 @@
-"""The held-out protocol: which lights are fitted and which are held out for scoring.
+"""The measurement protocol, each convention defined once.
 
-Two schemes, each a list of folds ``(fitted_indices, heldout_indices)``:
+* **Held-out protocol** (:func:`light_folds`, :data:`DEFAULT_HOLDOUT`):
+  stratified K-fold cross-validation over the lights (:func:`stratified_folds`):
+  lights sorted by elevation are cut into strata of K; inside a stratum they
+  are sorted by azimuth and dealt to the folds in a rotating order (stratum
+  ``s`` gives its ``j``-th light to fold ``(j + s) mod K``), so **every light
+  is held out exactly once** and every fold spans the dome. Deterministic.
+  Scores over folds (:func:`summarize_folds`): the pooled held-out PSNR, the
+  mean and the worst fold, and a flag when held-out beats fitted.
+  A holdout specification is ``{"scheme": "stratified", "folds": 5}`` (the
+  default) or ``{"scheme": "index", "every": 5, "offset": 2}``; ``{"every":
+  5, "offset": 2}`` alone means the latter, ``None`` no held-out lights.
+* **The old fixed split** (:func:`heldout_indices`), kept to compare with
+  published numbers: the lights with ``index % HELDOUT_EVERY ==
+  HELDOUT_OFFSET`` (every fifth, from the third) are held out. It can be
+  biased: on RealRTI item3 it holds out only lights between 21 and 56
+  degrees of elevation of a 6-82 degree dome
+  (``python -m eval.folds ../shared/data/realrti/item3``).
+* **Stored scale** (:func:`stored_scale`): values are compared on the source's
+  own stored scale: sRGB-encoded for sRGB sources, as is for linear ones, then,
+  for integer sources (8 or 16 bits), clipped to ``[0, 1]`` as any viewer or
+  image file would. Float sources are not clipped.
+* **PSNR** (:func:`psnr_from_mse`): ``10 log10(1 / MSE)``, peak 1.0, the MSE
+  over every light, texel and channel on the stored scale; None when exact.
+* **Raw bytes** (:func:`raw_bytes`): lights x texels x channels x bytes per
+  stored sample (:data:`BYTES_PER_SAMPLE`), the input's own size.
+* **Ratio** (:func:`compression_ratio`): raw bytes / file bytes.
 
-* ``"stratified"`` (the default): K-fold cross-validation over the lights,
-  stratified by elevation and azimuth, so that **every light is held out
-  exactly once** and every fold spans the dome. Lights are sorted by
-  elevation and cut into consecutive strata of ``K`` lights (the last one may
-  be shorter); inside a stratum the lights are sorted by azimuth and dealt to
-  the folds in a rotating order (stratum ``s`` gives its ``j``-th light by
-  azimuth to fold ``(j + s) mod K``). Each fold thus holds one light of every
-  elevation band, and its azimuths rotate from band to band. Deterministic:
-  no random numbers.
-* ``"index"``: the old fixed split, one fold holding out ``index % every ==
-  offset`` (``every = 5, offset = 2`` as in published numbers). On RealRTI
-  item3 it holds out only lights between 21 and 56 degrees of elevation of a
-  6-82 degree dome (``python -m eval.folds ../shared/data/realrti/item3``).
-
-A **holdout specification** is a dict: ``{"scheme": "stratified", "folds": 5}``
-or ``{"scheme": "index", "every": 5, "offset": 2}``; the old form
-``{"every": 5, "offset": 2}`` (no ``scheme``) means ``"index"``. ``None``
-means no held-out lights.
-
-Scores over folds (:func:`summarize`): the pooled held-out PSNR (every light's
-error once, each from the fit that did not see it), the mean and the worst
-fold, and a flag when a fit scores *better* on held-out lights than on the
-ones it was fitted to, which a representative split should not do.
+>>> heldout_indices(7)
+([0, 1, 3, 4, 5, 6], [2])
+>>> round(psnr_from_mse(0.01), 6), raw_bytes(10, 4, 4, 3, bit_depth=8), compression_ratio(480, 48)
+(20.0, 480, 10.0)
 """
 
 from __future__ import annotations
@@ -35,18 +41,74 @@ from typing import Any
 
 import torch
 
+from .color import linear_to_srgb
 from .errors import BtfError
 
 __all__ = [
+    "BYTES_PER_SAMPLE",
     "DEFAULT_HOLDOUT",
-    "describe",
-    "folds",
+    "describe_holdout",
     "index_folds",
-    "normalize_spec",
+    "light_folds",
+    "normalize_holdout",
     "split_btf",
     "stratified_folds",
-    "summarize",
+    "summarize_folds",
+    "HELDOUT_EVERY",
+    "HELDOUT_OFFSET",
+    "compression_ratio",
+    "heldout_indices",
+    "psnr_from_mse",
+    "raw_bytes",
+    "stored_scale",
 ]
+
+#: Bytes per stored sample by bit depth (32 = float32, 16 = uint16 or half).
+BYTES_PER_SAMPLE = {8: 1, 16: 2, 32: 4}
+#: The default held-out split: index % HELDOUT_EVERY == HELDOUT_OFFSET.
+HELDOUT_EVERY = 5
+HELDOUT_OFFSET = 2
+
+
+def heldout_indices(
+    num_lights: int, *, every: int = HELDOUT_EVERY, offset: int = HELDOUT_OFFSET
+) -> tuple[list[int], list[int]]:
+    """Light indices ``(fitted, held_out)``, holding out ``index % every == offset``."""
+    if every < 2 or not 0 <= offset < every:
+        raise BtfError(
+            f"held-out split: expected every >= 2 and 0 <= offset < every, "
+            f"got every={every}, offset={offset}"
+        )
+    held = [i for i in range(num_lights) if i % every == offset]
+    return [i for i in range(num_lights) if i % every != offset], held
+
+
+def stored_scale(values: torch.Tensor, *, color_space: str, bit_depth: int) -> torch.Tensor:
+    """Linear ``values`` mapped to the source's stored scale (clipped for integer sources)."""
+    out = linear_to_srgb(values) if color_space == "srgb" else values
+    if bit_depth in (8, 16):
+        out = out.clamp(0.0, 1.0)
+    return out
+
+
+def psnr_from_mse(value: float) -> float | None:
+    """``10 log10(1 / mse)``; None for a perfect match (infinite PSNR, not JSON)."""
+    return 10.0 * math.log10(1.0 / value) if value > 0 else None
+
+
+def raw_bytes(num_lights: int, height: int, width: int, channels: int, *, bit_depth: int) -> int:
+    """The input's own raw size: lights x texels x channels x bytes per stored sample."""
+    if bit_depth not in BYTES_PER_SAMPLE:
+        raise BtfError(f"bit_depth: expected 8, 16 or 32, got {bit_depth!r}")
+    return num_lights * height * width * channels * BYTES_PER_SAMPLE[bit_depth]
+
+
+def compression_ratio(raw: int, size: int) -> float:
+    """Raw bytes over stored bytes."""
+    return raw / size
+
+
+# --------------------------------------------------------------------------- held-out folds
 
 #: The project's default held-out protocol.
 DEFAULT_HOLDOUT: dict[str, Any] = {"scheme": "stratified", "folds": 5}
@@ -108,17 +170,15 @@ def index_folds(num_lights: int, *, every: int = 5, offset: int = 2) -> list[Fol
     >>> index_folds(7)
     [([0, 1, 3, 4, 5, 6], [2])]
     """
-    from .btf import heldout_indices
-
     return [heldout_indices(num_lights, every=every, offset=offset)]
 
 
-def normalize_spec(spec: dict[str, Any] | None) -> dict[str, Any] | None:
+def normalize_holdout(spec: dict[str, Any] | None) -> dict[str, Any] | None:
     """A holdout specification in its full form (see the module docstring).
 
-    >>> normalize_spec({"every": 5, "offset": 2})
+    >>> normalize_holdout({"every": 5, "offset": 2})
     {'scheme': 'index', 'every': 5, 'offset': 2}
-    >>> normalize_spec({"folds": 3})
+    >>> normalize_holdout({"folds": 3})
     {'scheme': 'stratified', 'folds': 3}
     """
     if spec is None:
@@ -137,9 +197,9 @@ def normalize_spec(spec: dict[str, Any] | None) -> dict[str, Any] | None:
     raise BtfError(f"holdout scheme {scheme!r}: expected 'stratified' or 'index'")
 
 
-def folds(dirs: torch.Tensor, spec: dict[str, Any] | None = None) -> list[Fold]:
+def light_folds(dirs: torch.Tensor, spec: dict[str, Any] | None = None) -> list[Fold]:
     """The folds of a holdout specification (default :data:`DEFAULT_HOLDOUT`) for ``dirs``."""
-    s = normalize_spec(DEFAULT_HOLDOUT if spec is None else spec)
+    s = normalize_holdout(DEFAULT_HOLDOUT if spec is None else spec)
     if s["scheme"] == "index":
         return index_folds(
             int(torch.as_tensor(dirs).shape[0]), every=s["every"], offset=s["offset"]
@@ -150,7 +210,7 @@ def folds(dirs: torch.Tensor, spec: dict[str, Any] | None = None) -> list[Fold]:
 def split_btf(btf, spec: dict[str, Any] | None = None) -> list[tuple[Any, Any]]:
     """``[(fitted BTF, held-out BTF), ...]``, one pair per fold; ``metadata["light_indices"]``."""
     out = []
-    for fit_idx, held_idx in folds(btf.light_dirs, spec):
+    for fit_idx, held_idx in light_folds(btf.light_dirs, spec):
         fitted, held = btf.select_lights(fit_idx), btf.select_lights(held_idx)
         fitted.metadata = {**btf.metadata, "light_indices": fit_idx}
         held.metadata = {**btf.metadata, "light_indices": held_idx}
@@ -158,13 +218,13 @@ def split_btf(btf, spec: dict[str, Any] | None = None) -> list[tuple[Any, Any]]:
     return out
 
 
-def describe(spec: dict[str, Any] | None) -> str:
+def describe_holdout(spec: dict[str, Any] | None) -> str:
     """One sentence saying which lights are held out.
 
-    >>> describe({"every": 5, "offset": 2})
+    >>> describe_holdout({"every": 5, "offset": 2})
     'Every 5th light (index % 5 == 2) is held out'
     """
-    s = normalize_spec(spec)
+    s = normalize_holdout(spec)
     if s is None:
         return "Every light is fitted"
     if s["scheme"] == "index":
@@ -175,13 +235,7 @@ def describe(spec: dict[str, Any] | None) -> str:
     )
 
 
-def _psnr(mse: float) -> float | None:
-    from .metrics import psnr_from_mse
-
-    return psnr_from_mse(mse)
-
-
-def summarize(
+def summarize_folds(
     fitted_mse: Sequence[float],
     heldout_mse: Sequence[float],
     heldout_counts: Sequence[int],
@@ -199,7 +253,7 @@ def summarize(
         ``heldout_beats_fitted`` (list of fold numbers whose held-out PSNR is
         above their fitted PSNR).
 
-    >>> s = summarize([0.001, 0.001], [0.002, 0.0005], [10, 10])
+    >>> s = summarize_folds([0.001, 0.001], [0.002, 0.0005], [10, 10])
     >>> round(s["heldout_psnr_db"], 2), round(s["heldout_psnr_worst_db"], 2)
     (29.03, 26.99)
     >>> s["heldout_beats_fitted"]
@@ -208,8 +262,8 @@ def summarize(
     if not (len(fitted_mse) == len(heldout_mse) == len(heldout_counts)) or not heldout_mse:
         raise BtfError("fold scores: expected one fitted and one held-out MSE per fold")
     fc = list(fitted_counts) if fitted_counts is not None else [1] * len(fitted_mse)
-    held_db = [_psnr(m) for m in heldout_mse]
-    fit_db = [_psnr(m) for m in fitted_mse]
+    held_db = [psnr_from_mse(m) for m in heldout_mse]
+    fit_db = [psnr_from_mse(m) for m in fitted_mse]
     pooled = sum(m * c for m, c in zip(heldout_mse, heldout_counts)) / max(sum(heldout_counts), 1)
     pooled_fit = sum(m * c for m, c in zip(fitted_mse, fc)) / max(sum(fc), 1)
     finite = [d for d in held_db if d is not None and math.isfinite(d)]
@@ -220,11 +274,11 @@ def summarize(
     ]
     return {
         "folds": len(heldout_mse),
-        "heldout_psnr_db": _psnr(pooled),
+        "heldout_psnr_db": psnr_from_mse(pooled),
         "heldout_psnr_mean_db": sum(finite) / len(finite) if finite else None,
         "heldout_psnr_worst_db": min(finite) if finite else None,
         "heldout_psnr_fold_db": held_db,
-        "fitted_psnr_db": _psnr(pooled_fit),
+        "fitted_psnr_db": psnr_from_mse(pooled_fit),
         "fitted_psnr_fold_db": fit_db,
         "heldout_beats_fitted": beats,
     }
