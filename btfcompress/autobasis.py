@@ -59,6 +59,8 @@ FAMILIES: list[tuple[str, dict[str, Any], list[int]]] = [
 ]
 #: Colour candidates: (color, chroma count rule); None keeps luma's count.
 #: (color, chroma order): None gives chroma luma's coefficients; an int, that order's count.
+#: Data-driven candidates, scored by real encodes of the texel sample per fold.
+DATA_DRIVEN: list[tuple[str, list[int]]] = [("pca", [6, 9, 12])]
 #: (YCbCr with luma's count spans the same space as RGB, so it is not a candidate.)
 COLORS: list[tuple[str, int | None]] = [("rgb", None), ("ycbcr", 1), ("ycbcr", 2)]
 SAMPLE_TEXELS = 2048
@@ -72,7 +74,7 @@ class Candidate:
     """One scored configuration."""
 
     basis: str
-    order: int
+    order: int | None  # None: a data-driven model of ``num_coeffs`` latents
     options: dict[str, Any]
     color: str
     chroma_coeffs: int | None
@@ -86,12 +88,14 @@ class Candidate:
         const = " +const" if self.options.get("constant") else ""
         col = "" if self.color == "rgb" else f" {self.color}"
         chroma = f" chroma={self.chroma_coeffs}" if self.chroma_coeffs is not None else ""
-        return f"{self.basis} K={self.order}{const}{col}{chroma}"
+        size = f"K={self.order}" if self.order is not None else f"k={self.num_coeffs}"
+        return f"{self.basis} {size}{const}{col}{chroma}"
 
     def encode_kwargs(self) -> dict[str, Any]:
         return {
             "basis": self.basis,
             "order": self.order,
+            "coeffs": None if self.order is not None else self.num_coeffs,
             "model_options": dict(self.options) or None,
             "color": self.color,
             "chroma_coeffs": self.chroma_coeffs,
@@ -173,6 +177,7 @@ def cross_validate(
     quant: str = "u8",
     families: list | None = None,
     colors: list | None = None,
+    data_driven: list | None = None,
 ) -> tuple[list[Candidate], dict[str, Any]]:
     """Score every candidate; return them (unsorted) and facts about the run.
 
@@ -198,8 +203,10 @@ def cross_validate(
     values = _sample(source, texels)  # (L, T, C) linear
     channels = values.shape[2]
     truth = _to_stored(transfer_forward(values, transfer), "rgb", transfer, cs, bd).float()
-    color_list = [c for c in (colors or COLORS) if channels == 3 or c[0] == "rgb"]
-    fam_list = families or FAMILIES
+    color_list = [
+        c for c in (COLORS if colors is None else colors) if channels == 3 or c[0] == "rgb"
+    ]
+    fam_list = FAMILIES if families is None else families
     fold_list = stratified_folds(dirs, k)
     all_fold = (list(range(n_lights)), list(range(n_lights)))
     fitted_y = {c: color_forward(transfer_forward(values, transfer), c) for c, _ in color_list}
@@ -281,6 +288,16 @@ def cross_validate(
             cand.fit_psnr_db = _psnr(fit + qm)
             cand.cv_fold_psnr_db = [_psnr(s / n + qm) for s, n in zip(sses[:-1], fam_counts[:-1])]
             cands.append(cand)
+    cands += _data_driven_candidates(
+        values,
+        dirs,
+        fold_list,
+        cs,
+        bd,
+        domain,
+        quant,
+        DATA_DRIVEN if data_driven is None else data_driven,
+    )
     if not cands:
         raise BtfError(
             f"--basis auto: no candidate can be fitted to {n_lights} lights "
@@ -295,6 +312,42 @@ def cross_validate(
         "domain": domain,
     }
     return cands, info
+
+
+def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, models):
+    """Candidates of data-driven models: encode the texel sample per fold, decode held lights."""
+    from . import codec
+    from .btf import BTF
+    from .protocol import stored_scale
+
+    out = []
+    n = dirs.shape[0]
+    sample = values.to(torch.float32)[:, :, None, :]  # (L, T, 1, C)
+    truth = stored_scale(sample, color_space=cs, bit_depth=bd).to(torch.float64)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "cv.btfc"
+        for basis, sizes in models:
+            for k in sizes:
+                sses, counts = [], []
+                try:
+                    for fit_idx, held_idx in [*fold_list, (list(range(n)), list(range(n)))]:
+                        fit = BTF(sample[fit_idx], dirs[fit_idx], color_space=cs, bit_depth=bd)
+                        path.unlink(missing_ok=True)
+                        codec.encode(
+                            fit, path, basis=basis, coeffs=k, quant=quant, domain=domain, quiet=True
+                        )
+                        dec = codec.open_compressed(path).decode(dirs[held_idx]).values
+                        got = stored_scale(dec, color_space=cs, bit_depth=bd).to(torch.float64)
+                        sses.append(float((got - truth[held_idx]).square().sum()))
+                        counts.append(got.numel())
+                except BtfError:
+                    continue
+                cand = Candidate(basis, None, {}, "rgb", None, k)
+                cand.cv_psnr_db = _psnr(sum(sses[:-1]) / sum(counts[:-1]))
+                cand.fit_psnr_db = _psnr(sses[-1] / counts[-1])
+                cand.cv_fold_psnr_db = [_psnr(a / b) for a, b in zip(sses[:-1], counts[:-1])]
+                out.append(cand)
+    return out
 
 
 def _chroma_prefix(chroma, p, options, orders, prefixes, valid) -> int | None:

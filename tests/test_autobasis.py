@@ -113,3 +113,23 @@ def test_cli_default_is_auto(grooves, tmp_path):
             ["encode", str(src), "-o", str(tmp_path / "b.btfc"), "--basis", "hsh", "--cv"]
         )
     assert code == 2 and "only with --basis auto" in err.getvalue()
+
+
+def test_pca_candidates_scored_by_real_encodes(grooves, tmp_path):
+    """The PCA candidate's CV figure is a per-fold encode + decode of the texel sample."""
+    cands, _ = autobasis.cross_validate(
+        grooves, quant="f32", texels=10_000, families=[], data_driven=[("pca", [4])]
+    )
+    (pca,) = cands
+    assert pca.label() == "pca k=4" and pca.encode_kwargs()["coeffs"] == 4
+    sse, n = 0.0, 0
+    for fit_idx, held_idx in protocol.stratified_folds(grooves.light_dirs, 5):
+        path = tmp_path / "p.btfc"
+        path.unlink(missing_ok=True)
+        codec.encode(
+            grooves.select_lights(fit_idx), path, basis="pca", coeffs=4, quant="f32", quiet=True
+        )
+        dec = codec.open_compressed(path).decode(grooves.light_dirs[held_idx]).values
+        sse += float((dec.double() - grooves.values[held_idx].double()).square().sum())
+        n += dec.numel()
+    assert pca.cv_psnr_db == pytest.approx(metrics.psnr_from_mse(sse / n), abs=1e-3)
