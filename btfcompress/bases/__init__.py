@@ -5,7 +5,7 @@ Importing the family modules registers them: "legendre-fourier", "ptm", "sh",
 :mod:`btfcompress.models`.
 """
 
-from . import hsh, legendre_fourier, ptm, sh  # noqa: F401  (registration)
+from . import hsh, legendre_fourier, ptm, sh, subset  # noqa: F401  (registration)
 from .base import (
     Basis,
     available_bases,

@@ -25,6 +25,7 @@ COMMANDS = [
     "info",
     "encode",
     "decode",
+    "relight",
     "evaluate",
     "export",
     "view",

@@ -19,11 +19,32 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT.btfc", help="the .btfc to write")
     p.add_argument(
         "--basis",
-        required=True,
-        help="legendre-fourier, hsh, sh, ptm, ptm-lrgb, pca or neural (btfcompress bases "
-        "lists them with their options)",
+        default="auto",
+        help="auto (default: chosen by cross-validation over the lights), legendre-fourier, "
+        "hsh, sh, ptm, ptm-lrgb, pca or neural (btfcompress bases lists them with their options)",
     )
-    size = p.add_mutually_exclusive_group(required=True)
+    p.add_argument(
+        "--target-psnr",
+        type=float,
+        default=None,
+        metavar="DB",
+        help="the smallest file whose PSNR on the fitted lights meets DB (auto: the model is "
+        "chosen too; a fixed basis: the coding is allocated to it)",
+    )
+    p.add_argument(
+        "--cv",
+        action="store_true",
+        help="with --target-psnr: meet it on the cross-validated estimate of unseen lights",
+    )
+    p.add_argument(
+        "--max-bytes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the whole file's size limit (auto: the best cross-validated quality that fits; "
+        "a fixed basis: the coding is allocated to it)",
+    )
+    size = p.add_mutually_exclusive_group()
     size.add_argument("--order", type=int, help="the basis order (all its functions)")
     size.add_argument(
         "--coeffs",
@@ -53,12 +74,6 @@ def register(subparsers) -> None:
         default=0.2,
         metavar="DB",
         help="PSNR the coding may cost against the unquantised model (default 0.2)",
-    )
-    coding.add_argument(
-        "--target-psnr", type=float, default=None, metavar="DB", help="PSNR of the file instead"
-    )
-    coding.add_argument(
-        "--max-bytes", type=int, default=None, metavar="N", help="the file's size limit"
     )
     coding.add_argument("--lossless", action="store_true", help="code every plane losslessly")
     coding.add_argument(
@@ -136,6 +151,20 @@ def register(subparsers) -> None:
         default=None,
         help="multi-view: spread the views over a local Dask cluster of N worker processes",
     )
+    p.add_argument(
+        "--scene",
+        metavar="SCENE.json",
+        default=None,
+        help="keep only the basis functions this scene's lighting can excite "
+        "(btfcompress.scene format); reports the error under it and the bytes saved",
+    )
+    p.add_argument(
+        "--scene-tol",
+        type=float,
+        default=None,
+        help="with --scene: drop functions below this fraction of the largest scene energy "
+        "(default 0.001)",
+    )
     linear_option(p)
     overwrite_option(p)
     common_options(p)
@@ -144,6 +173,7 @@ def register(subparsers) -> None:
 
 def run(args) -> dict:
     from ..codec import encode
+    from ..errors import BtfError
     from ..io import open_stack
     from ..outputs import check_file, input_paths
 
@@ -152,7 +182,8 @@ def run(args) -> dict:
 
     options = {"assume_linear": True} if args.assume_linear else {}
     model_options = parse_options(args.option)
-    check_options(args.basis, model_options)
+    if args.basis != "auto":
+        check_options(args.basis, model_options)
     if args.constant:
         if args.basis != "legendre-fourier":
             raise BtfError(f"--constant: only legendre-fourier takes it, not {args.basis}")
@@ -162,6 +193,31 @@ def run(args) -> dict:
     if wants_all_views(args):
         return encode_views_command(args, options, model_options)
     source = open_stack(args.input, **options)
+    auto = args.basis == "auto"
+    if not auto and args.cv:
+        raise BtfError("--cv: only with --basis auto (a fixed basis meets --target-psnr exactly)")
+    if auto:
+        if args.order is not None or args.coeffs is not None or args.chroma_coeffs is not None:
+            raise BtfError("--basis auto chooses the order: drop --order/--coeffs/--chroma-coeffs")
+        if args.scene is not None or model_options:
+            raise BtfError("--basis auto: --scene, --constant and --option need a fixed --basis")
+        from ..autobasis import encode_auto
+
+        return encode_auto(
+            source,
+            args.output,
+            target_psnr=args.target_psnr,
+            cv=args.cv,
+            max_bytes=args.max_bytes,
+            quant=args.quant,
+            domain=args.domain,
+            ridge=args.ridge,
+            **coding_options(args),
+            spatial_rank=args.spatial_rank,
+            spatial_energy=args.spatial_energy,
+            spatial_block=args.spatial_block,
+            tile_rows=args.tile_rows,
+        )
     order, coeffs = args.order, args.coeffs
     if args.basis == "ptm-lrgb" and order is not None:
         if order != 2:
@@ -170,6 +226,32 @@ def run(args) -> dict:
                 f"chroma; give --order 2 or --coeffs {6 + source.channels}"
             )
         order, coeffs = None, 6 + source.channels
+    if order is None and coeffs is None:
+        raise BtfError(f"--basis {args.basis}: give --order K or --coeffs K")
+    if args.scene is not None:
+        from ..scene import load_scene
+        from ..truncation import DEFAULT_TOL, encode_for_scene
+
+        if args.spatial_rank is not None or args.spatial_energy is not None:
+            raise BtfError("encode --scene: spatial PCA is not supported with a scene")
+        return encode_for_scene(
+            source,
+            args.output,
+            load_scene(args.scene),
+            basis=args.basis,
+            order=order,
+            coeffs=coeffs,
+            chroma_coeffs=args.chroma_coeffs,
+            tol=DEFAULT_TOL if args.scene_tol is None else args.scene_tol,
+            model_options=model_options or None,
+            ridge=args.ridge,
+            quant=args.quant,
+            color=args.color,
+            domain=args.domain,
+            tile_rows=args.tile_rows,
+            quiet=args.quiet or None,
+        )
+    coding = coding_options(args)
     return encode(
         source,
         args.output,
@@ -178,12 +260,9 @@ def run(args) -> dict:
         coeffs=coeffs,
         chroma_coeffs=args.chroma_coeffs,
         quant=args.quant,
-        codec=args.codec,
-        coding_loss=args.coding_loss,
         target_psnr=args.target_psnr,
         max_bytes=args.max_bytes,
-        lossless=args.lossless,
-        codec_effort=args.codec_effort,
+        **coding,
         color=args.color,
         domain=args.domain,
         ridge=args.ridge,
@@ -194,6 +273,16 @@ def run(args) -> dict:
         tile_rows=args.tile_rows,
         quiet=args.quiet or None,
     )
+
+
+def coding_options(args) -> dict:
+    """The image-coding options of :func:`btfcompress.codec.encode` from the flags."""
+    return {
+        "codec": args.codec,
+        "coding_loss": args.coding_loss,
+        "lossless": args.lossless,
+        "codec_effort": args.codec_effort,
+    }
 
 
 def parse_options(items: list[str]) -> dict:
