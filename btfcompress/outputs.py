@@ -52,7 +52,9 @@ def _is_btfc(path: Path) -> bool:
 
 
 #: kind -> recognises a previous output of that kind (may be replaced without --overwrite).
-FILE_KINDS: dict[str, Callable[[Path], bool]] = {"btfc": _is_btfc}
+#: Output file kinds, each with the test that an existing file is a previous output of it.
+#: An image cannot be told from a user's own, so replacing one always takes --overwrite.
+FILE_KINDS: dict[str, Callable[[Path], bool]] = {"btfc": _is_btfc, "image": lambda path: False}
 
 
 def input_paths(*paths: str | os.PathLike | None) -> list[Path]:

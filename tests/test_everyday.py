@@ -184,7 +184,7 @@ def test_bases_lists_every_basis_and_model(capsys):
     code, out, err = _cli(capsys, "bases", "--json")
     assert code == 0, err
     entries = {e["name"]: e for e in json.loads(out)["bases"]}
-    assert set(entries) == set(model_names())
+    assert set(entries) == set(model_names()) - {"subset"}  # subset: written by --scene
     for e in entries.values():
         assert e["what"] and e["order"] and e["coeffs"], e
     assert entries["legendre-fourier"]["options"] == {"constant": False, "even": False}

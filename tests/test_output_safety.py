@@ -312,3 +312,18 @@ def test_a_signal_leaves_no_temporary_behind(small, tmp_path, command, sig):
     assert during != before  # the temporary existed
     assert proc.returncode == (143 if sig == signal.SIGTERM else 130)
     assert sorted(os.listdir(tmp_path)) == before
+
+
+def test_relight_replaces_an_existing_image_only_with_overwrite(capsys, tmp_path):
+    btfc = _btfc(capsys, _btfd(tmp_path / "s.btfd"), tmp_path / "s.btfc")
+    photo = tmp_path / "photo.png"
+    photo.write_bytes(b"the user's own picture")
+    argv = ["relight", str(btfc), "--light", "0,0,1", "-o", str(photo)]
+    code, _, err = _run(capsys, *argv)
+    assert code == 2 and "exists" in err and "--overwrite" in err and len(err.splitlines()) == 1
+    assert photo.read_bytes() == b"the user's own picture"
+    code, _, err = _run(capsys, "relight", str(btfc), "--light", "0,0,1", "-o", str(btfc))
+    assert code == 2 and btfc.stat().st_size > 0  # the input is never an output
+    code, _, err = _run(capsys, *argv, "--overwrite")
+    assert code == 0, err
+    assert photo.read_bytes().startswith(b"\x89PNG")

@@ -101,6 +101,7 @@ def test_harness_kfold_row_equals_independent_folds(tmp_path):
             basis="legendre-fourier",
             order=2,
             model_options={"constant": True},
+            quant="u8",  # the harness's default
             quiet=True,
         )
         held = src.select_lights(held_idx)

@@ -93,7 +93,8 @@ def names() -> list[str]:
     """Every basis and light model name, in the order of :data:`MEANING` then the rest."""
     from ..models import model_names
 
-    everything = set(model_names())
+    # "subset" is written by `encode --scene` (a basis's kept functions), not chosen by name
+    everything = set(model_names()) - {"subset"}
     return [n for n in MEANING if n in everything] + sorted(everything - set(MEANING))
 
 

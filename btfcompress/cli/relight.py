@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from ..errors import BtfError
-from . import common_options
+from . import common_options, overwrite_option
 
 OUTPUT_SUFFIXES = (".png", ".exr")
 
@@ -18,11 +18,13 @@ def register(subparsers) -> None:
         description="One image of the compressed texture under directional lights, a lat-long "
         "EXR environment map or a scene file. Linear-domain files use precomputed lighting "
         "coefficients (one dot product per texel); sRGB-domain files sum decoded images. "
-        "PNG output is 16-bit on the capture's stored scale (sRGB for 8-bit captures), "
+        "PNG output is 16-bit on the capture's stored scale (sRGB for 8-bit captures), tagged, "
         "clipped to [0, 1]; EXR output is linear float32.",
     )
-    p.add_argument("file", metavar="FILE.btfc")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.(png|exr)")
+    p.add_argument("file", metavar="FILE.btfc", help="the compressed file to relight")
+    p.add_argument(
+        "-o", "--output", required=True, metavar="OUT.(png|exr)", help="the image to write"
+    )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument(
         "--light", action="append", metavar="X,Y,Z", help="a directional light (repeatable)"
@@ -37,12 +39,14 @@ def register(subparsers) -> None:
         choices=["auto", "coefficients", "direct"],
         help="auto: lighting coefficients for linear-domain files, else direct sums",
     )
+    overwrite_option(p)
     common_options(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> dict:
     from ..codec import open_compressed
+    from ..outputs import check_file, input_paths
     from ..relight import relight, resolve_method
     from ..scene import directional_lighting, envmap_lighting, load_scene, read_envmap
     from .decode import _ints
@@ -50,8 +54,12 @@ def run(args) -> dict:
     out = Path(args.output)
     if out.suffix.lower() not in OUTPUT_SUFFIXES:
         raise BtfError(f"{out}: expected an output ending in .png or .exr")
-    if out.exists() and out.resolve() == Path(args.file).resolve():
-        raise BtfError(f"{out}: is the input file; choose another output")
+    check_file(
+        out,
+        kind="image",
+        inputs=input_paths(args.file, args.envmap, args.scene),
+        overwrite=args.overwrite,
+    )
     if args.rotate != 0.0 and not args.envmap:
         raise BtfError("--rotate: only with --envmap (a scene file has its own rotate_deg)")
     stack = open_compressed(args.file)
@@ -104,5 +112,5 @@ def write_image(image, path: Path, color_space: str) -> int | None:
         stored = linear_to_srgb(image.clamp(min=0)) if color_space == "srgb" else image
         clipped = int(((stored < 0) | (stored > 1)).sum())
         samples = np.ascontiguousarray(np.round(stored.clamp(0, 1).numpy() * 65535), np.uint16)
-        write_png16(tmp, samples)
+        write_png16(tmp, samples, transfer="srgb" if color_space == "srgb" else "linear")
         return clipped
