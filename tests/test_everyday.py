@@ -179,12 +179,14 @@ def test_version(capsys):
 
 
 def test_bases_lists_every_basis_and_model(capsys):
+    import btfcompress.truncation  # noqa: F401  (registers the internal scene-subset model)
+    from btfcompress.cli.bases import INTERNAL
     from btfcompress.models import model_names
 
     code, out, err = _cli(capsys, "bases", "--json")
     assert code == 0, err
     entries = {e["name"]: e for e in json.loads(out)["bases"]}
-    assert set(entries) == set(model_names()) - {"subset"}  # subset: written by --scene
+    assert set(entries) == set(model_names()) - INTERNAL
     for e in entries.values():
         assert e["what"] and e["order"] and e["coeffs"], e
     assert entries["legendre-fourier"]["options"] == {"constant": False, "even": False}

@@ -89,12 +89,16 @@ def known_options(name: str) -> dict[str, Any]:
     raise BtfError(f"--basis: unknown basis {name!r}; expected one of: {', '.join(names())}")
 
 
+#: Written by `encode --scene` (a basis's kept functions, and the model that projects onto
+#: them), never chosen by name.
+INTERNAL = frozenset({"subset", "scene-subset"})
+
+
 def names() -> list[str]:
     """Every basis and light model name, in the order of :data:`MEANING` then the rest."""
     from ..models import model_names
 
-    # "subset" is written by `encode --scene` (a basis's kept functions), not chosen by name
-    everything = set(model_names()) - {"subset"}
+    everything = set(model_names()) - INTERNAL
     return [n for n in MEANING if n in everything] + sorted(everything - set(MEANING))
 
 

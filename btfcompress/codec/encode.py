@@ -325,13 +325,21 @@ class _Unquantised:
         self.spatial_mse = 0.0
 
     def add(self, pipe: _Pipeline, values: torch.Tensor, planes: torch.Tensor) -> None:
-        fitted = pipe.transfer.forward(values)
+        """``values``: a block as :meth:`_Pipeline.blocks` reads it (already in the fitting
+        domain when ``pipe.reads_stored``)."""
+        fitted = values if pipe.reads_stored else pipe.transfer.forward(values)
         p, h, w = planes.shape
         rec = pipe.model.decode_planes(planes.reshape(p, h * w), pipe.dirs)
         rec = pipe.colour.inverse(rec.reshape(pipe.dirs.shape[0], h, w, -1))
         self.fit_sse += float((rec - fitted).square().sum(dtype=torch.float64))
-        kw = {"color_space": pipe.source.color_space, "bit_depth": pipe.source.bit_depth}
-        diff = stored_scale(pipe.transfer.inverse(rec), **kw) - stored_scale(values, **kw)
+        source = pipe.source
+        if pipe.reads_stored:  # the stored scale is the fitting domain (see stored_error)
+            integer = source.bit_depth in (8, 16)
+            out = rec.clamp(0.0, 1.0) if integer else rec.clamp(min=0.0)
+            diff = out - (values.clamp(0.0, 1.0) if integer else values)
+        else:
+            kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+            diff = stored_scale(pipe.transfer.inverse(rec), **kw) - stored_scale(values, **kw)
         self.stored_sse += float(diff.square_().sum(dtype=torch.float64))
         self.count += diff.numel()
 
