@@ -333,8 +333,16 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
                     for fit_idx, held_idx in [*fold_list, (list(range(n)), list(range(n)))]:
                         fit = BTF(sample[fit_idx], dirs[fit_idx], color_space=cs, bit_depth=bd)
                         path.unlink(missing_ok=True)
+                        # scoring the model, not the coding: image-coded files (quant None)
+                        # cost the same coding loss for every candidate, so score them in f32
                         codec.encode(
-                            fit, path, basis=basis, coeffs=k, quant=quant, domain=domain, quiet=True
+                            fit,
+                            path,
+                            basis=basis,
+                            coeffs=k,
+                            quant=quant or "f32",
+                            domain=domain,
+                            quiet=True,
                         )
                         dec = codec.open_compressed(path).decode(dirs[held_idx]).values
                         got = stored_scale(dec, color_space=cs, bit_depth=bd).to(torch.float64)
