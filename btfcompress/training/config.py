@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -22,6 +23,13 @@ class NeuralTrainConfig:
     3. ``quantized_steps``: latents rounded onto their final u8 grid and frozen; the
        decoder is fine-tuned for them, then rounded to its storage dtype.
 
+    The work scales with the data: the three phases together take at most
+    ``total_steps`` steps and at most ``max_epochs`` passes over the texels (see
+    :meth:`budget`), shared in the phases' proportions. A phase ends early once its
+    loss has converged: after at least ``patience`` steps in it, the mean batch loss
+    of its last ``patience // 2`` steps is not ``tolerance`` (relative) below the mean
+    of the ``patience // 2`` steps before (``patience = 0``: never early).
+
     The defaults meet the RealRTI item3 targets within 15 minutes on a 2-core CPU.
 
     >>> NeuralTrainConfig().total_steps
@@ -37,6 +45,9 @@ class NeuralTrainConfig:
     residual_steps: int = 150
     joint_steps: int = 650
     quantized_steps: int = 200
+    max_epochs: float = 50.0
+    patience: int = 200
+    tolerance: float = 1e-3
     lr: float = 2e-3
     lr_tables: float = 2e-4
     lr_latents: float = 1e-2
@@ -47,9 +58,38 @@ class NeuralTrainConfig:
     threads: int | None = None
     quiet: bool | None = None
 
+    def __post_init__(self) -> None:
+        if not self.max_epochs > 0:
+            raise BtfError(f"neural option max_epochs: expected > 0, got {self.max_epochs}")
+        if self.patience < 0 or not self.tolerance >= 0:
+            raise BtfError(
+                f"neural options patience, tolerance: expected >= 0, "
+                f"got {self.patience}, {self.tolerance}"
+            )
+
     @property
     def total_steps(self) -> int:
         return self.residual_steps + self.joint_steps + self.quantized_steps
+
+    def budget(self, num_texels: int) -> tuple[int, int, int]:
+        """Planned ``(residual, joint, quantized)`` steps for ``num_texels`` texels.
+
+        At most ``max_epochs`` passes of ``num_texels // batch_texels`` batches, at most
+        :attr:`total_steps`, split in the configured proportions.
+
+        >>> NeuralTrainConfig().budget(64 * 43)  # 10 batches an epoch, 50 epochs
+        (75, 325, 100)
+        >>> NeuralTrainConfig().budget(402 * 395)  # capped
+        (150, 650, 200)
+        """
+        total = self.total_steps
+        per_epoch = max(1, num_texels // max(1, min(self.batch_texels, num_texels)))
+        steps = min(total, math.ceil(self.max_epochs * per_epoch))
+        if steps >= total:
+            return self.residual_steps, self.joint_steps, self.quantized_steps
+        residual = round(self.residual_steps * steps / total)
+        quantized = round(self.quantized_steps * steps / total)
+        return residual, steps - residual - quantized, quantized
 
     def with_options(self, **options: Any) -> NeuralTrainConfig:
         """A copy with ``options`` replaced; unknown names are a :class:`BtfError`."""

@@ -51,7 +51,9 @@ class TrainResult:
         On the u8 grid of ``latent_lo`` / ``latent_hi``.
     latent_lo, latent_hi : (k,) torch.Tensor
     report : dict
-        ``train_seconds`` (wall), ``train_cpu_seconds`` (all threads), ``steps``,
+        ``train_seconds`` (wall), ``train_cpu_seconds`` (all threads), ``steps`` (run),
+        ``planned_steps`` (the data's budget, :meth:`NeuralTrainConfig.budget`),
+        ``stopped_early`` (a phase ended on the convergence rule),
         ``psnr_db`` (working domain, training lights, clipped to [0, 1]),
         ``pca_psnr_db`` (PCA with u8 latents, same measure),
         ``resumed_from_step``.
@@ -226,6 +228,11 @@ class _Run:
     step: int = 0
     log: list[dict] = field(default_factory=list)
     resumed_from: int | None = None
+    #: step at which each phase ends (moved earlier when a phase converges)
+    ends: list[int] = field(default_factory=list)
+    #: the current phase's batch losses (the last ``patience`` of them)
+    recent: list[float] = field(default_factory=list)
+    stopped_early: bool = False
 
 
 def _initial_run(
@@ -263,6 +270,8 @@ def _initial_run(
     )
     opt_latents = torch.optim.SparseAdam(list(latents.parameters()), lr=cfg.lr_latents)
     run = _Run(decoder, latents, opt, opt_latents, init_lo.clone(), init_hi.clone())
+    r, j, q = cfg.budget(num_texels)
+    run.ends = [r, r + j, r + j + q]
     return run, pca_mse
 
 
@@ -282,6 +291,8 @@ def _resume(run: _Run, ckpt_dir: Path, cfg: NeuralTrainConfig, shape) -> None:
     run.opt.load_state_dict(ck["opt"])
     run.opt_latents.load_state_dict(ck["opt_latents"])
     run.lo, run.hi, run.step, run.log = ck["lo"], ck["hi"], ck["step"], ck["log"]
+    run.ends, run.recent = list(ck["ends"]), list(ck["recent"])
+    run.stopped_early = bool(ck["stopped_early"])
     run.resumed_from = run.step
 
 
@@ -295,20 +306,45 @@ def _enter_final_grid(run: _Run, s: int) -> None:
     run.log.append({"step": s, "event": "final_grid"})
 
 
-def _phase(s: int, cfg: NeuralTrainConfig) -> tuple[int, int, int]:
+def _phase(s: int, ends: list[int]) -> tuple[int, int, int]:
     """``(phase, start, length)`` of step ``s``: 0 residual, 1 joint, 2 quantized."""
-    r_end = cfg.residual_steps
-    j_end = r_end + cfg.joint_steps
-    phase = 0 if s < r_end else (1 if s < j_end else 2)
-    start, length = ((0, r_end), (r_end, cfg.joint_steps), (j_end, cfg.quantized_steps))[phase]
-    return phase, start, length
+    phase = 0 if s < ends[0] else (1 if s < ends[1] else 2)
+    start = 0 if phase == 0 else ends[phase - 1]
+    return phase, start, ends[phase] - start
+
+
+def _converged(recent: list[float], patience: int, tolerance: float) -> bool:
+    """The early-stopping rule on the current phase's last ``patience`` batch losses:
+    the mean of the newer half is not ``tolerance`` (relative) below the older half's.
+
+    >>> _converged([4.0, 4.0, 2.0, 2.0], 4, 1e-3), _converged([2.0, 2.0, 2.0, 2.0], 4, 1e-3)
+    (False, True)
+    """
+    if patience < 2 or len(recent) < patience:
+        return False
+    half = patience // 2
+    older = sum(recent[-2 * half : -half]) / half
+    newer = sum(recent[-half:]) / half
+    return newer >= older * (1.0 - tolerance)
+
+
+def _end_phase_early(run: _Run, phase: int, done: int) -> None:
+    """End ``phase`` after step ``done``: the later phases move earlier, keeping their length."""
+    shift = run.ends[phase] - done
+    for p in range(phase, 3):
+        run.ends[p] -= shift
+    run.stopped_early = True
+    run.log.append({"step": done, "event": "converged", "phase": _PHASES[phase]})
+
+
+_PHASES = ("residual", "joint", "quantized")
 
 
 def _optimise_step(
     run: _Run, cfg: NeuralTrainConfig, s: int, dirs: torch.Tensor, target_all: torch.Tensor
 ) -> tuple[int, float]:
     """One optimiser step at step ``s``; returns its phase and batch loss."""
-    phase, start, length = _phase(s, cfg)
+    phase, start, length = _phase(s, run.ends)
     factor = _lr_factor(s, start, length)
     for group, base in zip(run.opt.param_groups, (cfg.lr, cfg.lr_tables)):
         group["lr"] = base * factor
@@ -335,24 +371,32 @@ def _optimise(
     ckpt_dir: Path | None,
     t_start: float,
 ) -> None:
-    """The three phases from ``run.step`` to ``cfg.total_steps``, logging and checkpointing."""
-    j_end = cfg.residual_steps + cfg.joint_steps
-    total = cfg.total_steps
+    """The three phases from ``run.step`` to ``run.ends[2]``, logging and checkpointing."""
     target_all = values.permute(0, 2, 1).contiguous()  # (T, L, C): the MLP's layout
     running, count = 0.0, 0
-    steps = range(run.step, total)
-    for s in progress(steps, desc="training neural", total=total - run.step, quiet=cfg.quiet):
-        if s == j_end and cfg.quantized_steps and not _is_final_grid(run.log):
+    planned = run.ends[2]
+    bar = progress(
+        range(run.step, planned), desc="training neural", total=planned - run.step, quiet=cfg.quiet
+    )
+    s = run.step
+    for _ in bar:
+        if s == run.ends[1] and run.ends[2] > run.ends[1] and not _is_final_grid(run.log):
             _enter_final_grid(run, s)
         phase, loss = _optimise_step(run, cfg, s, dirs, target_all)
         running += loss
         count += 1
         done = s + 1
+        run.recent = (run.recent + [loss])[-max(cfg.patience, 1) :]
+        if done < run.ends[phase] and _converged(run.recent, cfg.patience, cfg.tolerance):
+            _end_phase_early(run, phase, done)
+        if done == run.ends[phase]:
+            run.recent = []
+        total = run.ends[2]
         if done % cfg.log_every == 0 or done == total:
             run.log.append(
                 {
                     "step": done,
-                    "phase": ("residual", "joint", "quantized")[phase],
+                    "phase": _PHASES[phase],
                     "loss": running / count,
                     "psnr_db": _psnr(running / count),
                     "seconds": time.perf_counter() - t_start,
@@ -360,19 +404,12 @@ def _optimise(
             )
             running, count = 0.0, 0
         if ckpt_dir is not None and (done % cfg.checkpoint_every == 0 or done == total):
-            _save(
-                ckpt_dir,
-                cfg,
-                values.shape,
-                run.decoder,
-                run.latents,
-                run.opt,
-                run.opt_latents,
-                run.lo,
-                run.hi,
-                done,
-                run.log,
-            )
+            _save(ckpt_dir, cfg, values.shape, run, done)
+        s = done
+        if s >= run.ends[2]:
+            break  # a phase converged: the rest of the bar is not needed
+    getattr(bar, "close", lambda: None)()
+    run.step = s
 
 
 def _train(
@@ -389,8 +426,8 @@ def _train(
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         _resume(run, ckpt_dir, cfg, values.shape)
     _optimise(run, cfg, dirs, values, ckpt_dir, t_start)
-    total = cfg.total_steps
-    if (not cfg.quantized_steps or total == 0) and not _is_final_grid(run.log):
+    total = run.step
+    if not _is_final_grid(run.log):
         w = run.latents.weight.detach()
         run.lo, run.hi = w.min(dim=0).values.clone(), w.max(dim=0).values.clone()
     final_latents = u8_grid(run.latents.weight.detach(), run.lo, run.hi)
@@ -401,6 +438,8 @@ def _train(
         "train_seconds": time.perf_counter() - t_start,
         "train_cpu_seconds": time.process_time() - cpu_start,
         "steps": total,
+        "planned_steps": sum(cfg.budget(values.shape[0])),
+        "stopped_early": run.stopped_early,
         "psnr_db": _psnr(mse),
         "pca_psnr_db": _psnr(pca_mse),
         "resumed_from_step": run.resumed_from,
@@ -416,35 +455,26 @@ def _is_final_grid(log: list[dict]) -> bool:
     return any(entry.get("event") == "final_grid" for entry in log)
 
 
-def _save(
-    ckpt_dir: Path,
-    cfg: NeuralTrainConfig,
-    shape,
-    decoder,
-    latents,
-    opt,
-    opt_latents,
-    lo,
-    hi,
-    step: int,
-    log: list[dict],
-) -> None:
+def _save(ckpt_dir: Path, cfg: NeuralTrainConfig, shape, run: _Run, step: int) -> None:
     state = {
         "identity": cfg.identity(),
         "shape": list(shape),
-        "decoder": decoder.state_dict(),
-        "latents": latents.state_dict(),
-        "opt": opt.state_dict(),
-        "opt_latents": opt_latents.state_dict(),
-        "lo": lo,
-        "hi": hi,
+        "decoder": run.decoder.state_dict(),
+        "latents": run.latents.state_dict(),
+        "opt": run.opt.state_dict(),
+        "opt_latents": run.opt_latents.state_dict(),
+        "lo": run.lo,
+        "hi": run.hi,
         "step": step,
-        "log": log,
+        "log": run.log,
+        "ends": list(run.ends),
+        "recent": list(run.recent),
+        "stopped_early": run.stopped_early,
     }
     with atomic_file(ckpt_dir / CHECKPOINT) as tmp:
         torch.save(state, tmp)
     with atomic_file(ckpt_dir / LOG) as tmp:
-        tmp.write_text("".join(json.dumps(entry) + "\n" for entry in log))
+        tmp.write_text("".join(json.dumps(entry) + "\n" for entry in run.log))
 
 
 def load_checkpoint(path: Path) -> dict:
