@@ -248,3 +248,72 @@ def test_rbf_width_against_scipy():
     d = directions.fibonacci_hemisphere(30)
     nearest, _ = cKDTree(d.numpy()).query(d.numpy(), k=2)
     assert rbf_width(d) == pytest.approx(0.75 * float(torch.tensor(nearest[:, 1]).median()))
+
+
+def test_step_budget_grows_with_texels_up_to_the_cap():
+    """``max_epochs`` passes of ``texels // batch`` batches, never more than ``total_steps``."""
+    cap = get_config("tiny").total_steps  # 16 steps of 32 texels
+    seen = []
+    for n in (64, 128, 256, 1024, 2048):
+        dirs, values = _stack(num_texels=n)
+        result = train_neural(
+            dirs, linear_to_domain(values), num_latents=3, **TINY, max_epochs=1, patience=0
+        )
+        assert result.report["planned_steps"] == result.report["steps"]
+        assert result.report["stopped_early"] is False
+        seen.append(result.report["steps"])
+    assert seen == [2, 4, 8, cap, cap]
+    # the phases share the budget in the configured proportions, summing to it exactly
+    cfg = get_config("default")
+    assert cfg.budget(2752) == (75, 325, 100) and sum(cfg.budget(10**6)) == cfg.total_steps
+    assert [sum(cfg.budget(t)) for t in (256, 2560, 5120)] == [50, 500, cfg.total_steps]
+    with pytest.raises(BtfError, match="max_epochs"):
+        get_config("tiny", max_epochs=0)
+    with pytest.raises(BtfError, match="patience"):
+        get_config("tiny", patience=-1)
+
+
+def _pca_exact_stack(num_texels: int = 96, num_lights: int = 30):
+    """Texels that are exactly mean + 2 components: PCA with 2 latents has no error."""
+    gen = torch.Generator().manual_seed(5)
+    dirs = directions.fibonacci_hemisphere(num_lights).to(torch.float32)
+    basis = torch.rand(2, 3, num_lights, generator=gen) * 0.2
+    coef = torch.rand(num_texels, 2, 1, 1, generator=gen)
+    return dirs, 0.3 + (coef * basis).sum(dim=1)
+
+
+def test_early_stopping_on_a_trivially_learnable_stack(tmp_path):
+    dirs, values = _pca_exact_stack()
+    long = {"residual_steps": 60, "joint_steps": 60, "quantized_steps": 60, "max_epochs": 1e3}
+    a = train_neural(dirs, values, num_latents=2, **TINY, **long, patience=10)
+    report = a.report
+    assert report["planned_steps"] == 180 and report["stopped_early"] is True
+    assert report["steps"] < 180
+    assert report["psnr_db"] > 60.0  # nothing left to learn beyond PCA (73 dB)
+    # Deterministic: the same seed gives the same latents and decoder, and the same file
+    b = train_neural(dirs, values, num_latents=2, **TINY, **long, patience=10)
+    assert b.report["steps"] == report["steps"] and torch.equal(a.latents, b.latents)
+    for (name, p), q in zip(a.decoder.state_dict().items(), b.decoder.state_dict().values()):
+        assert torch.equal(p, q), name
+    # patience=0 switches it off: the full budget
+    full = train_neural(dirs, values, num_latents=2, **TINY, **long, patience=0)
+    assert full.report["steps"] == 180 and full.report["stopped_early"] is False
+
+
+def test_early_stopped_file_is_byte_identical(tmp_path):
+    from btfcompress import codec
+    from btfcompress.btf import BTF
+
+    dirs, values = _pca_exact_stack(num_texels=64)
+    btf = BTF(values.permute(2, 0, 1).reshape(30, 8, 8, 3).contiguous(), dirs.double())
+    options = {**TINY, "residual_steps": 40, "joint_steps": 40, "quantized_steps": 40}
+    options.update(max_epochs=1e3, patience=10)
+    reports = [
+        codec.encode(
+            btf, tmp_path / f"{i}.btfc", basis="neural", coeffs=3, quant="u8", quiet=True,
+            model_options=options,
+        )
+        for i in range(2)
+    ]  # fmt: skip
+    assert (tmp_path / "0.btfc").read_bytes() == (tmp_path / "1.btfc").read_bytes()
+    assert reports[0]["psnr_db"] == reports[1]["psnr_db"]
