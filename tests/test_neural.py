@@ -317,3 +317,5 @@ def test_early_stopped_file_is_byte_identical(tmp_path):
     ]  # fmt: skip
     assert (tmp_path / "0.btfc").read_bytes() == (tmp_path / "1.btfc").read_bytes()
     assert reports[0]["psnr_db"] == reports[1]["psnr_db"]
+    assert reports[0]["training"]["planned_steps"] == 120  # encode --json reports it
+    assert reports[0]["training"]["steps"] == reports[1]["training"]["steps"] <= 120

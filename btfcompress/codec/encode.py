@@ -304,6 +304,10 @@ def encode(
     if coding is not None:
         coding = {k: v for k, v in coding.items() if k != "plane_mse"}
     report["coding"] = coding
+    training = getattr(pipe.model, "report", None)  # a learned model's training, if it ran
+    if training:
+        keep = ("steps", "planned_steps", "stopped_early", "train_seconds", "psnr_db")
+        report["training"] = {k: training[k] for k in keep if k in training}
     _warn_loss(path, report, shares, pipe.model)
     return report
 
