@@ -530,20 +530,27 @@ def _coding_target(base_mse, *, coding_loss, target_psnr, max_bytes, lossless):
     return target, max_bytes
 
 
+def _write_states(writer: ContainerWriter, model: LightModel, pca) -> tuple:
+    """Store the light model's and the spatial PCA's tensors; return what the header needs:
+    the model config, its tensors and the spatial config."""
+    config, tensors = model.state()
+    for name, tensor in tensors.items():
+        writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
+    spatial_config = {"kind": "none", "block": 1, "rank": None}
+    if pca is not None:
+        spatial_config, spatial_tensors = pca.state()
+        for name, array in spatial_tensors.items():
+            writer.add(f"spatial/{name}", array)
+    return config, tensors, spatial_config
+
+
 def _write_coded(path, pipe, plan, tiles, pca, encoder):
     """Write the container: model, spatial and coding tensors, coded tiles, header."""
     import numpy as np
 
     source, p = pipe.source, pipe.model.num_latents
     with ContainerWriter(path) as writer:
-        config, tensors = pipe.model.state()
-        for name, tensor in tensors.items():
-            writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
-        spatial_config = {"kind": "none", "block": 1, "rank": None}
-        if pca is not None:
-            spatial_config, spatial_tensors = pca.state()
-            for name, array in spatial_tensors.items():
-                writer.add(f"spatial/{name}", array)
+        config, tensors, spatial_config = _write_states(writer, pipe.model, pca)
         for name, array in plan.coder.tensors().items():
             writer.add(f"coding/{name}", array)
         lengths = []
@@ -644,14 +651,7 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
     source, p = pipe.source, pipe.model.num_latents
     sse, count = 0.0, 0
     with ContainerWriter(path) as writer:
-        config, tensors = pipe.model.state()
-        for name, tensor in tensors.items():
-            writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
-        spatial_config = {"kind": "none", "block": 1, "rank": None}
-        if pca is not None:
-            spatial_config, spatial_tensors = pca.state()
-            for name, array in spatial_tensors.items():
-                writer.add(f"spatial/{name}", array)
+        config, tensors, spatial_config = _write_states(writer, pipe.model, pca)
         for i, (y0, y1) in enumerate(progress(pipe.tiles, desc="quantise", quiet=quiet)):
             q = quantizer.forward(stored[i])
             writer.add(f"tile/{i:06d}", q)

@@ -32,6 +32,7 @@ from ..atomic import atomic_dir, atomic_file
 from ..directions import dirs_to_angles, normalize_lights
 from ..errors import BtfError
 from ..multiview import MultiViewBTF, MultiViewSource
+from .native import _jsonable
 from .ubo2014 import describe_ubo2014, is_ubo2014, open_ubo2014
 
 FORMAT = "btfm"
@@ -132,14 +133,6 @@ def write_btfm(btf: MultiViewBTF, path: str | Path, *, overwrite: bool = False) 
         np.save(tmp / "values.npy", btf.values.detach().to(torch.float32).contiguous().numpy())
         (tmp / "header.json").write_text(json.dumps(header))
     return path
-
-
-def _jsonable(v) -> bool:
-    try:
-        json.dumps(v)
-        return True
-    except TypeError:
-        return False
 
 
 class StackViewsSource(MultiViewSource):
