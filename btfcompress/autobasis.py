@@ -67,6 +67,8 @@ SAMPLE_TEXELS = 2048
 KNEE_DB = 0.25
 #: A design whose R diagonal falls below this fraction of its largest is rank-deficient.
 RANK_TOL = 1e-7
+#: Leave-one-out is undefined where a light's leverage ``h_ii`` is within this of 1.
+LOO_TOL = 1e-6
 
 
 @dataclass
@@ -178,6 +180,7 @@ def cross_validate(
     families: list | None = None,
     colors: list | None = None,
     data_driven: list | None = None,
+    method: str = "loo",
 ) -> tuple[list[Candidate], dict[str, Any]]:
     """Score every candidate; return them (unsorted) and facts about the run.
 
@@ -185,10 +188,15 @@ def cross_validate(
     ----------
     data : BTF or StackSource
         Only its lights are used: cross-validation folds are over them.
+    method : {"loo", "kfold"}
+        How the analytic candidates are scored: exact leave-one-out (the
+        default) or stratified K-fold. Data-driven candidates always use K-fold.
     """
     from .codec import as_source, color_forward, resolve_transfer, transfer_forward
     from .protocol import stratified_folds
 
+    if method not in ("loo", "kfold"):
+        raise BtfError(f"cross-validation method {method!r}: expected 'loo' or 'kfold'")
     start = time.perf_counter()
     source = as_source(data)
     dirs = source.light_dirs.to(torch.float64)
@@ -219,7 +227,9 @@ def cross_validate(
         fam_counts: list[int] = []
         valid_prefix = set(prefixes)
         ranges: dict[tuple[str, int], torch.Tensor] = {}
-        for fi, (fit_idx, held_idx) in enumerate([*fold_list, all_fold]):
+        passes = [*fold_list, all_fold] if method == "kfold" else [all_fold]
+        for fi, (fit_idx, held_idx) in enumerate(passes):
+            last = fi == len(passes) - 1  # every light fitted and scored
             bf, bh = b_all[fit_idx], b_all[held_idx]
             top = (
                 max(p for p in prefixes if p <= len(fit_idx))
@@ -239,20 +249,30 @@ def cross_validate(
             use = max(valid_prefix)
             q, r = q[:, :use], r[:use, :use]
             hmat = torch.linalg.solve_triangular(r, bh[:, :use], upper=True, left=False)
+            if method == "loo":  # hat diagonal per prefix: leave-one-out needs h_ii < 1
+                lev = {p: q[:, :p].square().sum(1) for p in valid_prefix}
+                valid_prefix = {p for p in valid_prefix if float(lev[p].max()) < 1 - LOO_TOL}
+                if not valid_prefix:
+                    break
             preds: dict[tuple[str, int], torch.Tensor] = {}
+            loo: dict[tuple[str, int], torch.Tensor] = {}
             for col, _ in color_list:
                 if (col, 0) in preds:
                     continue
                 y = fitted_y[col][fit_idx]  # (Lf, T, C)
                 lf, t, c = y.shape
                 qty = q.T @ y.reshape(lf, t * c)  # (use, T C)
-                acc = torch.zeros(len(held_idx), t * c, dtype=torch.float32)
+                acc = torch.zeros(len(held_idx), t * c, dtype=torch.float64)
                 done = 0
                 for p in sorted(valid_prefix):
-                    acc = acc + (hmat[:, done:p] @ qty[done:p]).to(torch.float32)
+                    acc += hmat[:, done:p] @ qty[done:p]
                     done = p
-                    preds[(col, p)] = acc.reshape(len(held_idx), t, c).clone()
-                    if fi == len(fold_list):  # all lights: coefficient ranges for quantisation
+                    preds[(col, p)] = acc.to(torch.float32).reshape(len(held_idx), t, c)
+                    if last and method == "loo":  # y_i - e_i / (1 - h_ii): refit without i
+                        yl = y.reshape(lf, t * c)
+                        e = (yl - acc) / (1.0 - lev[p])[:, None]
+                        loo[(col, p)] = (yl - e).to(torch.float32).reshape(lf, t, c)
+                    if last:  # all lights: coefficient ranges for quantisation
                         coef = torch.linalg.solve_triangular(r[:p, :p], qty[:p], upper=True)
                         coef = coef.reshape(p, t, c)
                         ranges[(col, p)] = coef.amax(1) - coef.amin(1)  # (p, C)
@@ -263,13 +283,15 @@ def cross_validate(
                     pc = _chroma_prefix(chroma, p, options, orders, prefixes, valid_prefix)
                     if pc is None:
                         continue
-                    pr = preds[(col, p)]
-                    if pc != p:
-                        pr = pr.clone()
-                        pr[..., 1:] = preds[(col, pc)][..., 1:]
-                    stored = _to_stored(pr, col, transfer, cs, bd)
-                    sse = float((stored - held_truth).square().sum(dtype=torch.float64))
-                    fam_sse.setdefault((col, chroma, p), []).append(sse)
+                    if loo:  # per-light leave-one-out errors, pooled by the stratified folds
+                        err = _light_sse(loo, col, p, pc, transfer, cs, bd, held_truth)
+                        for _, held in fold_list:
+                            fam_sse.setdefault((col, chroma, p), []).append(float(err[held].sum()))
+                    err = _light_sse(preds, col, p, pc, transfer, cs, bd, held_truth)
+                    fam_sse.setdefault((col, chroma, p), []).append(float(err.sum()))
+            if loo:
+                per_light = held_truth[0].numel()
+                fam_counts += [len(held) * per_light for _, held in fold_list]
             fam_counts.append(held_truth.numel())
         if not valid_prefix:
             continue
@@ -305,6 +327,7 @@ def cross_validate(
         )
     info = {
         "folds": k,
+        "method": method,
         "texels": int(values.shape[1]),
         "candidates": len(cands),
         "seconds": time.perf_counter() - start,
@@ -312,6 +335,16 @@ def cross_validate(
         "domain": domain,
     }
     return cands, info
+
+
+def _light_sse(preds, col, p, pc, transfer, cs, bd, truth) -> torch.Tensor:
+    """``(L,)`` squared error per light on the stored scale; chroma from prefix ``pc``."""
+    pr = preds[(col, p)]
+    if pc != p:
+        pr = pr.clone()
+        pr[..., 1:] = preds[(col, pc)][..., 1:]
+    stored = _to_stored(pr, col, transfer, cs, bd)
+    return (stored - truth).square().sum(dim=(1, 2), dtype=torch.float64)
 
 
 def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, models):

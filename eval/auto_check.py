@@ -70,6 +70,7 @@ def check_dataset(name: str, btf, workdir: Path) -> dict:
         label: {"fixed": 0.0, "auto": 0.0, "bytes": [], "choices": []} for label, _ in FIXED
     }
     fixed_err = {}
+    choices, auto_bytes = [], []
     for i, (fit_i, held_i) in enumerate(pairs):
         t0 = time.perf_counter()
         scored = autobasis.cross_validate(fit_i)
@@ -78,6 +79,8 @@ def check_dataset(name: str, btf, workdir: Path) -> dict:
         p.unlink(missing_ok=True)
         rep = autobasis.encode_auto(fit_i, p, scored=scored)
         n = held_i.num_lights
+        choices.append(rep["auto"]["choice"]["label"])
+        auto_bytes.append(rep["bytes"])
         acc["cv"] += 10 ** (-rep["auto"]["cv_psnr_db"] / 10) * n
         acc["auto"] += _held_mse(p, held_i) * n
         acc["n"] += n
@@ -127,7 +130,13 @@ def check_dataset(name: str, btf, workdir: Path) -> dict:
             except Exception as exc:  # noqa: BLE001
                 fixed_err[label] = f"auto: {str(exc).splitlines()[0]}"
     cv_all, held_all = psnr_from_mse(acc["cv"] / acc["n"]), psnr_from_mse(acc["auto"] / acc["n"])
-    out["auto"].update(cv_psnr_db=cv_all, heldout_psnr_db=held_all, cv_error_db=cv_all - held_all)
+    out["auto"].update(
+        cv_psnr_db=cv_all,
+        heldout_psnr_db=held_all,
+        cv_error_db=cv_all - held_all,
+        choices=choices,
+        mean_bytes=int(sum(auto_bytes) / len(auto_bytes)),
+    )
     rows = []
     for label, _ in FIXED:
         if label in fixed_err:
@@ -149,6 +158,84 @@ def check_dataset(name: str, btf, workdir: Path) -> dict:
         )
     out["equal_bytes"] = rows
     return out
+
+
+def choice_row(result: dict) -> dict:
+    """What auto chose, and what the best fixed configuration scored (one dataset)."""
+    a = result["auto"]
+    fixed = [r for r in result["equal_bytes"] if "fixed_heldout_db" in r]
+    best = max(fixed, key=lambda r: r["fixed_heldout_db"]) if fixed else None
+    counts: dict[str, int] = {}
+    for c in a["choices"]:
+        counts[c] = counts.get(c, 0) + 1
+    return {
+        "dataset": result["dataset"],
+        "auto_choice": ", ".join(f"{c} x{n}" if n > 1 else c for c, n in counts.items()),
+        "auto_bytes": a["mean_bytes"],
+        "auto_cv_psnr_db": a["cv_psnr_db"],
+        "auto_heldout_psnr_db": a["heldout_psnr_db"],
+        "best_fixed": best["fixed"] if best else None,
+        "best_fixed_bytes": best["bytes"] if best else None,
+        "best_fixed_heldout_db": best["fixed_heldout_db"] if best else None,
+        "auto_minus_best_fixed_db": (
+            a["heldout_psnr_db"] - best["fixed_heldout_db"] if best else None
+        ),
+    }
+
+
+CHOICE_COLUMNS = [
+    "dataset",
+    "auto chose (per withheld fold)",
+    "auto bytes",
+    "auto CV estimate (dB)",
+    "auto withheld (dB)",
+    "best fixed",
+    "its bytes",
+    "its withheld (dB)",
+    "auto - best fixed (dB)",
+]
+
+
+def choice_table(results: list[dict]) -> list[list]:
+    """Rows of :data:`CHOICE_COLUMNS`, one per dataset."""
+    rows = []
+    for r in results:
+        c = choice_row(r)
+        rows.append([c[k] for k in list(c)])
+    return rows
+
+
+def add_to_document(d, results: list[dict]) -> None:
+    """The "what auto chose" section of an :class:`eval.report.Document`."""
+    d.heading("What auto chose, and what the best fixed choice would have scored")
+    d.para(
+        "`--basis auto` (no target) against the fixed configurations "
+        f"({', '.join(label for label, _ in FIXED)}; u8, RGB), measured as "
+        "`python -m eval.auto_check` does: each stratified fold of the lights (a fifth, "
+        "spanning the dome) is in turn withheld from every encode, the PSNRs pool the "
+        "withheld lights (each once), on the stored scale. Auto's choice is made per fold; "
+        "its CV estimate uses only the lights it was given. The best fixed configuration is "
+        "the one of highest withheld PSNR, whatever its size."
+    )
+    d.table(CHOICE_COLUMNS, choice_table(results))
+    d.heading("Auto at the size of each fixed configuration", 3)
+    d.table(
+        ["dataset", "fixed", "bytes", "fixed withheld (dB)", "auto withheld (dB)", "difference"],
+        [
+            [
+                r["dataset"],
+                e["fixed"],
+                e["bytes"],
+                e["fixed_heldout_db"],
+                e["auto_heldout_db"],
+                e["auto_minus_fixed_db"],
+            ]
+            if "error" not in e
+            else [r["dataset"], e["fixed"], None, None, None, e["error"]]
+            for r in results
+            for e in r["equal_bytes"]
+        ],
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

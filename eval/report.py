@@ -8,7 +8,9 @@ writes, atomically:
 * ``DIR/report.html`` with PNG figures in ``DIR/figures/``;
 * ``DIR/summary.md``, the same tables in Markdown;
 * ``DIR/results.json``, the strict ``{"metadata", "results"}`` document;
-* ``DIR/stability.json``, the "stability at the extremes" measurements.
+* ``DIR/stability.json``, the "stability at the extremes" measurements;
+* ``DIR/auto.json``, what ``--basis auto`` chose on each dataset against the
+  fixed configurations (:mod:`eval.auto_check`; ``--no-auto`` skips it).
 
 Big captures are cut to a centred ``--crop`` window (default 128 x 128
 texels, full resolution) so the whole report stays under 30 minutes on a
@@ -565,6 +567,7 @@ def build_document(
     *,
     command: str,
     wall_seconds: float,
+    auto: list[dict[str, Any]] | None = None,
 ) -> Document:
     meta = doc["metadata"]
     rows = doc["results"]
@@ -578,6 +581,10 @@ def build_document(
         rs = [r for r in rows if r["dataset"] == name]
         if rs:
             _dataset_section(d, name, rs, figures.get(name, {}))
+    if auto is not None:
+        from . import auto_check
+
+        auto_check.add_to_document(d, auto)
     _notes_section(d, rows, meta["skipped"])
     if stability is not None:
         from . import stability as stab
@@ -616,6 +623,11 @@ def _parse(argv):
         help="add the learned 'neural' model (slow: minutes per dataset)",
     )
     p.add_argument("--no-stability", action="store_true", help="skip the stability section")
+    p.add_argument(
+        "--no-auto",
+        action="store_true",
+        help="skip the 'what auto chose' section (eval.auto_check: minutes per dataset)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p.parse_args(argv)
 
@@ -704,11 +716,28 @@ def main(argv: list[str] | None = None) -> int:
                     (tmp / "stability.json").write_text(
                         json.dumps(stability, indent=1, allow_nan=False)
                     )
+                auto = None
+                if not args.no_auto:
+                    from . import auto_check
+
+                    auto = []
+                    for name, btf in btfs.items():
+                        if not args.quiet:
+                            print(f"auto check: {name}", file=sys.stderr, flush=True)
+                        (work / "auto").mkdir(exist_ok=True)
+                        auto.append(auto_check.check_dataset(name, btf, work / "auto"))
+                    (tmp / "auto.json").write_text(json.dumps(auto, indent=1, allow_nan=False))
                 wall = time.perf_counter() - t0
                 doc["metadata"]["report_wall_seconds"] = wall
                 harness.write_results(doc, tmp / "results.json")
                 document = build_document(
-                    doc, figures, stability, stab_figs, command=command, wall_seconds=wall
+                    doc,
+                    figures,
+                    stability,
+                    stab_figs,
+                    command=command,
+                    wall_seconds=wall,
+                    auto=auto,
                 )
                 (tmp / "summary.md").write_text(document.markdown())
                 (tmp / "report.html").write_text(document.html())

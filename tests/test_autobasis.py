@@ -49,8 +49,10 @@ def _plain_cv(btf, basis, order, options, chroma=None, color="rgb"):
 
 
 def test_nested_qr_matches_plain_fits(grooves):
-    cands, info = autobasis.cross_validate(grooves, quant="f32", texels=10_000)
-    assert info["texels"] == 100 and info["folds"] == 5
+    cands, info = autobasis.cross_validate(
+        grooves, quant="f32", texels=10_000, method="kfold", data_driven=[]
+    )
+    assert info["texels"] == 100 and info["folds"] == 5 and info["method"] == "kfold"
     by = {c.label(): c for c in cands}
     checks = [
         ("legendre-fourier K=2", ("legendre-fourier", 2, {}, None, "rgb")),
@@ -63,6 +65,67 @@ def test_nested_qr_matches_plain_fits(grooves):
         want = _plain_cv(grooves, basis, order, opts, chroma, color)
         assert by[label].cv_psnr_db == pytest.approx(want, abs=1e-3), label
         assert by[label].quant_mse == 0.0
+
+
+def _brute_loo(btf, basis, order, options, chroma=None, color="rgb"):
+    """Leave-one-out by refitting: numpy lstsq on every light but one, predict that one."""
+    import numpy as np
+
+    from btfcompress.relight import color_matrix
+
+    fn = get_basis(basis, order=order, **options)
+    a_all = fn.evaluate(btf.light_dirs).numpy()
+    if basis == "legendre-fourier" and options.get("constant"):  # constant first, as auto's
+        a_all = np.concatenate([a_all[:, -1:], a_all[:, :-1]], 1)
+    m = color_matrix(color).numpy()
+    y_all = btf.values.to(torch.float64).numpy() @ np.linalg.inv(m).T
+    n = y_all.shape[0]
+    err = np.zeros(n)
+    for i in range(n):
+        keep = [j for j in range(n) if j != i]
+        pred = np.empty(y_all.shape[1:])
+        for c in range(3):
+            k = fn.num_coeffs if (chroma is None or c == 0) else chroma
+            y = y_all[keep][..., c].reshape(n - 1, -1)
+            coef = np.linalg.lstsq(a_all[keep][:, :k], y, rcond=None)[0]
+            pred[..., c] = (a_all[i, :k] @ coef).reshape(y_all.shape[1:3])
+        rgb = pred @ m.T
+        err[i] = ((rgb - btf.values[i].double().numpy()) ** 2).sum()
+    return err
+
+
+def test_loo_matches_brute_force_refits(grooves):
+    """The closed form y_i - e_i / (1 - h_ii) equals a refit without light i, per fold group."""
+    cands, info = autobasis.cross_validate(grooves, quant="f32", texels=10_000, data_driven=[])
+    assert info["method"] == "loo"
+    by = {c.label(): c for c in cands}
+    folds = protocol.stratified_folds(grooves.light_dirs, 5)
+    per_light = grooves.values[0].numel()
+    checks = [
+        ("legendre-fourier K=3", ("legendre-fourier", 3, {}, None, "rgb")),
+        ("legendre-fourier K=4 +const", ("legendre-fourier", 4, {"constant": True}, None, "rgb")),
+        ("hsh K=4", ("hsh", 4, {}, None, "rgb")),
+        ("ptm K=2", ("ptm", 2, {}, None, "rgb")),
+        ("hsh K=3 ycbcr chroma=4", ("hsh", 3, {}, 4, "ycbcr")),
+    ]
+    for label, (basis, order, opts, chroma, color) in checks:
+        err = _brute_loo(grooves, basis, order, opts, chroma, color)
+        want = metrics.psnr_from_mse(err.sum() / (len(err) * per_light))
+        assert by[label].cv_psnr_db == pytest.approx(want, abs=1e-4), label
+        fold_db = [metrics.psnr_from_mse(err[h].sum() / (len(h) * per_light)) for _, h in folds]
+        assert by[label].cv_fold_psnr_db == pytest.approx(fold_db, abs=1e-4), label
+
+
+def test_loo_undefined_where_a_light_has_full_leverage():
+    """With as many lights as coefficients, removing one leaves the fit underdetermined."""
+    dirs = fibonacci_hemisphere(10)
+    btf = vgroove_btf(dirs, grooves=2, points=4, seed=1)
+    fams = [("legendre-fourier", {}, [1, 2])]  # 4 and 9 coefficients on 10 lights
+    cands, _ = autobasis.cross_validate(btf, families=fams, colors=[("rgb", None)], data_driven=[])
+    assert [c.order for c in cands] == [1, 2]
+    fams = [("legendre-fourier", {"constant": True}, [1, 2])]  # 5 and 10: K=2 is exact
+    cands, _ = autobasis.cross_validate(btf, families=fams, colors=[("rgb", None)], data_driven=[])
+    assert [c.order for c in cands] == [1]
 
 
 def test_choose_rules(grooves):
@@ -133,3 +196,40 @@ def test_pca_candidates_scored_by_real_encodes(grooves, tmp_path):
         sse += float((dec.double() - grooves.values[held_idx].double()).square().sum())
         n += dec.numel()
     assert pca.cv_psnr_db == pytest.approx(metrics.psnr_from_mse(sse / n), abs=1e-3)
+
+
+def test_report_has_the_auto_choice_table(tmp_path):
+    """A small eval.report run carries 'what auto chose' with one row per dataset."""
+    import math
+
+    from eval import auto_check, report
+
+    btf = vgroove_btf(fibonacci_hemisphere(45), grooves=6, points=6, seed=2)
+    btf.values = (btf.values * torch.tensor([0.9, 0.6, 0.3])).contiguous()
+    write_native(btf, tmp_path / "g.btfd")
+    spec = {
+        "datasets": [{"name": "g", "path": str(tmp_path / "g.btfd")}],
+        "configs": [{"basis": "hsh", "orders": [2]}],
+        "repeats": 1,
+        "ssim_max_lights": None,
+    }
+    (tmp_path / "sweep.json").write_text(json.dumps(spec))
+    code = report.main(
+        ["--sweep", str(tmp_path / "sweep.json"), "-o", str(tmp_path / "r"), "--no-stability"]
+        + ["--quiet"]
+    )
+    assert code == 0
+    md = (tmp_path / "r" / "summary.md").read_text()
+    assert "What auto chose, and what the best fixed choice would have scored" in md
+    (res,) = json.loads((tmp_path / "r" / "auto.json").read_text())
+    row = auto_check.choice_row(res)
+    assert row["dataset"] == "g" and len(res["auto"]["choices"]) == 5
+    fixed = [e["fixed_heldout_db"] for e in res["equal_bytes"] if "fixed_heldout_db" in e]
+    assert row["best_fixed_heldout_db"] == max(fixed)
+    assert math.isclose(
+        row["auto_minus_best_fixed_db"], row["auto_heldout_psnr_db"] - max(fixed), abs_tol=1e-12
+    )
+    lines = md.splitlines()
+    at = lines.index("## What auto chose, and what the best fixed choice would have scored")
+    line = next(ln for ln in lines[at:] if ln.startswith("| g |"))
+    assert row["best_fixed"] in line and f"{row['auto_heldout_psnr_db']:.2f}" in line
