@@ -319,6 +319,7 @@ def cross_validate(
         domain,
         quant,
         DATA_DRIVEN if data_driven is None else data_driven,
+        method,
     )
     if not cands:
         raise BtfError(
@@ -347,8 +348,12 @@ def _light_sse(preds, col, p, pc, transfer, cs, bd, truth) -> torch.Tensor:
     return (stored - truth).square().sum(dim=(1, 2), dtype=torch.float64)
 
 
-def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, models):
-    """Candidates of data-driven models: encode the texel sample per fold, decode held lights."""
+def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, models, method):
+    """Candidates of data-driven models: encode the texel sample per fold, decode held lights.
+
+    ``method="loo"``: one encode of every light; the model it learned is held
+    fixed and each light is predicted from the others (:func:`_pca_loo`).
+    """
     from . import codec
     from .btf import BTF
     from .protocol import stored_scale
@@ -357,13 +362,36 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
     n = dirs.shape[0]
     sample = values.to(torch.float32)[:, :, None, :]  # (L, T, 1, C)
     truth = stored_scale(sample, color_space=cs, bit_depth=bd).to(torch.float64)
+    every = (list(range(n)), list(range(n)))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "cv.btfc"
         for basis, sizes in models:
             for k in sizes:
                 sses, counts = [], []
                 try:
-                    for fit_idx, held_idx in [*fold_list, (list(range(n)), list(range(n)))]:
+                    if method == "loo":
+                        if basis != "pca":
+                            raise BtfError(f"leave-one-out: not defined for {basis!r}")
+                        path.unlink(missing_ok=True)
+                        fit = BTF(sample, dirs, color_space=cs, bit_depth=bd)
+                        codec.encode(
+                            fit,
+                            path,
+                            basis=basis,
+                            coeffs=k,
+                            quant=quant or "f32",
+                            domain=domain,
+                            quiet=True,
+                        )
+                        loo, recon, real = _pca_loo(codec.open_compressed(path), sample, cs, bd)
+                        qm = max(0.0, real - recon)  # the coding loss seen on the fitted lights
+                        per_light = truth[0].numel()
+                        sses = [float(loo[h].sum()) + qm * len(h) * per_light for _, h in fold_list]
+                        counts = [len(h) * per_light for _, h in fold_list]
+                        sses.append(real * truth.numel())
+                        counts.append(truth.numel())
+                    folds_to_run = [*fold_list, every] if method == "kfold" else []
+                    for fit_idx, held_idx in folds_to_run:
                         fit = BTF(sample[fit_idx], dirs[fit_idx], color_space=cs, bit_depth=bd)
                         path.unlink(missing_ok=True)
                         # scoring the model, not the coding: image-coded files (quant None)
@@ -389,6 +417,57 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
                 cand.cv_fold_psnr_db = [_psnr(a / b) for a, b in zip(sses[:-1], counts[:-1])]
                 out.append(cand)
     return out
+
+
+def _pca_loo(reader, sample, cs, bd):
+    """Leave-one-out of a learned (joint, unclustered) PCA with its components held fixed.
+
+    For light ``i``: the latents are the least-squares fit to the other lights
+    (``z_-i = (I - W W^T)^-1 (z - W r_i)``, ``W`` the components at light ``i``,
+    ``r_i`` the centred values there), and the mean and components at ``i``
+    are the extension's ridge fit to the other lights (``(g_i - G_ii f_i) / (1 - G_ii)``
+    for the extension's hat matrix ``G``), as decoding at a light the model
+    never saw. Returns the per-light squared errors ``(L,)`` on the stored
+    scale, and the fitted-light MSE of the f64 reconstruction and of the file.
+    """
+    from .codec import transfer_forward
+    from .fit import FitOperator
+    from .protocol import stored_scale
+
+    model = reader.model
+    if model.clusters != 1 or model.blocks != 1 or reader.color != "rgb":
+        raise BtfError("leave-one-out: only joint, unclustered PCA in RGB")
+    n, _, _, c = sample.shape
+    dirs = model.light_dirs
+    transfer = reader.transfer
+    x = transfer_forward(sample[:, :, 0].to(torch.float64), transfer)  # (L, T, C)
+    k = model.k
+    mu = model.mean[0, 0].reshape(c, n)
+    v = model.components[0, 0].reshape(k, c, n)
+    op = FitOperator(model._ext_basis, dirs, ridge=model.extension_ridge)
+    hat = model._ext_basis.evaluate(dirs) @ op.matrix  # (L, L)
+    g = hat.diagonal()
+
+    def held(f):  # (..., L): each light's value from the ridge fit to the others
+        return (f @ hat.T - g * f) / (1.0 - g)
+
+    mu_x, v_x = held(mu), held(v)
+    r = x - mu.T[:, None, :]  # (L, T, C) centred
+    z = torch.einsum("ltc,kcl->tk", r, v)  # the projection: latents from every light
+    truth = stored_scale(sample[:, :, 0].to(torch.float64), color_space=cs, bit_depth=bd)
+    eye = torch.eye(k, dtype=torch.float64)
+    err = torch.empty(n, dtype=torch.float64)
+    for i in range(n):
+        w = v[:, :, i]  # (k, C)
+        zi = torch.linalg.solve(eye - w @ w.T, (z - r[i] @ w.T).T).T  # (T, k)
+        pred = mu_x[:, i] + zi @ v_x[:, :, i]  # (T, C)
+        got = _to_stored(pred, "rgb", transfer, cs, bd)
+        err[i] = (got - truth[i]).square().sum()
+    recon = mu.T[:, None, :] + torch.einsum("tk,kcl->ltc", z, v)
+    recon_mse = float((_to_stored(recon, "rgb", transfer, cs, bd) - truth).square().mean())
+    dec = reader.decode(dirs).values[:, :, 0].to(torch.float64)
+    real = float((stored_scale(dec, color_space=cs, bit_depth=bd) - truth).square().mean())
+    return err, recon_mse, real
 
 
 def _chroma_prefix(chroma, p, options, orders, prefixes, valid) -> int | None:

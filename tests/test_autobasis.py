@@ -181,7 +181,12 @@ def test_cli_default_is_auto(grooves, tmp_path):
 def test_pca_candidates_scored_by_real_encodes(grooves, tmp_path):
     """The PCA candidate's CV figure is a per-fold encode + decode of the texel sample."""
     cands, _ = autobasis.cross_validate(
-        grooves, quant="f32", texels=10_000, families=[], data_driven=[("pca", [4])]
+        grooves,
+        quant="f32",
+        texels=10_000,
+        families=[],
+        data_driven=[("pca", [4])],
+        method="kfold",
     )
     (pca,) = cands
     assert pca.label() == "pca k=4" and pca.encode_kwargs()["coeffs"] == 4
@@ -233,3 +238,39 @@ def test_report_has_the_auto_choice_table(tmp_path):
     at = lines.index("## What auto chose, and what the best fixed choice would have scored")
     line = next(ln for ln in lines[at:] if ln.startswith("| g |"))
     assert row["best_fixed"] in line and f"{row['auto_heldout_psnr_db']:.2f}" in line
+
+
+def test_pca_loo_matches_refits_with_the_components_held(grooves, tmp_path):
+    """PCA leave-one-out: latents refitted on the other lights, the extension refitted too."""
+    from btfcompress.fit import FitOperator
+
+    path = tmp_path / "p.btfc"
+    sample = grooves.values[:, :, :, :].reshape(grooves.num_lights, -1, 1, 3)
+    from btfcompress.btf import BTF
+
+    flat = BTF(sample, grooves.light_dirs, color_space=grooves.color_space, bit_depth=32)
+    codec.encode(flat, path, basis="pca", coeffs=5, quant="f32", domain="stored", quiet=True)
+    reader = codec.open_compressed(path)
+    err, recon, real = autobasis._pca_loo(reader, sample, grooves.color_space, grooves.bit_depth)
+    model = reader.model
+    n, k = grooves.num_lights, 5
+    x = sample[:, :, 0].double()  # linear capture: the fitting domain is the values
+    mu = model.mean[0, 0].reshape(3, n)
+    v = model.components[0, 0].reshape(k, 3, n)
+    z_all = torch.einsum("ltc,kcl->tk", x - mu.T[:, None, :], v)
+    want = torch.empty(n, dtype=torch.float64)
+    for i in range(n):
+        keep = [j for j in range(n) if j != i]
+        op = FitOperator(model._ext_basis, model.light_dirs[keep], ridge=model.extension_ridge)
+        at_i = model._ext_basis.evaluate(model.light_dirs[i : i + 1])[0]  # (Kb,)
+        mu_i = (mu[:, keep] @ op.matrix.T) @ at_i  # (C,)
+        v_i = (v[:, :, keep] @ op.matrix.T) @ at_i  # (k, C)
+        a = v[:, :, keep].reshape(k, -1).T  # (3 (L-1), k), channel-major
+        rhs = (x[keep] - mu[:, keep].T[:, None, :]).permute(1, 2, 0).reshape(x.shape[1], -1)
+        z = torch.linalg.lstsq(a, rhs.T).solution.T  # (T, k)
+        pred = mu_i + z @ v_i
+        want[i] = (pred - x[i]).square().sum()
+    assert torch.allclose(err, want, rtol=1e-6, atol=1e-10)
+    full = mu.T[:, None, :] + torch.einsum("tk,kcl->ltc", z_all, v)
+    assert recon == pytest.approx(float((full - x).square().mean()), rel=1e-9)
+    assert real == pytest.approx(recon, rel=1e-3)  # f32 file: the same reconstruction
