@@ -1,11 +1,27 @@
 """Automatic choice of basis, order, constant term and colour by cross-validation.
 
 ``encode --basis auto`` (the default) scores every candidate of
-:data:`FAMILIES` x orders x :data:`COLORS` on the lights it is given, by the
-stratified K-fold protocol of :mod:`btfcompress.protocol` (never on lights a
-user keeps back), and encodes the best.
+:data:`FAMILIES` x orders x :data:`COLORS` on the lights it is given (never on
+lights a user keeps back) by exact leave-one-out over the lights, and encodes
+the best. (``cross_validate(method="kfold")`` scores by the stratified K-fold
+protocol of :mod:`btfcompress.protocol` instead: each fit then lacks a fifth
+of the lights, which made the estimate pessimistic by up to 1 dB.)
 
-Nested QR: the candidates of one family are the prefixes of one design matrix
+Leave-one-out is closed form for least squares: with ``H = Q Q^T`` the hat
+matrix of the light design (``B = Q R``, shared by every texel and channel),
+the prediction at light ``i`` from a refit on the others is
+``y_i - e_i / (1 - h_ii)``, ``e`` the residual of the fit on every light. The
+candidates of one family are prefixes, so ``h_ii`` of order ``p`` is the sum
+of the first ``p`` squared entries of row ``i`` of ``Q``: one QR serves every
+order. A candidate with some ``h_ii`` within :data:`LOO_TOL` of 1 (a light
+that alone fixes a coefficient) is not scored. PCA (:func:`_pca_loo`): one
+encode of every light; its components are held fixed while each light's
+latents and the extension of the mean and components to that light are
+refitted without it (both closed form). Per-fold figures
+(``cv_fold_psnr_db``) pool the leave-one-out errors of each stratified fold's
+lights.
+
+Nested QR (K-fold): the candidates of one family are the prefixes of one design matrix
 ``B = [b_1 .. b_K]`` (legendre-fourier order k is its first ``(k + 1)^2``
 columns; with the constant, the column ``1`` comes first, which spans the same
 space as the file's orthogonalised constant, so the fits are identical). With
@@ -20,7 +36,7 @@ with decoded values clipped to [0, 1] for integer captures, over an even
 sample of :data:`SAMPLE_TEXELS` texels. The ``u8`` quantisation error is added
 as an estimate: a plane of range ``r`` has uniform error of variance
 ``(r / 255)^2 / 12``, reaching light ``l`` through ``B[l, k]^2`` and the inverse
-colour transform.
+colour transform (PCA: the real encode's excess error on the fitted lights).
 
 Choice rules (:func:`choose`): ``"best"`` (no target) takes the candidate with
 the fewest coefficients whose CV PSNR is within :data:`KNEE_DB` of the best;
@@ -365,6 +381,17 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
     every = (list(range(n)), list(range(n)))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "cv.btfc"
+
+        def encode(fit_idx, basis, k):  # the sample at the lights fit_idx, opened
+            fit = BTF(sample[fit_idx], dirs[fit_idx], color_space=cs, bit_depth=bd)
+            path.unlink(missing_ok=True)
+            # scoring the model, not the coding: image-coded files (quant None)
+            # cost the same coding loss for every candidate, so score them in f32
+            codec.encode(
+                fit, path, basis=basis, coeffs=k, quant=quant or "f32", domain=domain, quiet=True
+            )
+            return codec.open_compressed(path)
+
         for basis, sizes in models:
             for k in sizes:
                 sses, counts = [], []
@@ -372,18 +399,7 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
                     if method == "loo":
                         if basis != "pca":
                             raise BtfError(f"leave-one-out: not defined for {basis!r}")
-                        path.unlink(missing_ok=True)
-                        fit = BTF(sample, dirs, color_space=cs, bit_depth=bd)
-                        codec.encode(
-                            fit,
-                            path,
-                            basis=basis,
-                            coeffs=k,
-                            quant=quant or "f32",
-                            domain=domain,
-                            quiet=True,
-                        )
-                        loo, recon, real = _pca_loo(codec.open_compressed(path), sample, cs, bd)
+                        loo, recon, real = _pca_loo(encode(every[0], basis, k), sample, cs, bd)
                         qm = max(0.0, real - recon)  # the coding loss seen on the fitted lights
                         per_light = truth[0].numel()
                         sses = [float(loo[h].sum()) + qm * len(h) * per_light for _, h in fold_list]
@@ -392,20 +408,7 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
                         counts.append(truth.numel())
                     folds_to_run = [*fold_list, every] if method == "kfold" else []
                     for fit_idx, held_idx in folds_to_run:
-                        fit = BTF(sample[fit_idx], dirs[fit_idx], color_space=cs, bit_depth=bd)
-                        path.unlink(missing_ok=True)
-                        # scoring the model, not the coding: image-coded files (quant None)
-                        # cost the same coding loss for every candidate, so score them in f32
-                        codec.encode(
-                            fit,
-                            path,
-                            basis=basis,
-                            coeffs=k,
-                            quant=quant or "f32",
-                            domain=domain,
-                            quiet=True,
-                        )
-                        dec = codec.open_compressed(path).decode(dirs[held_idx]).values
+                        dec = encode(fit_idx, basis, k).decode(dirs[held_idx]).values
                         got = stored_scale(dec, color_space=cs, bit_depth=bd).to(torch.float64)
                         sses.append(float((got - truth[held_idx]).square().sum()))
                         counts.append(got.numel())

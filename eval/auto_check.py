@@ -258,27 +258,30 @@ def main(argv: list[str] | None = None) -> int:
             btf, _ = load_dataset(DatasetSpec.from_dict(spec))
             r = check_dataset(spec["name"], btf, Path(tmp))
             results.append(r)
-            if not args.json:
-                a = r["auto"]
-                t = r["target"]
+            log = sys.stderr if args.json else sys.stdout  # --json: progress on stderr
+            a = r["auto"]
+            t = r["target"]
+            print(
+                f"{r['dataset']}: auto (fold 0) {a['choice']}; pooled over folds cv "
+                f"{a['cv_psnr_db']:.2f} held-out {a['heldout_psnr_db']:.2f} "
+                f"(cv error {a['cv_error_db']:+.2f} dB); CV {r['cv_seconds']:.1f} s; "
+                f"target {t['target_psnr_db']:.2f} met={t['met']}; per fold "
+                f"{', '.join(a['choices'])}",
+                file=log,
+                flush=True,
+            )
+            for row in r["equal_bytes"]:
+                if "error" in row:
+                    print(f"   {row['fixed']:28s} error: {row['error']}", file=log, flush=True)
+                    continue
                 print(
-                    f"{r['dataset']}: auto (fold 0) {a['choice']}; pooled over folds cv "
-                    f"{a['cv_psnr_db']:.2f} held-out {a['heldout_psnr_db']:.2f} "
-                    f"(cv error {a['cv_error_db']:+.2f} dB); CV {r['cv_seconds']:.1f} s; "
-                    f"target {t['target_psnr_db']:.2f} met={t['met']}",
+                    f"   {row['fixed']:28s} {row['bytes']:8d} B held-out "
+                    f"{row['fixed_heldout_db']:6.2f} | auto {row['auto_heldout_db']:6.2f} "
+                    f"({row['auto_minus_fixed_db']:+.2f}) ok={row['ok']} "
+                    f"{', '.join(row['auto_choices'])}",
+                    file=log,
                     flush=True,
                 )
-                for row in r["equal_bytes"]:
-                    if "error" in row:
-                        print(f"   {row['fixed']:28s} error: {row['error']}", flush=True)
-                        continue
-                    print(
-                        f"   {row['fixed']:28s} {row['bytes']:8d} B held-out "
-                        f"{row['fixed_heldout_db']:6.2f} | auto {row['auto_heldout_db']:6.2f} "
-                        f"({row['auto_minus_fixed_db']:+.2f}) ok={row['ok']} "
-                        f"{', '.join(row['auto_choices'])}",
-                        flush=True,
-                    )
     summary = {
         "datasets": len(results),
         "equal_bytes_ok": sum(r2["ok"] for r in results for r2 in r["equal_bytes"] if "ok" in r2),

@@ -274,3 +274,37 @@ def test_pca_loo_matches_refits_with_the_components_held(grooves, tmp_path):
     full = mu.T[:, None, :] + torch.einsum("tk,kcl->ltc", z_all, v)
     assert recon == pytest.approx(float((full - x).square().mean()), rel=1e-9)
     assert real == pytest.approx(recon, rel=1e-3)  # f32 file: the same reconstruction
+
+
+def test_loo_ranks_a_known_truth_first():
+    """Data from hsh order 2 plus noise: LOO peaks at order 2, falls on either side, and
+    predicts the error at lights never seen (fresh directions of the same model)."""
+    from btfcompress.btf import BTF
+
+    gen = torch.Generator().manual_seed(3)
+    dirs = fibonacci_hemisphere(70)
+    fresh = fibonacci_hemisphere(301)[::7]  # other directions, spread over the dome
+    truth = get_basis("hsh", order=2)
+    coef = torch.randn(truth.num_coeffs, 30 * 30, 1, dtype=torch.float64, generator=gen) * 0.2
+    sigma = 0.01
+
+    def stack(d):
+        clean = torch.einsum("lk,ktc->ltc", truth.evaluate(d), coef)
+        return clean + sigma * torch.randn(clean.shape, dtype=torch.float64, generator=gen)
+
+    btf = BTF(stack(dirs).reshape(70, 30, 30, 1).float(), dirs, color_space="linear", bit_depth=32)
+    fams = [("hsh", {}, [1, 2, 3, 4])]
+    cands, _ = autobasis.cross_validate(
+        btf, families=fams, data_driven=[], quant="f32", texels=900, colors=[("rgb", None)]
+    )
+    by = {c.order: c.cv_psnr_db for c in cands}
+    assert by[1] < by[2] - 3.0 and by[2] > by[3] > by[4]
+    chosen, _ = autobasis.choose(cands)
+    assert chosen.order == 2
+    # the estimate against the error at fresh lights of a fit on every light
+    fn = get_basis("hsh", order=2)
+    y = btf.values.reshape(70, -1).double()
+    c2 = torch.linalg.lstsq(fn.evaluate(dirs), y).solution
+    new = stack(fresh).reshape(len(fresh), -1)
+    held = metrics.psnr_from_mse(float((fn.evaluate(fresh) @ c2 - new).square().mean()))
+    assert by[2] == pytest.approx(held, abs=0.15)
