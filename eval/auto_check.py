@@ -19,6 +19,8 @@ other lights:
    PSNR minus 1 dB: the encode's fitted PSNR must meet it.
 
 Cross-validation runs once per outer fold; the PSNRs are on the stored scale.
+Progress is printed per capture (on stderr with ``--json``). :func:`choice_row`
+and :func:`add_to_document` give ``eval.report`` its "what auto chose" section.
 """
 
 from __future__ import annotations
