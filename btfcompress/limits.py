@@ -37,10 +37,11 @@ def _int(value: Any, where: str, low: int, high: int) -> int:
 def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
     """Raise :class:`BtfError` unless the codec metadata of ``path`` is sane.
 
-    Checks the source sizes (texels <= :data:`MAX_TEXELS`, lights <=
-    :data:`MAX_LIGHTS`), that the light list has one finite 3-vector per light,
-    that the model ``kind`` is registered, and that the tiles cover the rows in
-    order, each naming a stored tensor whose shape agrees with the sizes.
+        Checks the source sizes (texels <= :data:`MAX_TEXELS`, lights <=
+        :data:`MAX_LIGHTS`), that the light list has one finite 3-vector per light,
+        that the model ``kind`` is registered, and that the tiles cover the rows in
+        order, each naming a stored tensor whose shape agrees with the sizes, and
+    per-texel orders (:func:`btfcompress.texelorders.check_meta`, the label map's entry).
     """
     from .models import available_models
 
@@ -100,3 +101,17 @@ def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
         y = y1
     if y != h:
         raise BtfError(f"{path}: header tiles cover rows [0, {y}); expected [0, {h})")
+    coefficients = meta.get("coefficients")
+    groups = coefficients.get("texel_groups") if isinstance(coefficients, dict) else None
+    if groups is not None:  # per-texel orders: the counts, ranks and the label map's entry
+        from .texelorders import TENSOR, check_meta
+
+        check_meta(groups, str(path), planes=planes, height=h, width=w)
+        entry = tensors.get(TENSOR)
+        if not isinstance(entry, dict):
+            raise BtfError(f"{path}: header lists texel groups but {TENSOR} is not stored")
+        if entry.get("dtype") != "|u1" or list(entry.get("shape", [])) != groups["shape"]:
+            raise BtfError(
+                f"{path}: {TENSOR} is {entry.get('dtype')!r} {entry.get('shape')!r}; expected "
+                f"uint8 {groups['shape']}"[:200]
+            )

@@ -510,6 +510,8 @@ class Allocation:
     bytes: int
     mse: float
     plane_mse: list[float]
+    #: The Lagrange multiplier of the allocation (MSE per byte; None: lossless).
+    lam: float | None = None
 
     def to_json(self, codec: PlaneCodec) -> dict[str, Any]:
         return {
@@ -611,7 +613,8 @@ def allocate(
         picks = _pick(options, lam)
     nb, d, per = _totals(options, picks)
     levels = [int(o[0][k]) for o, k in zip(options, picks)]
-    return Allocation(levels=levels, bytes=int(nb), mse=d, plane_mse=per)
+    lam = None if max_bytes is None and target_mse is None else lam
+    return Allocation(levels=levels, bytes=int(nb), mse=d, plane_mse=per, lam=lam)
 
 
 def rd_frontier(measure: TileMeasure, gains: np.ndarray, *, points: int = 60) -> np.ndarray:
@@ -770,6 +773,8 @@ class PlaneCoder:
     scale: np.ndarray
     fill: np.ndarray
     rotation: LatentRotation | None = None
+    #: Per-texel orders (:class:`btfcompress.texelorders.TexelOrders`), or None.
+    orders: Any = None
 
     def to_meta(self) -> dict[str, Any]:
         return {
@@ -822,11 +827,18 @@ class PlaneCoder:
         _map(one, range(len(self.levels)))
         return out
 
-    def decode_tile(self, blob: bytes | np.ndarray, lengths: Sequence[int], shape) -> torch.Tensor:
-        """Coefficient planes ``(P, h, w)`` float32 (rotation undone) of one tile."""
+    def decode_tile(
+        self, blob: bytes | np.ndarray, lengths: Sequence[int], shape, y0: int = 0
+    ) -> torch.Tensor:
+        """Coefficient planes ``(P, h, w)`` float32 (rotation undone) of the tile at row ``y0``.
+
+        With per-texel orders the stored planes beyond each texel's count are zeroed first.
+        """
         stored = decode_tile(
             blob, lengths, self.levels, self.codec, self.offset, self.scale, self.fill, shape
         )
+        if self.orders is not None:
+            self.orders.apply(stored, y0)
         return stored if self.rotation is None else self.rotation.inverse(stored)
 
 
@@ -841,6 +853,7 @@ class CodingPlan:
     exact: list[int] = field(default_factory=list)
     _tiles: Any = field(repr=False, default=None)
     _blobs: list | None = field(repr=False, default=None)
+    _rows: list[int] = field(repr=False, default_factory=list)  # first row of each tile
 
     def reallocate(self, **targets: Any) -> None:
         """Allocate again on the same measurements (``max_bytes``, ``target_mse``)."""
@@ -859,7 +872,9 @@ class CodingPlan:
     def _stored(self, i: int) -> torch.Tensor:
         planes = self._tiles[i]
         rot = self.coder.rotation
-        return planes if rot is None else rot.forward(planes)
+        z = planes if rot is None else rot.forward(planes)
+        orders = self.coder.orders
+        return z if orders is None else orders.flatten(z, self._rows[i])
 
 
 def plan_coding(
@@ -872,13 +887,17 @@ def plan_coding(
     max_bytes: float | None = None,
     lossless: bool = False,
     progress_fn=None,
+    orders: Any = None,
+    rows: Sequence[int] = (),
 ) -> CodingPlan:
     """Rotate, map, measure and allocate the planes of ``tiles[0..num_tiles)``.
 
     ``tiles[i]`` is the float32 ``(P, h, W)`` coefficient planes of tile ``i`` (a
     spill file or a list). Two passes: ranges and means of the stored planes, then
     every level of every plane of every tile coded and measured. ``lossless``
-    keeps every plane at its finest level (lossless).
+    keeps every plane at its finest level (lossless). ``orders``
+    (:class:`~btfcompress.texelorders.TexelOrders`) cuts each tile's stored planes
+    beyond the texels' counts, tile ``i`` starting at row ``rows[i]``.
     """
     rot = setup.rotation
     if rot is not None and rot.can_mix() and np.ptp(setup.gains) <= 1e-12 * setup.gains.max():
@@ -886,7 +905,8 @@ def plan_coding(
 
     def stored(i):
         x = tiles[i]
-        return x if rot is None else rot.forward(x)
+        z = x if rot is None else rot.forward(x)
+        return z if orders is None else orders.flatten(z, rows[i])
 
     low = high = total = None
     count = 0
@@ -935,9 +955,16 @@ def plan_coding(
         target_mse=None if lossless else target_mse,
         exact=setup.exact,
     )
-    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot)
+    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot, orders)
     return CodingPlan(
-        coder, alloc, merged, setup.gains, list(setup.exact), _tiles=tiles, _blobs=blobs
+        coder,
+        alloc,
+        merged,
+        setup.gains,
+        list(setup.exact),
+        _tiles=tiles,
+        _blobs=blobs,
+        _rows=list(rows),
     )
 
 

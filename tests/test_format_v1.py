@@ -76,8 +76,8 @@ def test_header_round_trip_and_versions():
     header = FileHeader.from_json(meta)
     assert header.version == 1 and "header_version" not in meta
     assert header.to_json() == meta and list(header.to_json()) == list(meta)
-    with pytest.raises(BtfError, match="header version 3 needs a newer btfcompress"):
-        FileHeader.from_json({**meta, "header_version": 3})
+    with pytest.raises(BtfError, match="header version 4 needs a newer btfcompress"):
+        FileHeader.from_json({**meta, "header_version": 4})
     with pytest.raises(BtfError, match="incomplete .btfc header"):  # v2 needs its coding
         FileHeader.from_json({**meta, "header_version": 2})
     with pytest.raises(BtfError, match="incomplete .btfc header"):

@@ -79,6 +79,14 @@ def register(subparsers) -> None:
     coding.add_argument(
         "--codec-effort", type=int, default=None, help="JPEG XL effort 1..9 (default 3)"
     )
+    coding.add_argument(
+        "--texel-orders",
+        default="off",
+        choices=["off", "auto", "always"],
+        help="auto: texel blocks keep their own number of coefficients (a flat patch fewer "
+        "than a crevice), chosen by rate and distortion, used when predicted to save bytes; "
+        "always: used even when not (to measure it); default off (measured: it does not save)",
+    )
     p.add_argument(
         "--color",
         default="rgb",
@@ -191,6 +199,8 @@ def run(args) -> dict:
     from .multiview import encode_views_command, wants_all_views
 
     if wants_all_views(args):
+        if args.texel_orders != "off":
+            raise BtfError("--texel-orders: not supported for multi-view files")
         return encode_views_command(args, options, model_options)
     source = open_stack(args.input, **options)
     auto = args.basis == "auto"
@@ -199,6 +209,8 @@ def run(args) -> dict:
     if auto:
         if args.order is not None or args.coeffs is not None or args.chroma_coeffs is not None:
             raise BtfError("--basis auto chooses the order: drop --order/--coeffs/--chroma-coeffs")
+        if args.texel_orders != "off":
+            raise BtfError("--texel-orders: needs a fixed --basis (auto chooses one global order)")
         if args.scene is not None or model_options:
             raise BtfError("--basis auto: --scene, --constant and --option need a fixed --basis")
         from ..autobasis import encode_auto
@@ -234,6 +246,8 @@ def run(args) -> dict:
 
         if args.spatial_rank is not None or args.spatial_energy is not None:
             raise BtfError("encode --scene: spatial PCA is not supported with a scene")
+        if args.texel_orders != "off":
+            raise BtfError("encode --scene: --texel-orders is not supported with a scene")
         return encode_for_scene(
             source,
             args.output,
@@ -271,6 +285,7 @@ def run(args) -> dict:
         spatial_energy=args.spatial_energy,
         spatial_block=args.spatial_block,
         tile_rows=args.tile_rows,
+        texel_orders=args.texel_orders,
         quiet=args.quiet or None,
     )
 

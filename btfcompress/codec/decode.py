@@ -114,6 +114,14 @@ class CompressedStack:
             raise BtfError(
                 f"{self.path}: incomplete .btfc coding header ({exc!r} missing or bad)"
             ) from None
+        groups = h.coefficients.get("texel_groups")
+        if groups is not None:  # per-texel orders (header version 3)
+            from ..texelorders import TENSOR, TexelOrders
+
+            labels = self.reader.read(TENSOR)
+            orders = TexelOrders.from_meta(groups, labels, str(self.path))
+            orders.fill = self.coder.fill  # a cut plane is its mean, as a dropped one
+            self.coder.orders = orders
 
     def _open_quant(self, h: FileHeader) -> None:
         try:
@@ -136,7 +144,7 @@ class CompressedStack:
         if self.coder is not None:
             b = 1 if self.spatial is None else self.spatial.block
             shape = (-(-(y1 - y0) // b), -(-self.width // b))
-            planes = self.coder.decode_tile(blob, self.coding_lengths[i], shape)
+            planes = self.coder.decode_tile(blob, self.coding_lengths[i], shape, y0)
         else:
             planes = self.quantizer.inverse(blob)
         if self.spatial is not None:

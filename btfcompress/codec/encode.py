@@ -31,7 +31,7 @@ from ..models import LightModel, build_light_model
 from ..progress import progress
 from ..protocol import compression_ratio, psnr_from_mse, stored_scale
 from .decode import reconstruct_planes
-from .header import HEADER_VERSION, FileHeader, SourceInfo
+from .header import HEADER_VERSION, HEADER_VERSION_GROUPS, FileHeader, SourceInfo
 from .stages import Colour, Quantizer, RangeMeter, SpatialPCA, Transfer, check_quant, to_patches
 from .streaming import Spill, as_source, release, sample_texels, tile_rows
 
@@ -148,6 +148,7 @@ def encode(
     learn_texels: int | None = None,
     spatial_samples: int = SPATIAL_SAMPLES,
     model_options: dict[str, Any] | None = None,
+    texel_orders: str = "off",
     quiet: bool | None = None,
 ) -> dict[str, Any]:
     """Compress a light stack to a ``.btfc`` file, streaming it in row blocks.
@@ -200,6 +201,11 @@ def encode(
         fit in ``LEARN_ALL_BYTES`` (2 GiB), else an even sample of that size.
     spatial_samples : int
         Sample size for learning the spatial PCA.
+    texel_orders : {"off", "auto", "always"}
+        ``"auto"``: texel blocks keep their own number of coefficients, chosen by
+        the allocation's rate and distortion (:mod:`btfcompress.texelorders`;
+        header version 3); used only when predicted to save bytes. ``"always"``:
+        used even when predicted to lose (to measure it).
 
     Returns
     -------
@@ -212,7 +218,9 @@ def encode(
         quantisation or coding), ``coding_loss_db``, ``coding`` (the allocation:
         codec, level per plane, dropped planes, codestream bytes, predicted coding
         MSE; None with ``quant``), ``encode_seconds``, ``quant``, ``color``,
-        ``spatial_rank``, ``spatial_energy``, ``tiles``, ``path``. Warns
+        ``spatial_rank``, ``spatial_energy``, ``tiles``, ``path``, ``texel_orders``
+        (None when off; else whether used, groups, counts and fractions per group,
+        predicted bytes and MSE against the global order). Warns
         (:class:`~btfcompress.errors.CodingLossWarning`, naming the planes) when
         quantisation and coding cost more than :data:`WARN_LOSS_DB` and the file
         scores below :data:`QUIET_ABOVE_DB`.
@@ -221,6 +229,7 @@ def encode(
     source, path = as_source(data), Path(path)
     spatial = spatial_rank is not None or spatial_energy is not None
     _check_parameters(source, path, quant or "u8", spatial, spatial_block)
+    _check_texel_orders(texel_orders, quant, spatial, lossless)
     plane_codec = _check_coding(
         quant, codec, coding_loss, target_psnr, max_bytes, lossless, codec_effort
     )
@@ -289,6 +298,7 @@ def encode(
                 target_psnr=target_psnr,
                 max_bytes=max_bytes,
                 lossless=lossless,
+                texel_orders=texel_orders,
             )
             shares = coding["plane_mse"]
     finally:
@@ -301,7 +311,9 @@ def encode(
         if report["psnr_db"] is None or report["psnr_unquantised_db"] is None
         else report["psnr_unquantised_db"] - report["psnr_db"]
     )
+    report["texel_orders"] = None
     if coding is not None:
+        report["texel_orders"] = coding.pop("texel_orders", None)
         coding = {k: v for k, v in coding.items() if k != "plane_mse"}
     report["coding"] = coding
     training = getattr(pipe.model, "report", None)  # a learned model's training, if it ran
@@ -453,6 +465,7 @@ def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **tar
     groups = getattr(pipe, "groups", [[i] for i in range(len(pipe.tiles))])
     tiles = _Grouped(stored, groups)
     base = unq.mse
+    texel_orders = targets.pop("texel_orders", "off")
     target_mse, max_bytes = _coding_target(base, **targets)
     budget = None
     if max_bytes is not None:  # a first guess; the written size corrects it below
@@ -471,15 +484,36 @@ def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **tar
         lossless=targets["lossless"],
         progress_fn=lambda it: progress(it, desc="measure", quiet=quiet),
     )
+    orders_report = None
+    if texel_orders != "off":
+        from ..texelorders import plan_with_orders
+
+        plan, _, orders_report = plan_with_orders(
+            plan,
+            tiles,
+            [tuple(t) for t in pipe.tiles],
+            setup,
+            pipe.model,
+            codec,
+            height=pipe.source.height,
+            width=pipe.source.width,
+            target_mse=target_mse,
+            max_bytes=budget,
+            progress_fn=lambda it: progress(it, desc="measure cut", quiet=quiet),
+            always=texel_orders == "always",
+        )
     if max_bytes is None:
         _write_coded(path, pipe, plan, tiles, pca, encoder)
     else:
-        _write_within(path, max_bytes, pipe, plan, tiles, pca, encoder, target_mse)
+        cut = (orders_report or {}).get("cut_mse", 0.0) if plan.coder.orders is not None else 0.0
+        within = None if target_mse is None else target_mse - cut
+        _write_within(path, max_bytes, pipe, plan, tiles, pca, encoder, within)
     sse, count = _decoded_error(path, pipe, quiet)
     coding = plan.allocation.to_json(codec)
     coding["target_coding_mse"] = target_mse
     coding["unquantised_mse"] = base
     coding["plane_mse"] = plan.allocation.plane_mse
+    coding["texel_orders"] = orders_report
     return sse, count, coding
 
 
@@ -553,6 +587,11 @@ def _write_coded(path, pipe, plan, tiles, pca, encoder):
         config, tensors, spatial_config = _write_states(writer, pipe.model, pca)
         for name, array in plan.coder.tensors().items():
             writer.add(f"coding/{name}", array)
+        orders = plan.coder.orders
+        if orders is not None:
+            from ..texelorders import TENSOR
+
+            writer.add(TENSOR, orders.labels)
         lengths = []
         for i in range(len(pipe.tiles)):
             blobs = plan.tile_blobs(i)
@@ -570,10 +609,13 @@ def _write_coded(path, pipe, plan, tiles, pca, encoder):
             spatial=spatial_config,
             tile_rows=pipe.rows,
             tiles=pipe.tiles,
-            coefficients={"per_channel": pipe.model.per_channel_counts, "texel_groups": None},
+            coefficients={
+                "per_channel": pipe.model.per_channel_counts,
+                "texel_groups": None if orders is None else orders.to_meta(),
+            },
             encoder=encoder,
             coding={**plan.coder.to_meta(), "lengths": lengths},
-            version=HEADER_VERSION,
+            version=HEADER_VERSION if orders is None else HEADER_VERSION_GROUPS,
         )
         writer.meta.update(header.to_json())
 
@@ -735,6 +777,20 @@ def _check_parameters(source, path, quant, spatial, spatial_block) -> None:
         )
     if spatial and (not isinstance(spatial_block, int) or spatial_block < 1):
         raise BtfError(f"--spatial-block: expected an integer >= 1, got {spatial_block!r}")
+
+
+def _check_texel_orders(mode, quant, spatial, lossless) -> None:
+    from ..texelorders import MODES
+
+    if mode not in MODES:
+        raise BtfError(f"--texel-orders: expected one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "off":
+        return
+    if quant is not None or spatial or lossless:
+        what = (
+            f"--quant {quant}" if quant is not None else "spatial PCA" if spatial else "--lossless"
+        )
+        raise BtfError(f"--texel-orders {mode}: needs lossy image-coded planes, not {what}")
 
 
 def _check_coding(quant, codec, coding_loss, target_psnr, max_bytes, lossless, effort):

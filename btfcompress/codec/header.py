@@ -11,6 +11,10 @@ Version 2 (``"header_version": 2``) stores image-coded planes instead: a
 ``coding`` entry (:class:`btfcompress.planecoding.PlaneCoder`: codec, level per
 plane, the 16-bit map, the fill of dropped planes, the rotation's counts, and the
 codestream ``lengths`` per tile and plane) and no ``quant``.
+Version 3 is version 2 with per-texel orders: ``coefficients.texel_groups`` holds
+the counts per texel group, the rank of every stored plane and the shape of the
+group label map (the tensor ``coding/texel_groups``), see
+:mod:`btfcompress.texelorders`. Files without groups are still written as version 2.
 :meth:`FileHeader.from_json` refuses versions it does not know.
 
 Keys, in file order: ``source`` (height, width, channels, num_lights,
@@ -19,7 +23,8 @@ light_dirs, color_space, bit_depth, raw_bytes, format, name), ``color``,
 ``num_latents``, ``quant`` (dtype, per-plane scale, offset, low, high),
 ``spatial`` (``kind`` "pca" or "none", block, rank, energy), ``tile_rows``,
 ``tiles`` (``[y0, y1]`` per tile), ``coefficients`` (``per_channel`` counts,
-``texel_groups``, reserved, always None), ``encoder`` (version and parameters).
+``texel_groups``: None, or the per-texel orders of a version 3 file), ``encoder``
+(version and parameters).
 """
 
 from __future__ import annotations
@@ -31,12 +36,14 @@ from typing import Any
 from ..container import FORMAT, ContainerReader
 from ..errors import BtfError
 
-__all__ = ["HEADER_VERSION", "FileHeader", "SourceInfo", "describe"]
+__all__ = ["HEADER_VERSION", "HEADER_VERSION_GROUPS", "FileHeader", "SourceInfo", "describe"]
 
-#: The newest header layout this code writes (1 for ``--quant`` files, 2 for coded ones).
+#: The header layout of coded files (1 for ``--quant`` files).
 HEADER_VERSION = 2
+#: Coded files with per-texel orders (``coefficients.texel_groups``).
+HEADER_VERSION_GROUPS = 3
 #: Header versions this code reads.
-HEADER_VERSIONS = (1, 2)
+HEADER_VERSIONS = (1, 2, 3)
 #: Storage of the coefficient planes (:class:`~btfcompress.codec.stages.Quantizer`).
 QUANT_MODES = ("f32", "f16", "u16", "u8")
 _TRANSFERS = ("srgb", "linear")
@@ -141,8 +148,25 @@ class FileHeader:
 
     def validate(self, where: str = ".btfc") -> None:
         """Check the fields against each other; one-line :class:`BtfError` naming the field."""
-        if self.coefficients.get("texel_groups") is not None:
-            raise BtfError(f"{where}: per-texel-group coefficient counts need a newer btfcompress")
+        groups = self.coefficients.get("texel_groups")
+        if (groups is not None) != (self.version >= HEADER_VERSION_GROUPS):
+            raise BtfError(
+                f"{where}: texel-group counts come with header version "
+                f"{HEADER_VERSION_GROUPS} and only there (this header: version {self.version}, "
+                f"texel_groups {'set' if groups is not None else 'missing'})"
+            )
+        if groups is not None:
+            from ..texelorders import check_meta
+
+            if self.coding is None or self.spatial_kind != "none":
+                raise BtfError(f"{where}: texel groups need coded planes without spatial PCA")
+            check_meta(
+                groups,
+                where,
+                planes=self.num_latents,
+                height=self.source.height,
+                width=self.source.width,
+            )
         if self.transfer not in _TRANSFERS:
             raise BtfError(f"{where}: header transfer {self.transfer!r}, expected srgb or linear")
         if self.coding is None and (self.quant or {}).get("dtype") not in QUANT_MODES:

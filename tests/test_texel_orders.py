@@ -1,0 +1,194 @@
+"""Per-texel orders: nested cuts, the file format, the choice, bad files."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from btfcompress.btf import BTF
+from btfcompress.cli import main
+from btfcompress.codec import encode
+from btfcompress.codec.decode import CompressedStack
+from btfcompress.container import ContainerReader, ContainerWriter
+from btfcompress.directions import fibonacci_hemisphere
+from btfcompress.errors import BtfError, CodingLossWarning
+from btfcompress.planecoding import LatentRotation
+from btfcompress.simulate import simulate
+from btfcompress.texelorders import TENSOR, TexelOrders, check_meta
+
+LF4 = {"basis": "legendre-fourier", "order": 4, "model_options": {"constant": True}}
+
+
+def _encode(btf, path, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CodingLossWarning)  # a low target on purpose
+        return encode(btf, path, **LF4, target_psnr=30.0, quiet=True, **kw)
+
+
+def test_cut_rotated_planes_is_the_order_k_least_squares_fit():
+    """Keeping the first k rotated planes of a texel = numpy lstsq on the first k functions."""
+    from btfcompress import get_basis
+
+    basis = get_basis("legendre-fourier", order=3)
+    dirs = fibonacci_hemisphere(40).to(torch.float64)
+    a = basis.evaluate(dirs)  # (L, K)
+    k_full = a.shape[1]
+    gen = torch.Generator().manual_seed(1)
+    values = torch.rand(dirs.shape[0], 2, 4, generator=gen, dtype=torch.float64)  # (L, h, w)
+    full = np.linalg.lstsq(a.numpy(), values.reshape(dirs.shape[0], -1).numpy(), rcond=None)[0]
+    rot = LatentRotation([torch.linalg.qr(a, mode="r").R])  # float64, no rounding
+    z = rot.forward(torch.from_numpy(full).reshape(k_full, 2, 4).to(torch.float64))
+    counts = [1, 3, 6, k_full]
+    labels = np.array([[0, 1, 2, 3]], np.uint8)  # one texel column per block (block 1)
+    labels = np.repeat(labels, 2, axis=0)
+    orders = TexelOrders(1, counts, list(range(k_full)), labels)
+    cut = rot.inverse(orders.apply(z.clone(), 0)).to(torch.float64).numpy()
+    for x, k in enumerate(counts):
+        ref = np.linalg.lstsq(a[:, :k].numpy(), values[:, :, x].numpy(), rcond=None)[0]
+        np.testing.assert_allclose(cut[:k, :, x], ref, rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose(cut[k:, :, x], 0.0, atol=2e-5)
+
+
+def _flat_and_gravel(size: int = 32) -> BTF:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        flat = simulate("flat", size=size, quiet=True)
+        gravel = simulate("gravel", size=size, quiet=True)
+    values = torch.cat([flat.values, gravel.values], dim=2)
+    return BTF(values=values, light_dirs=flat.light_dirs, color_space="linear", bit_depth=32)
+
+
+@pytest.fixture(scope="module")
+def always_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("to") / "fg.btfc"
+    btf = _flat_and_gravel()
+    report = _encode(btf, path, texel_orders="always")
+    return btf, path, report
+
+
+def test_flat_half_keeps_fewer_terms_than_gravel(always_file):
+    btf, path, report = always_file
+    t = report["texel_orders"]
+    assert t["used"] and t["groups"] >= 2 and abs(sum(t["fractions"]) - 1) < 1e-9
+    stack = CompressedStack(path)
+    k = stack.coder.orders.count_map(0, btf.height, btf.width)
+    half = btf.width // 2
+    assert k[:, :half].mean() < k[:, half:].mean()
+    assert k.min() >= 1 and k.max() <= t["full_count"]
+
+
+def test_round_trip_from_the_file_alone(always_file):
+    btf, path, report = always_file
+    meta = ContainerReader(path).meta
+    assert meta["header_version"] == 3 and meta["coefficients"]["texel_groups"]["block"] == 16
+    stack = CompressedStack(path)
+    planes = stack.planes()
+    # the cut stored planes are exactly the plane's mean (the coding's fill)
+    z = stack.coder.rotation.forward(planes)
+    orders = stack.coder.orders
+    k = torch.from_numpy(orders.count_map(0, btf.height, btf.width))
+    for p, r in enumerate(orders.ranks):
+        sel = k <= r
+        if sel.any():
+            np.testing.assert_allclose(z[p][sel].numpy(), stack.coder.fill[p], atol=1e-4)
+    # the reported PSNR is that of what the file decodes to
+    out = stack.decode().values
+    mse = float((out - btf.values).square().mean(dtype=torch.float64))  # float source: no clip
+    assert abs(-10 * np.log10(mse) - report["psnr_db"]) < 0.02
+
+
+def test_auto_never_writes_a_predicted_loss(tmp_path):
+    btf = _flat_and_gravel(16)
+    off = _encode(btf, tmp_path / "off.btfc")
+    auto = _encode(btf, tmp_path / "a.btfc", texel_orders="auto")
+    t = auto["texel_orders"]
+    assert off["texel_orders"] is None and t["mode"] == "auto"
+    if not t["used"]:  # the global plan is written unchanged: the same bytes
+        assert auto["bytes"] == off["bytes"]
+        assert ContainerReader(tmp_path / "a.btfc").meta["header_version"] == 2
+    else:
+        assert t["predicted_texel_orders"]["bytes"] < t["predicted_global"]["bytes"]
+
+
+def test_off_writes_version_2_without_groups(always_file, tmp_path):
+    btf, _, _ = always_file
+    _encode(btf, tmp_path / "o.btfc")
+    r = ContainerReader(tmp_path / "o.btfc")
+    assert r.meta["header_version"] == 2 and r.meta["coefficients"]["texel_groups"] is None
+    assert TENSOR not in r
+
+
+def _rewrite(src, dst, meta_fn=None, labels=None):
+    r = ContainerReader(src)
+    meta = json.loads(json.dumps(r.meta))
+    if meta_fn:
+        meta_fn(meta)
+    with ContainerWriter(dst) as w:
+        for name in r.tensors:
+            array = r.read(name)
+            if name == TENSOR and labels is not None:
+                array = labels
+            w.add(name, array, compress=not name.startswith("tile/"))
+        w.meta.update(meta)
+    return dst
+
+
+def test_bad_group_map_is_a_one_line_error(always_file, tmp_path):
+    _, path, _ = always_file
+    labels = ContainerReader(path).read(TENSOR)
+    bad = np.full_like(labels, 200)
+    with pytest.raises(BtfError, match="texel group map has label 200") as e:
+        CompressedStack(_rewrite(path, tmp_path / "a.btfc", labels=bad))
+    assert "\n" not in str(e.value)
+    with pytest.raises(BtfError, match=r"texel_groups is .*expected uint8"):
+        CompressedStack(_rewrite(path, tmp_path / "b.btfc", labels=labels.astype(np.uint16)))
+
+    def drop(meta):
+        meta["coefficients"]["texel_groups"]["shape"] = [1, 1]
+
+    with pytest.raises(BtfError, match=r"texel_groups.shape"):
+        CompressedStack(_rewrite(path, tmp_path / "c.btfc", drop))
+
+    def v2(meta):
+        meta["header_version"] = 2
+
+    with pytest.raises(BtfError, match="texel-group counts come with header version 3"):
+        CompressedStack(_rewrite(path, tmp_path / "d.btfc", v2))
+
+
+def test_header_fields_are_checked():
+    good = {"block": 16, "counts": [1, 4], "ranks": [0, 1, 2, 3], "shape": [2, 3]}
+    check_meta(good, "f", planes=4, height=32, width=40)
+    for change, match in [
+        ({"block": True}, "block"),
+        ({"counts": []}, "counts"),
+        ({"counts": [5]}, r"counts: expected integers in \[1, 4\]"),
+        ({"counts": list(range(1, 300))}, "counts"),
+        ({"ranks": [0, 1]}, "ranks"),
+        ({"ranks": [0, 1, 2, -2]}, "ranks"),
+        ({"shape": [2]}, "shape"),
+        ({"shape": [2, 2]}, r"shape: \[2, 2\] blocks"),
+    ]:
+        with pytest.raises(BtfError, match=match):
+            check_meta({**good, **change}, "f", planes=4, height=32, width=40)
+    with pytest.raises(BtfError, match="expected an object"):
+        check_meta([1], "f")
+
+
+def test_cli_refuses_texel_orders_where_they_do_not_apply(tmp_path, capsys):
+    from btfcompress.io import write_native
+
+    src = write_native(_flat_and_gravel(8), tmp_path / "in.btfd")
+    for extra in (["--quant", "u8"], ["--lossless"], ["--spatial-rank", "2"]):
+        code = main(
+            ["encode", str(src), "-o", str(tmp_path / "x.btfc"), "--basis", "hsh", "--order", "2"]
+            + ["--texel-orders", "auto", "--quiet", *extra]
+        )
+        err = capsys.readouterr().err
+        assert code == 2 and "--texel-orders auto: needs lossy image-coded planes" in err
+        assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.btfc").exists()
