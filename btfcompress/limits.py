@@ -103,7 +103,7 @@ def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
         raise BtfError(f"{path}: header tiles cover rows [0, {y}); expected [0, {h})")
     coefficients = meta.get("coefficients")
     groups = coefficients.get("texel_groups") if isinstance(coefficients, dict) else None
-    if groups is not None:  # per-texel orders: the counts, ranks and the label map's entry
+    if groups is not None:  # per-texel orders: counts, planes and the label map's entry
         from .texelorders import TENSOR, check_meta
 
         check_meta(groups, str(path), planes=planes, height=h, width=w)

@@ -18,8 +18,10 @@ stores the counts per group and a ``uint8`` label per block (the tensor
 ``coding/texel_groups``, zstd), in the header's ``coefficients.texel_groups``
 (header version 3)::
 
-    {"block": 16, "counts": [k_0, k_1, ...], "ranks": [rank_p per stored plane],
+    {"block": 16, "counts": [k_0, k_1, ...], "planes": [K_c per channel block],
      "shape": [blocks down, blocks across]}
+
+(``planes``: the stored planes are channel blocks of ``K_c`` ranks ``0 .. K_c - 1``.)
 
 The decoder zeroes, in each block, the decoded stored planes whose rank is at
 least the block's count, then undoes the rotation: the file alone decodes.
@@ -64,8 +66,8 @@ TENSOR = "coding/texel_groups"
 class TexelOrders:
     """Coefficient counts per texel group and the group label of every block.
 
-    ``ranks[p]``: coefficient index of stored plane ``p`` in its channel (``-1``:
-    always kept); ``labels`` ``(ceil(H / block), ceil(W / block))`` uint8.
+    ``ranks[p]``: coefficient index of stored plane ``p`` in its channel;
+    ``labels`` ``(ceil(H / block), ceil(W / block))`` uint8.
 
     >>> t = TexelOrders(2, [1, 2], [0, 1], np.array([[0, 1]], np.uint8))
     >>> z = torch.ones(2, 2, 4)
@@ -133,7 +135,7 @@ class TexelOrders:
         return {
             "block": self.block,
             "counts": [int(k) for k in self.counts],
-            "ranks": [int(r) for r in self.ranks],
+            "planes": _runs(self.ranks),
             "shape": [int(s) for s in self.labels.shape],
         }
 
@@ -152,7 +154,8 @@ class TexelOrders:
                 f"{where}: texel group map has label {int(labels.max())}; "
                 f"the header lists {len(meta['counts'])} groups"
             )
-        return cls(int(meta["block"]), list(meta["counts"]), list(meta["ranks"]), labels)
+        ranks = [r for k in meta["planes"] for r in range(k)]
+        return cls(int(meta["block"]), list(meta["counts"]), ranks, labels)
 
 
 def _is_int(v: Any, low: int, high: int) -> bool:
@@ -169,7 +172,7 @@ def check_meta(
 ) -> None:
     """Raise :class:`BtfError` unless ``meta`` is a sane ``texel_groups`` header entry.
 
-    >>> check_meta({"block": 16, "counts": [1], "ranks": [0], "shape": [1, 1]}, "f")
+    >>> check_meta({"block": 16, "counts": [1], "planes": [1], "shape": [1, 1]}, "f")
     >>> check_meta([1], "f")
     Traceback (most recent call last):
     ...
@@ -181,13 +184,12 @@ def check_meta(
     block = meta.get("block")
     if not _is_int(block, 1, 2**16):
         raise BtfError(f"{at}.block: expected an integer in [1, 65536], got {block!r}"[:200])
-    ranks = meta.get("ranks")
-    if not isinstance(ranks, list) or not ranks or (planes is not None and len(ranks) != planes):
-        n = len(ranks) if isinstance(ranks, list) else type(ranks).__name__
-        raise BtfError(f"{at}.ranks: expected one rank per stored plane ({planes}), got {n}")
-    if not all(_is_int(r, -1, 2**16) for r in ranks):
-        raise BtfError(f"{at}.ranks: expected integers >= -1")
-    top = max(ranks) + 1
+    runs = meta.get("planes")
+    if not (isinstance(runs, list) and runs and all(_is_int(k, 1, 2**16) for k in runs)):
+        raise BtfError(f"{at}.planes: expected a list of plane counts >= 1, got {runs!r}"[:200])
+    if planes is not None and sum(runs) != planes:
+        raise BtfError(f"{at}.planes: {sum(runs)} planes in all; the file stores {planes}")
+    top = max(runs)
     counts = meta.get("counts")
     if not isinstance(counts, list) or not 1 <= len(counts) <= MAX_GROUPS:
         raise BtfError(f"{at}.counts: expected 1..{MAX_GROUPS} group counts")
@@ -206,6 +208,23 @@ def check_meta(
             raise BtfError(
                 f"{at}.shape: {shape} blocks of {block} for {height} x {width}; expected {want}"
             )
+
+
+def _runs(ranks: list[int]) -> list[int]:
+    """``[0, 1, 2, 0, 1, 2]`` -> ``[3, 3]`` (channel blocks of consecutive ranks).
+
+    >>> _runs([0, 1, 2, 0, 1])
+    [3, 2]
+    """
+    out: list[int] = []
+    for r in ranks:
+        if r == 0:
+            out.append(1)
+        elif out and r == out[-1]:
+            out[-1] += 1
+        else:
+            raise ValueError(f"plane ranks {ranks}: expected channel blocks 0 .. K - 1")
+    return out
 
 
 def plane_ranks(model: Any, setup: Any) -> list[int]:

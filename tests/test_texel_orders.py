@@ -122,13 +122,15 @@ def test_off_writes_version_2_without_groups(always_file, tmp_path):
     assert TENSOR not in r
 
 
-def _rewrite(src, dst, meta_fn=None, labels=None):
+def _rewrite(src, dst, meta_fn=None, labels=None, skip=()):
     r = ContainerReader(src)
     meta = json.loads(json.dumps(r.meta))
     if meta_fn:
         meta_fn(meta)
     with ContainerWriter(dst) as w:
         for name in r.tensors:
+            if name in skip:
+                continue
             array = r.read(name)
             if name == TENSOR and labels is not None:
                 array = labels
@@ -147,6 +149,9 @@ def test_bad_group_map_is_a_one_line_error(always_file, tmp_path):
     with pytest.raises(BtfError, match=r"texel_groups is .*expected uint8"):
         CompressedStack(_rewrite(path, tmp_path / "b.btfc", labels=labels.astype(np.uint16)))
 
+    with pytest.raises(BtfError, match="header lists texel groups but coding/texel_groups is not"):
+        CompressedStack(_rewrite(path, tmp_path / "e.btfc", skip=(TENSOR,)))
+
     def drop(meta):
         meta["coefficients"]["texel_groups"]["shape"] = [1, 1]
 
@@ -161,15 +166,16 @@ def test_bad_group_map_is_a_one_line_error(always_file, tmp_path):
 
 
 def test_header_fields_are_checked():
-    good = {"block": 16, "counts": [1, 4], "ranks": [0, 1, 2, 3], "shape": [2, 3]}
+    good = {"block": 16, "counts": [1, 4], "planes": [4], "shape": [2, 3]}
     check_meta(good, "f", planes=4, height=32, width=40)
     for change, match in [
         ({"block": True}, "block"),
         ({"counts": []}, "counts"),
         ({"counts": [5]}, r"counts: expected integers in \[1, 4\]"),
         ({"counts": list(range(1, 300))}, "counts"),
-        ({"ranks": [0, 1]}, "ranks"),
-        ({"ranks": [0, 1, 2, -2]}, "ranks"),
+        ({"planes": [2]}, "planes: 2 planes in all; the file stores 4"),
+        ({"planes": [2, 0, 2]}, "planes"),
+        ({"planes": "4"}, "planes"),
         ({"shape": [2]}, "shape"),
         ({"shape": [2, 2]}, r"shape: \[2, 2\] blocks"),
     ]:
