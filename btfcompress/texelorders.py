@@ -461,8 +461,21 @@ def plan_with_orders(
         else:
             nb = _bytes_at(new.measure, setup.gains, target_mse - err) + extra
             mse, score = target_mse, nb
+        # the diagnosis: the cuts at the global plan's own levels (planes measured in both)
+        same = [
+            (p, v)
+            for p, v in enumerate(alloc.levels)
+            if v != pc.DROP and new.measure.bytes[p, v] >= 0 and measure.bytes[p, v] >= 0
+        ]
+        same_global = int(sum(measure.bytes[p, v] for p, v in same))
+        same_cut = int(sum(new.measure.bytes[p, v] for p, v in same))
         trial = {
             "lambda_factor": mu,
+            "same_levels": {
+                "global_bytes": same_global,
+                "cut_bytes": same_cut,
+                "cut_mse_as_bytes": err / alloc.lam,
+            },
             "groups": len(orders.counts),
             "mean_count": orders.mean_count(height, width),
             "cut_mse": err,
