@@ -198,3 +198,13 @@ def test_cli_refuses_texel_orders_where_they_do_not_apply(tmp_path, capsys):
         assert code == 2 and "--texel-orders auto: needs lossy image-coded planes" in err
         assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x.btfc").exists()
+
+
+def test_eval_interpolates_the_global_rate_curve_in_log_bytes():
+    from eval.texel_orders import _interp_bytes
+
+    curve = [(31.0, 200), (30.0, 100), (32.0, 400)]
+    assert _interp_bytes(curve, 30.5) == pytest.approx(100 * 2**0.5)
+    assert _interp_bytes(curve, 31.5) == pytest.approx(200 * 2**0.5)
+    assert _interp_bytes(curve, 33.0) == pytest.approx(800)  # extrapolated, log-linear
+    assert _interp_bytes([(30.0, 100)], 35.0) == 100
