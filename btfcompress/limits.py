@@ -16,7 +16,15 @@ from typing import Any
 
 from .errors import BtfError
 
-__all__ = ["MAX_LIGHTS", "MAX_PLANES", "MAX_TENSOR_BYTES", "MAX_TEXELS", "check_btfc_meta"]
+__all__ = [
+    "MAX_LIGHTS",
+    "MAX_PLANES",
+    "MAX_TENSOR_BYTES",
+    "MAX_TEXELS",
+    "MAX_VIEWS",
+    "check_btfc_meta",
+    "check_multiview_meta",
+]
 
 #: Texels (height x width) of one stack: 65536 x 65536.
 MAX_TEXELS = 2**32
@@ -24,6 +32,8 @@ MAX_TEXELS = 2**32
 MAX_LIGHTS = 2**20
 #: Coefficient planes (latents per texel) and channels.
 MAX_PLANES = 2**16
+#: Views of a multi-view file.
+MAX_VIEWS = 2**16
 #: Decoded bytes of one stored tensor (a tile is a few MB; 16 GiB is absurd).
 MAX_TENSOR_BYTES = 2**34
 
@@ -34,16 +44,23 @@ def _int(value: Any, where: str, low: int, high: int) -> int:
     return value
 
 
-def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
-    """Raise :class:`BtfError` unless the codec metadata of ``path`` is sane.
+def _dirs(dirs: Any, count: int, where: str) -> None:
+    """``dirs`` is a list of ``count`` finite 3-vectors."""
+    if not isinstance(dirs, list) or len(dirs) != count:
+        got = len(dirs) if isinstance(dirs, list) else type(dirs).__name__
+        raise BtfError(f"{where}: expected {count} directions, got {got}")
+    for d in dirs:
+        if not (
+            isinstance(d, list)
+            and len(d) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in d)
+            and all(math.isfinite(v) for v in d)
+        ):
+            raise BtfError(f"{where}: expected [x, y, z] finite numbers, got {d!r}"[:200])
 
-    Checks the source sizes (texels <= :data:`MAX_TEXELS`, lights <=
-    :data:`MAX_LIGHTS`), that the light list has one finite 3-vector per light,
-    that the model ``kind`` is registered, and that the tiles cover the rows in
-    order, each naming a stored tensor whose shape agrees with the sizes.
-    """
-    from .models import available_models
 
+def _sizes(meta: Any, path) -> tuple[dict, int, int, int, int]:
+    """The source block's ``(src, height, width, lights, planes)``, each within its limit."""
     if not isinstance(meta, dict) or not isinstance(meta.get("source"), dict):
         raise BtfError(f"{path}: incomplete .btfc header (no source sizes)")
     src = meta["source"]
@@ -54,19 +71,13 @@ def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
         raise BtfError(f"{at}: {h} x {w} = {h * w} texels; at most {MAX_TEXELS} are supported")
     lights = _int(src.get("num_lights"), f"{at}.num_lights", 1, MAX_LIGHTS)
     _int(src.get("channels"), f"{at}.channels", 1, MAX_PLANES)
-    dirs = src.get("light_dirs")
-    if not isinstance(dirs, list) or len(dirs) != lights:
-        got = len(dirs) if isinstance(dirs, list) else type(dirs).__name__
-        raise BtfError(f"{at}.light_dirs: expected {lights} directions, got {got}")
-    for d in dirs:
-        if not (
-            isinstance(d, list)
-            and len(d) == 3
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in d)
-            and all(math.isfinite(v) for v in d)
-        ):
-            raise BtfError(f"{at}.light_dirs: expected [x, y, z] finite numbers, got {d!r}"[:200])
     planes = _int(meta.get("num_latents"), f"{path}: header num_latents", 1, MAX_PLANES)
+    return src, h, w, lights, planes
+
+
+def _model_kind(meta: dict, path) -> None:
+    from .models import available_models
+
     model = meta.get("model")
     config = model.get("config") if isinstance(model, dict) else None
     kind = config.get("kind") if isinstance(config, dict) else None
@@ -77,26 +88,100 @@ def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
                 :300
             ]
         )
+
+
+def _tiles(meta: dict, tensors: dict, path, h: int, shapes) -> None:
+    """The tiles cover rows ``[0, h)`` in order; ``shapes(i, rows)`` gives the stored
+    tensors of tile ``i`` and their expected shapes (None: any shape)."""
     tiles = meta.get("tiles")
     if not isinstance(tiles, list) or not tiles:
         raise BtfError(f"{path}: header tiles: expected a list of [y0, y1] row ranges")
     y = 0
-    spatial = meta.get("spatial") if isinstance(meta.get("spatial"), dict) else {}
-    # Coded files (header version 2) store a tile as its codestreams, whose lengths the
-    # header lists (FileHeader.validate checks them); only raw planes have a fixed shape.
-    plain = spatial.get("kind", "none") == "none" and meta.get("coding") is None
     for i, t in enumerate(tiles):
         if not (isinstance(t, list) and len(t) == 2 and t[0] == y):
             raise BtfError(f"{path}: header tiles[{i}] = {t!r}; expected [{y}, y1]"[:200])
         y1 = _int(t[1], f"{path}: header tiles[{i}][1]", y + 1, h)
-        entry = tensors.get(f"tile/{i:06d}")
-        if not isinstance(entry, dict):
-            raise BtfError(f"{path}: tile {i} is listed but not stored")
-        if plain and list(entry.get("shape", [])) != [planes, y1 - y, w]:
-            raise BtfError(
-                f"{path}: tile {i} has shape {entry.get('shape')!r}; expected "
-                f"[{planes}, {y1 - y}, {w}]"[:200]
-            )
+        for name, shape in shapes(i, y1 - y):
+            entry = tensors.get(name)
+            if not isinstance(entry, dict):
+                raise BtfError(f"{path}: tile {i} is listed but not stored")
+            if shape is not None and list(entry.get("shape", [])) != shape:
+                raise BtfError(
+                    f"{path}: tile {i} has shape {entry.get('shape')!r}; expected {shape}"[:200]
+                )
         y = y1
     if y != h:
         raise BtfError(f"{path}: header tiles cover rows [0, {y}); expected [0, {h})")
+
+
+def check_btfc_meta(meta: Any, tensors: dict[str, dict], path) -> None:
+    """Raise :class:`BtfError` unless the codec metadata of ``path`` is sane.
+
+    Checks the source sizes (texels <= :data:`MAX_TEXELS`, lights <=
+    :data:`MAX_LIGHTS`), that the light list has one finite 3-vector per light,
+    that the model ``kind`` is registered, and that the tiles cover the rows in
+    order, each naming a stored tensor whose shape agrees with the sizes.
+    """
+    src, h, w, lights, planes = _sizes(meta, path)
+    _dirs(src.get("light_dirs"), lights, f"{path}: header source.light_dirs")
+    _model_kind(meta, path)
+    spatial = meta.get("spatial") if isinstance(meta.get("spatial"), dict) else {}
+    # Coded files (header version 2) store a tile as its codestreams, whose lengths the
+    # header lists (FileHeader.validate checks them); only raw planes have a fixed shape.
+    plain = spatial.get("kind", "none") == "none" and meta.get("coding") is None
+    _tiles(
+        meta,
+        tensors,
+        path,
+        h,
+        lambda i, rows: [(f"tile/{i:06d}", [planes, rows, w] if plain else None)],
+    )
+
+
+def check_multiview_meta(meta: Any, tensors: dict[str, dict], path) -> None:
+    """:func:`check_btfc_meta` for a multi-view ``.btfc``.
+
+    Also: views <= :data:`MAX_VIEWS`, one finite view direction per view and a
+    light list per view, ``0 <= view_rank < views`` (at least 0), the score table
+    ``(V, R)``, the per-plane quantisation lists of ``num_latents`` numbers, and
+    every tile's mean ``(P, rows, W)`` and components ``(R, P, rows, W)``.
+    """
+    src, h, w, lights, planes = _sizes(meta, path)
+    at = f"{path}: header source"
+    views = _int(src.get("num_views"), f"{at}.num_views", 1, MAX_VIEWS)
+    if views * lights > MAX_LIGHTS:
+        raise BtfError(f"{at}: {views} views x {lights} lights; at most {MAX_LIGHTS} in all")
+    _dirs(src.get("view_dirs"), views, f"{at}.view_dirs")
+    per_view = src.get("light_dirs")
+    if not isinstance(per_view, list) or len(per_view) != views:
+        got = len(per_view) if isinstance(per_view, list) else type(per_view).__name__
+        raise BtfError(f"{at}.light_dirs: expected one light list per view ({views}), got {got}")
+    for v, dirs in enumerate(per_view):
+        _dirs(dirs, lights, f"{at}.light_dirs[{v}]")
+    rank = _int(meta.get("view_rank"), f"{path}: header view_rank", 0, max(0, views - 1))
+    _model_kind(meta, path)
+    quant = meta.get("quant")
+    if not isinstance(quant, dict):
+        raise BtfError(f"{path}: header quant: expected an object")
+    for key in ("mean_step", "comp_step", "low", "high"):
+        values = quant.get(key)
+        if not (
+            isinstance(values, list)
+            and len(values) == planes
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        ):
+            raise BtfError(f"{path}: header quant.{key}: expected {planes} numbers")
+    scores = tensors.get("views/scores")
+    if not isinstance(scores, dict) or list(scores.get("shape", [])) != [views, rank]:
+        got = scores.get("shape") if isinstance(scores, dict) else None
+        raise BtfError(f"{path}: views/scores has shape {got!r}; expected [{views}, {rank}]")
+    _tiles(
+        meta,
+        tensors,
+        path,
+        h,
+        lambda i, rows: [
+            (f"tile/{i:06d}/mean", [planes, rows, w]),
+            (f"tile/{i:06d}/comp", [rank, planes, rows, w]),
+        ],
+    )

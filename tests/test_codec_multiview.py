@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 
@@ -181,3 +182,78 @@ def test_data_driven_model_learns_once_across_views(tmp_path, mv):
     s = open_multiview(p)
     assert s.decode(1).values.shape == (24, 12, 12, 3)
     assert rep["psnr_db"] > 40  # 6 learned latents, f32, every view exact (rank V - 1)
+
+
+def _forge(good, out, edit):
+    """Copy ``good`` through the container's writer with its meta edited."""
+    from btfcompress.container import ContainerReader, ContainerWriter
+
+    r = ContainerReader(good)
+    with ContainerWriter(out) as w:
+        for name in r.tensors:
+            w.add(name, r.read(name))
+        w.meta.update(json.loads(json.dumps(r.meta)))
+        edit(w.meta)
+    return out
+
+
+def _huge(meta):
+    meta["source"]["height"] = meta["source"]["width"] = 10**6
+
+
+def _views(meta):
+    meta["source"]["num_views"] = 10**7
+
+
+def _rank(meta):
+    meta["view_rank"] = 50
+
+
+def _lights(meta):
+    meta["source"]["light_dirs"] = meta["source"]["light_dirs"][:-1]
+
+
+def _kind(meta):
+    meta["model"]["config"]["kind"] = "os.system"
+
+
+def _width(meta):
+    meta["source"]["width"] = 7
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (_huge, r"1000000 x 1000000 = 1000000000000 texels"),
+        (_views, r"num_views: expected an integer in \[1, 65536\]"),
+        (_rank, r"view_rank: expected an integer in \[0, 4\], got 50"),
+        (_lights, r"light_dirs: expected one light list per view \(5\), got 4"),
+        (_kind, r"model kind 'os.system' is unknown"),
+        (_width, r"tile 0 has shape .*; expected \["),
+    ],
+)
+def test_forged_multiview_header_is_refused_before_reading(
+    tmp_path, mv, monkeypatch, capsys, edit, match
+):
+    from btfcompress.cli import main
+    from btfcompress.codec.multiview import describe_multiview
+    from btfcompress.container import ContainerReader
+
+    good = tmp_path / "good.btfc"
+    encode_multiview(mv, good, basis="legendre-fourier", order=2, quiet=True)
+    open_multiview(good)  # a well-formed file passes the limits
+    bad = _forge(good, tmp_path / "bad.btfc", edit)
+    reads = []
+    orig = ContainerReader.read
+    monkeypatch.setattr(ContainerReader, "read", lambda self, n: reads.append(n) or orig(self, n))
+    for fn in (open_multiview, describe_multiview):
+        with pytest.raises(BtfError, match=match):
+            fn(bad)
+    assert reads == []  # refused from the header alone
+    for argv in (
+        ["decode", str(bad), "-o", str(tmp_path / "d"), "--view", "0,0"],
+        ["info", str(bad)],
+    ):
+        assert main(argv) == 2
+        assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "d").exists()

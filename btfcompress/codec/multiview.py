@@ -53,6 +53,7 @@ from .. import __version__
 from ..btf import BTF
 from ..container import ContainerReader, ContainerWriter
 from ..errors import BtfError
+from ..limits import check_multiview_meta
 from ..models import build_light_model, model_from_state
 from ..multiview import MultiViewBTF, MultiViewSource, view_index
 from ..progress import progress
@@ -101,6 +102,14 @@ class MultiViewHeader:
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def read(cls, reader: ContainerReader) -> MultiViewHeader:
+        """The header of an opened file, checked against the limits before any tensor read."""
+        where = str(reader.path)
+        header = cls.from_json(reader.meta, where)
+        check_multiview_meta(reader.meta, reader.tensors, where)
+        return header
 
     @classmethod
     def from_json(cls, meta: dict[str, Any], where: str) -> MultiViewHeader:
@@ -487,7 +496,7 @@ class CompressedBTF:
     def __init__(self, path: str | Path):
         self.reader = ContainerReader(path)
         self.path = self.reader.path
-        self.header = h = MultiViewHeader.from_json(self.reader.meta, str(self.path))
+        self.header = h = MultiViewHeader.read(self.reader)
         src = h.source
         self.height, self.width = int(src["height"]), int(src["width"])
         self.channels = int(src["channels"])
@@ -628,7 +637,7 @@ def multiview_bound(stack: CompressedBTF, view, light_dirs=None) -> torch.Tensor
 def describe_multiview(path: str | Path) -> dict[str, Any]:
     """What ``info`` shows of a multi-view ``.btfc`` (no tiles read)."""
     r = ContainerReader(path)
-    h = MultiViewHeader.from_json(r.meta, str(r.path))
+    h = MultiViewHeader.read(r)
     src = h.source
     return {
         "path": str(r.path),
