@@ -35,12 +35,79 @@ def test_dask_encode_is_byte_identical(tmp_path, mapper, on_disk):
     assert one["psnr_db"] == two["psnr_db"]
 
 
-def test_unreachable_scheduler_is_one_line():
+@pytest.fixture
+def listener():
+    """A local TCP port that accepts connections; ``answer`` bytes are sent to each."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    state = {"answer": b"", "conns": []}
+
+    def serve():
+        while True:
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            state["conns"].append(conn)
+            if state["answer"]:
+                conn.sendall(state["answer"])
+
+    threading.Thread(target=serve, daemon=True).start()
+    yield state, f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+    srv.close()
+    for c in state["conns"]:
+        c.close()
+
+
+@pytest.mark.parametrize(
+    ("address", "needle"),
+    [
+        ("tcp://127.0.0.1:9", "connection refused on port 9"),
+        ("tcp://no-such-host.invalid:8786", "unknown host"),
+        ("tcp://localhost", "expected tcp://HOST:PORT"),
+        ("nonsense://x", "unknown address scheme"),
+    ],
+)
+def test_unreachable_scheduler_is_one_line(address, needle):
     from btfcompress.codec.distributed import dask_mapper
 
-    with pytest.raises(BtfError, match="cannot reach the scheduler"):
-        with dask_mapper(address="tcp://127.0.0.1:9"):
+    with pytest.raises(BtfError, match="cannot reach the scheduler") as info:
+        with dask_mapper(address=address):
             pass
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("answer", [b"", b"HTTP/1.1 400 Bad Request\r\n\r\n" * 4])
+def test_a_port_that_is_not_a_scheduler_times_out_in_one_line(listener, monkeypatch, answer):
+    """A port that accepts and stays silent (``distributed.Client`` alone waits forever
+    there), or answers something else."""
+    from btfcompress.codec import distributed as dist
+
+    state, address = listener
+    state["answer"] = answer
+    monkeypatch.setattr(dist, "CONNECT_TIMEOUT", 1)
+    with pytest.raises(
+        BtfError, match=r"cannot reach the scheduler \((no answer within 1 s|the answer is not)"
+    ):
+        with dist.dask_mapper(address=address):
+            pass
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_a_running_scheduler_is_accepted():
+    from btfcompress.codec.distributed import dask_mapper, probe_scheduler
+
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster:
+        assert probe_scheduler(cluster.scheduler_address)["type"] == "Scheduler"
+        with dask_mapper(address=cluster.scheduler_address) as run:
+            assert run(abs, [-1, 2, -3]) == [1, 2, 3]
 
 
 def test_cli_dask_errors_are_one_line(tmp_path):

@@ -26,7 +26,7 @@ from typing import Any
 
 from ..errors import BtfError
 
-__all__ = ["dask_mapper", "local_mapper"]
+__all__ = ["dask_mapper", "local_mapper", "probe_scheduler"]
 
 #: Seconds to wait for a scheduler before giving up.
 CONNECT_TIMEOUT = 5
@@ -70,12 +70,15 @@ def dask_mapper(address: str | None = None, workers: int | None = None) -> Itera
         )
         address = cluster.scheduler_address
     try:
+        if cluster is None:
+            probe_scheduler(address)
         client = distributed.Client(address, timeout=CONNECT_TIMEOUT, set_as_default=False)
-    except (OSError, TimeoutError) as exc:
+    except Exception as exc:
         if cluster is not None:
             cluster.close()
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise BtfError(f"--dask {address}: cannot reach the scheduler ({reason})") from None
+        if isinstance(exc, BtfError):
+            raise
+        raise BtfError(f"--dask {address}: cannot reach the scheduler ({_reason(exc)})") from None
 
     def run(fn: Callable, items: list) -> list:
         data = client.scatter(list(items))  # payloads go as data, not in the task graph
@@ -87,6 +90,79 @@ def dask_mapper(address: str | None = None, workers: int | None = None) -> Itera
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return (text or type(exc).__name__)[:160]
+
+
+def _tcp_reachable(address: str, timeout: float, fail) -> None:
+    """For ``tcp://HOST:PORT``: a refused port or an unknown host fails at once (Dask's
+    own connect retries them until its timeout)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    if not address.startswith("tcp://"):
+        return
+    try:
+        parts = urlsplit(address)
+        host, port = parts.hostname, parts.port
+    except ValueError as exc:
+        raise fail(_reason(exc)) from None
+    if not host or port is None:
+        raise fail("expected tcp://HOST:PORT")
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except socket.gaierror:
+        raise fail(f"unknown host {host!r}") from None
+    except ConnectionRefusedError:
+        raise fail(f"connection refused on port {port}") from None
+    except TimeoutError:
+        raise fail(f"no answer within {timeout:g} s") from None
+    except OSError as exc:
+        raise fail(exc.strerror or _reason(exc)) from None
+
+
+def probe_scheduler(address: str, timeout: float | None = None) -> dict:
+    """Ask ``address`` who it is, within ``timeout`` seconds in all (default
+    :data:`CONNECT_TIMEOUT`); its identity if it is a Dask scheduler.
+
+    ``distributed.Client`` alone can wait forever on a port that accepts the
+    connection and never answers, and fails with a traceback on a malformed
+    address or a server that answers something else; this refuses all of them
+    in one line, within the timeout.
+    """
+    import asyncio
+
+    from distributed.comm import connect
+
+    timeout = CONNECT_TIMEOUT if timeout is None else timeout
+
+    async def ask() -> dict:
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    def fail(reason: str):
+        return BtfError(f"--dask {address}: cannot reach the scheduler ({reason})")
+
+    _tcp_reachable(address, timeout, fail)
+    try:
+        reply = asyncio.run(asyncio.wait_for(ask(), timeout))
+    except (TimeoutError, asyncio.TimeoutError):
+        raise fail(f"no answer within {timeout:g} s") from None
+    except MemoryError:  # a length prefix read from something that is not Dask
+        raise fail("the answer is not the Dask protocol") from None
+    except Exception as exc:  # bad scheme, not the Dask protocol
+        raise fail(_reason(exc)) from None
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+        raise fail(f"it answers as {kind!r}, not as a Dask scheduler")
+    return reply
 
 
 def worker_threads(n: int = 1) -> Any:
