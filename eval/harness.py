@@ -888,12 +888,19 @@ def _sweep_one(pairs, cfg, tmp, dataset, keep, repeats, encode_repeats, ssim_max
     return row, None
 
 
+def _sweep_task(pairs, job):
+    """One configuration on a worker, in a scratch directory of its own."""
+    with tempfile.TemporaryDirectory(prefix="btfc-sweep-task-") as tmp:
+        return _sweep_one(pairs, job[0], Path(tmp), *job[1:])
+
+
 def run_sweep(
     spec: dict[str, Any],
     *,
     workdir: str | Path | None = None,
     quiet: bool | None = None,
     keep_dir: str | Path | None = None,
+    mapper=None,
 ) -> dict[str, Any]:
     """Run a sweep; return ``{"metadata": ..., "results": [...]}`` (validated).
 
@@ -906,6 +913,11 @@ def run_sweep(
     keep_dir : path, optional
         Keep every encoded file there, named ``<dataset>__<index>.btfc``; each
         row then has a ``file`` field.
+    mapper : callable, optional
+        ``map(fn, items, common=...)`` that runs each configuration of a dataset
+        as one task elsewhere (:func:`btfcompress.codec.distributed.dask_mapper`):
+        the dataset is sent to every worker once; the rows are those of the serial
+        sweep, in the same order, except the timings.
 
     Configurations the codec refuses (e.g. an ill-posed fit) become entries of
     ``metadata["skipped"]`` with the reason, not rows.
@@ -937,11 +949,25 @@ def run_sweep(
             load_s = time.perf_counter() - t0
             pairs = split_btf(btf, holdout) if holdout else [(btf, None)]
             t_ds = time.perf_counter()
-            for i, cfg in enumerate(progress(configs, desc=dspec.name, quiet=quiet)):
-                keep = None if keep_dir is None else Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc"
-                row, skip = _sweep_one(
-                    pairs, cfg, tmp, dspec.name, keep, repeats, encode_repeats, ssim_max
+            jobs = [
+                (
+                    cfg,
+                    dspec.name,
+                    None if keep_dir is None else Path(keep_dir) / f"{dspec.name}__{i:03d}.btfc",
+                    repeats,
+                    encode_repeats,
+                    ssim_max,
                 )
+                for i, cfg in enumerate(configs)
+            ]
+            if mapper is None:
+                outcomes = [
+                    _sweep_one(pairs, job[0], tmp, *job[1:])
+                    for job in progress(jobs, desc=dspec.name, quiet=quiet)
+                ]
+            else:
+                outcomes = mapper(_sweep_task, jobs, common=pairs)
+            for row, skip in outcomes:
                 (results if row is not None else skipped).append(row if row is not None else skip)
             datasets_meta.append(
                 {

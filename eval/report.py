@@ -16,6 +16,12 @@ texels, full resolution) so the whole report stays under 30 minutes on a
 sweep in a minute or two. ``--sweep SPEC.json`` replaces the sweep (see
 :mod:`eval.harness` for the format; its ``datasets`` are used unless INPUTs
 are given).
+
+``--workers N`` (a local cluster) or ``--dask ADDRESS`` (a running
+``dask.distributed`` scheduler) runs each configuration of a dataset as one
+task; the dataset goes to every worker once. The rows are the serial
+report's, in the same order (only the timings differ: they are the workers');
+the figures, images and the stability section are made in this process.
 """
 
 from __future__ import annotations
@@ -617,6 +623,19 @@ def _parse(argv):
     )
     p.add_argument("--no-stability", action="store_true", help="skip the stability section")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    remote = p.add_mutually_exclusive_group()
+    remote.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run each configuration as a task on this dask.distributed scheduler "
+        "(tcp://host:port); the rows are the serial report's, the timings the workers'",
+    )
+    remote.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="the same on a local cluster of N worker processes",
+    )
     return p.parse_args(argv)
 
 
@@ -660,6 +679,17 @@ def build_spec(args) -> dict[str, Any]:
     return spec
 
 
+def _mapper(args):
+    """The sweep's task runner: None (serial), or a Dask cluster's (``--dask``/``--workers``)."""
+    import contextlib
+
+    if args.dask is None and args.workers is None:
+        return contextlib.nullcontext()
+    from btfcompress.codec.distributed import dask_mapper
+
+    return dask_mapper(address=args.dask, workers=args.workers)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     command = "python -m eval.report " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -670,7 +700,8 @@ def main(argv: list[str] | None = None) -> int:
         out_dir = check_dir(Path(args.output), command="report")  # before minutes of work
         with tempfile.TemporaryDirectory(prefix="btfc-report-") as work:
             work = Path(work)
-            doc = harness.run_sweep(spec, workdir=work, quiet=args.quiet)
+            with _mapper(args) as mapper:
+                doc = harness.run_sweep(spec, workdir=work, quiet=args.quiet, mapper=mapper)
             btfs = {}
             for ds in spec["datasets"]:
                 dspec = harness.DatasetSpec.from_dict(ds)

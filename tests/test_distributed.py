@@ -13,11 +13,97 @@ distributed = pytest.importorskip("distributed")
 
 
 @pytest.fixture(scope="module")
-def mapper():
+def cluster():
+    """A LocalCluster of two worker processes (one thread each), as in CI."""
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=50
+    ) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def mapper(cluster):
     from btfcompress.codec.distributed import dask_mapper
 
-    with dask_mapper(workers=2) as run:
+    with dask_mapper(address=cluster.scheduler_address) as run:
         yield run
+
+
+#: Row fields that are timings (measured where the task ran).
+TIMINGS = {
+    "encode_seconds",
+    "encode_seconds_spread",
+    "decode_seconds",
+    "decode_seconds_spread",
+    "encode_texels_per_second",
+    "decode_texels_per_second",
+}
+
+
+def _tiny_sweep(path):
+    return {
+        "datasets": [{"name": "grooves", "path": str(path)}],
+        "configs": [
+            {"basis": "legendre-fourier", "orders": [1, 2]},
+            {"basis": "hsh", "orders": [1], "quant": ["u8"]},
+            {"basis": "pca", "coeffs": [3]},
+            {"basis": "ptm", "orders": [2], "color": ["ycbcr"]},
+        ],
+        "holdout": {"every": 5, "offset": 2},
+        "repeats": 1,
+        "ssim_max_lights": 4,
+    }
+
+
+@pytest.fixture(scope="module")
+def grooves(tmp_path_factory):
+    from btfcompress.directions import fibonacci_hemisphere
+    from btfcompress.io import write_native
+    from btfcompress.simulate.ensemble import vgroove_btf
+
+    btf = vgroove_btf(fibonacci_hemisphere(30), grooves=6, points=8, seed=3)
+    path = tmp_path_factory.mktemp("sweep") / "grooves.btfd"
+    write_native(btf, path)
+    return path
+
+
+def _rows(doc):
+    return [{k: v for k, v in r.items() if k not in TIMINGS} for r in doc["results"]]
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_sweep_on_two_workers_gives_the_serial_rows(grooves, mapper):
+    from eval import harness
+
+    spec = _tiny_sweep(grooves)
+    serial = harness.run_sweep(spec, quiet=True)
+    spread = harness.run_sweep(spec, quiet=True, mapper=mapper)
+    assert len(serial["results"]) == 4 and len(serial["metadata"]["skipped"]) == 1
+    assert _rows(spread) == _rows(serial)  # same rows, same order, exact numbers
+    assert spread["metadata"]["skipped"] == serial["metadata"]["skipped"]
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_report_dask_option(grooves, cluster, tmp_path, capsys):
+    import json
+
+    from eval import report
+
+    sweep = tmp_path / "sweep.json"
+    sweep.write_text(json.dumps(_tiny_sweep(grooves)))
+    base = [str(grooves), "--sweep", str(sweep), "--no-stability", "--quiet"]
+    assert report.main([*base, "-o", str(tmp_path / "serial")]) == 0
+    assert (
+        report.main([*base, "-o", str(tmp_path / "dask"), "--dask", cluster.scheduler_address]) == 0
+    )
+    docs = [json.loads((tmp_path / d / "results.json").read_text()) for d in ("serial", "dask")]
+    assert _rows(docs[0]) == _rows(docs[1])
+    assert report.main([*base, "-o", str(tmp_path / "x"), "--dask", "tcp://127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot reach the scheduler" in err[0]
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")

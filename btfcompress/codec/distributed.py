@@ -32,8 +32,10 @@ __all__ = ["dask_mapper", "local_mapper", "probe_scheduler"]
 CONNECT_TIMEOUT = 5
 
 
-def local_mapper(fn: Callable, items: list) -> list:
-    """The single-process map: ``[fn(x) for x in items]``."""
+def local_mapper(fn: Callable, items: list, *, common: Any = None) -> list:
+    """The single-process map: ``[fn(x) for x in items]`` (``fn(common, x)`` with ``common``)."""
+    if common is not None:
+        return [fn(common, x) for x in items]
     return [fn(x) for x in items]
 
 
@@ -49,10 +51,14 @@ def _import_distributed():
 
 @contextlib.contextmanager
 def dask_mapper(address: str | None = None, workers: int | None = None) -> Iterator[Callable]:
-    """A ``map(fn, items) -> list`` that runs on a Dask cluster, results in order.
+    """A ``map(fn, items, common=None) -> list`` that runs on a Dask cluster, results in order.
 
-    Exactly one of ``address`` (an existing scheduler, ``tcp://host:port``) or
-    ``workers`` (a local cluster of that many processes).
+    Each item is one task, sent as data (scattered), not in the task graph;
+    ``common`` (e.g. the dataset every configuration of a sweep encodes) is sent
+    to every worker once and the tasks run ``fn(common, item)``. Workers run
+    torch on one thread (a worker process per core). Exactly one of ``address``
+    (an existing scheduler, ``tcp://host:port``) or ``workers`` (a local cluster
+    of that many processes).
     """
     if (address is None) == (workers is None):
         raise BtfError("--dask/--workers: give exactly one")
@@ -80,9 +86,23 @@ def dask_mapper(address: str | None = None, workers: int | None = None) -> Itera
             raise
         raise BtfError(f"--dask {address}: cannot reach the scheduler ({_reason(exc)})") from None
 
-    def run(fn: Callable, items: list) -> list:
-        data = client.scatter(list(items))  # payloads go as data, not in the task graph
-        return client.gather(client.map(fn, data, pure=False))
+    try:
+        client.run(worker_threads, 1)
+    except Exception as exc:  # a worker died or refused the call
+        client.close()
+        if cluster is not None:
+            cluster.close()
+        raise BtfError(f"--dask {address}: the workers do not answer ({_reason(exc)})") from None
+
+    def run(fn: Callable, items: list, *, common: Any = None) -> list:
+        items = list(items)
+        if not items:
+            return []
+        data = client.scatter(items)  # payloads go as data, not in the task graph
+        if common is None:
+            return client.gather(client.map(fn, data, pure=False))
+        shared = client.scatter(common, broadcast=True, hash=False)
+        return client.gather(client.map(fn, [shared] * len(items), data, pure=False))
 
     try:
         yield run
