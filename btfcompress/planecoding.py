@@ -389,10 +389,11 @@ def _from_uint(q: np.ndarray, offset: float, scale: float) -> np.ndarray:
 
 
 def _workers() -> int:
-    """Threads for coding planes (the codecs release the GIL): one per CPU, at most 8."""
-    import os
+    """Threads for coding planes (the codecs release the GIL): the process's thread budget
+    (:func:`btfcompress.threads.get_threads`, the cores by default), at most 8."""
+    from .threads import get_threads
 
-    return max(1, min(8, os.cpu_count() or 1))
+    return max(1, min(8, get_threads()))
 
 
 def _map(fn, items) -> None:
@@ -872,6 +873,7 @@ def plan_coding(
     max_bytes: float | None = None,
     lossless: bool = False,
     progress_fn=None,
+    mapper=None,
 ) -> CodingPlan:
     """Rotate, map, measure and allocate the planes of ``tiles[0..num_tiles)``.
 
@@ -879,6 +881,10 @@ def plan_coding(
     spill file or a list). Two passes: ranges and means of the stored planes, then
     every level of every plane of every tile coded and measured. ``lossless``
     keeps every plane at its finest level (lossless).
+
+    ``mapper`` (``map(fn, items) -> list``, e.g. a Dask cluster's) measures the
+    planes elsewhere, a few planes of a tile per task: the measurements, hence
+    the allocation and the codestreams, are the same as measured here.
     """
     rot = setup.rotation
     if rot is not None and rot.can_mix() and np.ptp(setup.gains) <= 1e-12 * setup.gains.max():
@@ -914,17 +920,45 @@ def plan_coding(
         gains = np.where(setup.gains > 0, setup.gains, np.inf)
         stop = target_mse / (8 * p_count * gains)
     measures, blobs = [], [] if keep else None
-    rng = range(num_tiles) if progress_fn is None else progress_fn(range(num_tiles))
-    for i in rng:
-        todo = [lv if lv else list(range(n)) for lv in levels]
-        m = measure_tile(
-            stored(i), codec, offset, scale, fill, levels=todo, stop_mse=stop, keep_blobs=keep
+
+    def one_tile(i, todo, stop_mse):
+        return measure_tile(
+            stored(i), codec, offset, scale, fill, levels=todo, stop_mse=stop_mse, keep_blobs=keep
         )
-        if i == 0 and stop is not None:  # later tiles measure what the first one needed
-            levels = [list(np.nonzero(m.bytes[q] >= 0)[0]) for q in range(p_count)]
-            stop = None
-        measures.append(m)
-        if keep:
+
+    def chosen(m):  # the levels tile 0 needed, measured on the later tiles
+        return [list(np.nonzero(m.bytes[q] >= 0)[0]) for q in range(p_count)]
+
+    if mapper is None:
+        rng = range(num_tiles) if progress_fn is None else progress_fn(range(num_tiles))
+        for i in rng:
+            m = one_tile(i, [lv if lv else list(range(n)) for lv in levels], stop)
+            if i == 0 and stop is not None:  # later tiles measure what the first one needed
+                levels, stop = chosen(m), None
+            measures.append(m)
+    else:
+        first = stop is not None  # tile 0 alone first: it sets the later tiles' levels
+        rest = list(range(1 if first else 0, num_tiles))
+        rounds = ([[0]] if first else []) + [
+            rest[a : a + _TILES_PER_ROUND] for a in range(0, len(rest), _TILES_PER_ROUND)
+        ]
+        for k, tiles_round in enumerate(rounds):
+            todo = [lv if lv else list(range(n)) for lv in levels]
+            measures += _measure_spread(
+                mapper,
+                [stored(i) for i in tiles_round],
+                codec,
+                offset,
+                scale,
+                fill,
+                todo,
+                stop,
+                keep,
+            )
+            if first and k == 0:
+                levels, stop = chosen(measures[0]), None
+    if keep:
+        for m in measures:
             blobs.append(m.blobs)
             m.blobs = []
     merged = merge_measures(measures)
@@ -939,6 +973,55 @@ def plan_coding(
     return CodingPlan(
         coder, alloc, merged, setup.gains, list(setup.exact), _tiles=tiles, _blobs=blobs
     )
+
+
+#: A spread measurement: at most this many tasks per tile (a few planes each), and this
+#: many tiles in memory at once.
+_TASKS_PER_TILE = 32
+_TILES_PER_ROUND = 8
+
+
+def _measure_task(job) -> TileMeasure:
+    planes, codec, offset, scale, fill, levels, stop, keep = job
+    return measure_tile(
+        planes, codec, offset, scale, fill, levels=levels, stop_mse=stop, keep_blobs=keep
+    )
+
+
+def _measure_spread(mapper, tiles, codec, offset, scale, fill, levels, stop, keep):
+    """:func:`measure_tile` of every tile, planes split into tasks run by ``mapper``, joined
+    back per tile (plane order kept)."""
+    p = len(offset)
+    step = -(-p // _TASKS_PER_TILE)
+    cuts = [(a, min(p, a + step)) for a in range(0, p, step)]
+    jobs = [
+        (
+            x[a:b].contiguous(),
+            codec,
+            offset[a:b],
+            scale[a:b],
+            fill[a:b],
+            levels[a:b],
+            None if stop is None else stop[a:b],
+            keep,
+        )
+        for x in tiles
+        for a, b in cuts
+    ]
+    parts = mapper(_measure_task, jobs)
+    out = []
+    for t in range(len(tiles)):
+        ms = parts[t * len(cuts) : (t + 1) * len(cuts)]
+        out.append(
+            TileMeasure(
+                np.concatenate([m.bytes for m in ms]),
+                np.concatenate([m.sse for m in ms]),
+                np.concatenate([m.drop_sse for m in ms]),
+                ms[0].texels,
+                [b for m in ms for b in m.blobs] if keep else [],
+            )
+        )
+    return out
 
 
 def spatial_setup(setup: PlaneSetup, components: torch.Tensor, block: int) -> PlaneSetup:

@@ -149,6 +149,41 @@ def listener():
         c.close()
 
 
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    """A single-view stack on disk: 40 x 24 texels, 30 lights."""
+    from btfcompress.io import open_stack, write_native
+
+    m = simulate_views("gravel", views=1, size=40, lights=30, seed=2, quiet=True)
+    path = tmp_path_factory.mktemp("stack") / "s.btfd"
+    write_native(m.view(0).crop(0, 40, 0, 24), path)
+    return open_stack(path)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+@pytest.mark.filterwarnings("ignore::btfcompress.errors.CodingLossWarning")  # a tight budget
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"basis": "legendre-fourier", "order": 3},  # coding loss: tile 0 sets the levels
+        {"basis": "legendre-fourier", "order": 3, "tile_rows": 16},  # three tiles
+        {"basis": "hsh", "order": 1, "tile_rows": 16, "max_bytes": 9000},
+        {"basis": "pca", "coeffs": 5, "color": "ycbcr", "target_psnr": 33.0},  # learned once
+        {"basis": "ptm", "order": 2, "lossless": True, "codec": "jpeg2k"},
+        {"basis": "sh", "order": 2, "spatial_rank": 6, "tile_rows": 16},
+    ],
+)
+def test_single_view_encode_on_two_workers_is_byte_identical(tmp_path, mapper, stack, kw):
+    from btfcompress.codec import encode
+
+    one = encode(stack, tmp_path / "one.btfc", quiet=True, **kw)
+    two = encode(stack, tmp_path / "two.btfc", quiet=True, mapper=mapper, **kw)
+    assert (tmp_path / "one.btfc").read_bytes() == (tmp_path / "two.btfc").read_bytes()
+    assert one["psnr_db"] == two["psnr_db"] and one["coding"] == two["coding"]
+    assert one["tiles"] == (3 if kw.get("tile_rows") else 1)
+
+
 @pytest.mark.parametrize(
     ("address", "needle"),
     [
@@ -227,8 +262,9 @@ def test_cli_dask_errors_are_one_line(tmp_path):
             "cannot reach the scheduler",
         ),
         (
-            [str(tmp_path / "f.btfd"), "-o", str(tmp_path / "b.btfc"), "--workers", "2"],
-            "multi-view",
+            [str(tmp_path / "f.btfd"), "-o", str(tmp_path / "b.btfc"), "--workers", "2"]
+            + ["--quant", "u8"],
+            "--dask/--workers: a single light stack",
         ),
     ]
     for extra, needle in cases:

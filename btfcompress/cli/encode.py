@@ -143,13 +143,14 @@ def register(subparsers) -> None:
         "--dask",
         metavar="ADDRESS",
         default=None,
-        help="multi-view: spread the views over this dask.distributed scheduler (tcp://host:port)",
+        help="spread the work (views; tiles and planes) over this dask.distributed scheduler "
+        "(tcp://host:port); the file is the same",
     )
     where.add_argument(
         "--workers",
         type=int,
         default=None,
-        help="multi-view: spread the views over a local Dask cluster of N worker processes",
+        help="the same on a local Dask cluster of N worker processes (one thread each)",
     )
     p.add_argument(
         "--scene",
@@ -194,6 +195,12 @@ def run(args) -> dict:
         return encode_views_command(args, options, model_options)
     source = open_stack(args.input, **options)
     auto = args.basis == "auto"
+    remote = args.dask is not None or args.workers is not None
+    if remote and (auto or args.scene is not None or args.quant is not None):
+        raise BtfError(
+            "--dask/--workers: a single light stack is spread over workers with a fixed "
+            "--basis and the default image-coded planes (not --basis auto, --scene or --quant)"
+        )
     if not auto and args.cv:
         raise BtfError("--cv: only with --basis auto (a fixed basis meets --target-psnr exactly)")
     if auto:
@@ -252,6 +259,17 @@ def run(args) -> dict:
             quiet=args.quiet or None,
         )
     coding = coding_options(args)
+    import contextlib
+
+    from ..codec.distributed import dask_mapper
+
+    with (
+        dask_mapper(address=args.dask, workers=args.workers) if remote else contextlib.nullcontext()
+    ) as mapper:
+        return _encode_one(encode, source, args, order, coeffs, coding, model_options, mapper)
+
+
+def _encode_one(encode, source, args, order, coeffs, coding, model_options, mapper) -> dict:
     return encode(
         source,
         args.output,
@@ -272,6 +290,7 @@ def run(args) -> dict:
         spatial_block=args.spatial_block,
         tile_rows=args.tile_rows,
         quiet=args.quiet or None,
+        mapper=mapper,
     )
 
 

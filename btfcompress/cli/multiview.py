@@ -66,11 +66,6 @@ def wants_all_views(args: argparse.Namespace) -> bool:
         or args.view_rank is not None
         or args.view_energy is not None
     )
-    if not multi and (args.dask is not None or args.workers is not None):
-        raise BtfError(
-            "--dask/--workers: spread the views of a multi-view encode (a .btf or .btfm "
-            "input, or --all-views); this input is encoded as one light stack"
-        )
     return multi
 
 

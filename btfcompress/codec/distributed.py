@@ -186,8 +186,9 @@ def probe_scheduler(address: str, timeout: float | None = None) -> dict:
 
 
 def worker_threads(n: int = 1) -> Any:
-    """Pin torch to ``n`` threads in a worker (workers are one process per core)."""
-    import torch
+    """Pin a worker to ``n`` threads (torch, image decoding and plane coding), since workers
+    are one process per core."""
+    from ..threads import get_threads, set_threads
 
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
+    if get_threads() != n:
+        set_threads(n)

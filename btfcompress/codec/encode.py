@@ -149,6 +149,7 @@ def encode(
     spatial_samples: int = SPATIAL_SAMPLES,
     model_options: dict[str, Any] | None = None,
     quiet: bool | None = None,
+    mapper=None,
 ) -> dict[str, Any]:
     """Compress a light stack to a ``.btfc`` file, streaming it in row blocks.
 
@@ -200,6 +201,11 @@ def encode(
         fit in ``LEARN_ALL_BYTES`` (2 GiB), else an even sample of that size.
     spatial_samples : int
         Sample size for learning the spatial PCA.
+    mapper : callable, optional
+        ``map(fn, items) -> list`` that runs the measurement of the image-coded
+        planes (every plane at every level, most of an encode's time) elsewhere,
+        e.g. on a Dask cluster (:func:`btfcompress.codec.distributed.dask_mapper`);
+        the file is byte-identical. The rest runs in this process.
 
     Returns
     -------
@@ -285,6 +291,7 @@ def encode(
                 encoder,
                 unq,
                 quiet,
+                mapper=mapper,
                 coding_loss=coding_loss,
                 target_psnr=target_psnr,
                 max_bytes=max_bytes,
@@ -443,7 +450,7 @@ def _group_tiles(pipe: _Pipeline, stored, rows: int) -> None:
     pipe.rows = max(y1 - y0 for y0, y1 in merged)
 
 
-def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **targets):
+def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, mapper=None, **targets):
     """Measure, allocate and write the coded planes; the PSNR of what decoding returns.
 
     With ``max_bytes``, the header and tensors besides the tiles are first
@@ -470,6 +477,7 @@ def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **tar
         max_bytes=budget,
         lossless=targets["lossless"],
         progress_fn=lambda it: progress(it, desc="measure", quiet=quiet),
+        mapper=mapper,
     )
     if max_bytes is None:
         _write_coded(path, pipe, plan, tiles, pca, encoder)
