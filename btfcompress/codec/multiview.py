@@ -40,6 +40,7 @@ views, and a blend of two views shows them doubled, faintly.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -212,8 +213,9 @@ def encode_multiview(
     tile_rows : int
         Rows per random-access tile.
     mapper : callable, optional
-        ``map(fn, items) -> list`` that runs the per-view work elsewhere, e.g.
-        :func:`btfcompress.codec.distributed.dask_mapper`; the file is the same.
+        ``map(fn, items, common=None) -> list`` that runs the per-view work
+        elsewhere, e.g. :func:`btfcompress.codec.distributed.dask_mapper`; the file
+        is the same.
 
     Returns
     -------
@@ -265,8 +267,8 @@ def encode_multiview(
             ]
         )
     else:
-        jobs = [(_remote_spec(src, v), dirs[v], state, stages) for v in range(nv)]
-        planes = torch.stack(mapper(_project_remote, jobs))
+        jobs = [(_remote_spec(src, v), dirs[v]) for v in range(nv)]
+        planes = torch.stack(mapper(_project_remote, jobs, common=(state, stages)))
     p = model.num_latents
     # 2. cross-view PCA through the V x V Gram matrix, float64 in column chunks
     h, w = src.height, src.width
@@ -375,15 +377,23 @@ def encode_multiview(
     # what decoding will return, against the source
     kw = {"color_space": src.color_space, "bit_depth": src.bit_depth}
     step = cstep if quant in _LEVELS else torch.ones(p, dtype=torch.float64)
-    lats = [_view_latents(deq_mean, q_comp, step, scores[v]) for v in range(nv)]
     if mapper is None:
         errs = [
-            _measure(src.read_view_values(v), lats[v], dirs[v], state, stages, kw)
+            _measure(
+                src.read_view_values(v),
+                _view_latents(deq_mean, q_comp, step, scores[v]),
+                dirs[v],
+                state,
+                stages,
+                kw,
+            )
             for v in progress(range(nv), desc="measure", quiet=quiet)
         ]
-    else:
-        jobs = [(_remote_spec(src, v), lats[v], dirs[v], state, stages, kw) for v in range(nv)]
-        errs = mapper(_measure_remote, jobs)
+    else:  # workers rebuild the dequantised planes from the coded tiles (small) themselves
+        del deq_mean, q_comp
+        coded = (encoded, tiles, mstep, step, quant in _LEVELS, state, stages, kw)
+        jobs = [(_remote_spec(src, v), scores[v], dirs[v]) for v in range(nv)]
+        errs = mapper(_measure_remote, jobs, common=coded)
     sse, count = sum(e[0] for e in errs), sum(e[1] for e in errs)
     size = path.stat().st_size
     mse = sse / max(count, 1)
@@ -415,8 +425,8 @@ def _view_latents(mean, comp, step, score) -> torch.Tensor:
     return out.to(torch.float32)
 
 
-def _map_local(fn, items) -> list:
-    return [fn(x) for x in items]
+def _map_local(fn, items, common=None) -> list:
+    return [fn(x) if common is None else fn(common, x) for x in items]
 
 
 def _encode_tile(job):
@@ -452,24 +462,59 @@ def _remote_spec(src: MultiViewSource, v: int):
 
 
 def _remote_values(spec) -> torch.Tensor:
-    from .distributed import worker_threads
-
-    worker_threads(1)
     if torch.is_tensor(spec):
         return spec
+    path, options, v = spec
+    return _opened(path, tuple(sorted(options.items()))).read_view_values(v)
+
+
+@functools.lru_cache(maxsize=4)
+def _opened(path: str, options: tuple) -> MultiViewSource:
+    """A worker opens the input once (headers), then reads view after view from it."""
     from ..io.multiview import open_btf
 
-    path, options, v = spec
-    return open_btf(path, **options).read_view_values(v)
+    return open_btf(path, **dict(options))
 
 
-def _project_remote(job) -> torch.Tensor:
-    spec, dirs, state, stages = job
+def _project_remote(common, job) -> torch.Tensor:
+    state, stages = common
+    spec, dirs = job
     return _project(_remote_values(spec), dirs, state, stages)
 
 
-def _measure_remote(job) -> tuple[float, int]:
-    spec, latents, dirs, state, stages, kw = job
+_DECODED: list = [None, None]  # (the coded tiles last seen, their dequantised planes)
+
+
+def _dequantised(coded) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean ``(P, H, W)`` float64 and components ``(R, P, H, W)`` of the coded tiles, as
+    the encoder holds them (the same numbers: integers times the steps, or the floats)."""
+    if _DECODED[0] is coded:
+        return _DECODED[1]
+    import zstandard
+
+    encoded, tiles, mstep, _, integer = coded[:5]
+
+    def array(enc) -> torch.Tensor:
+        dtype, shape, codec, data = enc
+        raw = zstandard.ZstdDecompressor().decompress(data) if codec == "zstd" else data
+        return torch.from_numpy(np.frombuffer(raw, dtype=dtype).reshape(shape).copy())
+
+    mean = torch.cat([array(m) for m, _ in encoded], dim=1)
+    comp = torch.cat([array(c) for _, c in encoded], dim=2)
+    if integer:
+        mean = mean.to(torch.float64) * mstep[:, None, None]
+        comp = comp.to(torch.float32)
+    else:
+        mean = mean.to(torch.float64)
+    _DECODED[:] = [coded, (mean, comp)]
+    return mean, comp
+
+
+def _measure_remote(coded, job) -> tuple[float, int]:
+    spec, score, dirs = job
+    mean, comp = _dequantised(coded)
+    state, stages, kw = coded[5:]
+    latents = _view_latents(mean, comp, coded[3], score)
     return _measure(_remote_values(spec), latents, dirs, state, stages, kw)
 
 
