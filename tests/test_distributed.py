@@ -16,7 +16,7 @@ distributed = pytest.importorskip("distributed")
 def cluster():
     """A LocalCluster of two worker processes (one thread each), as in CI."""
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=50
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=50
     ) as c:
         yield c
 
@@ -224,7 +224,7 @@ def test_a_running_scheduler_is_accepted():
     from btfcompress.codec.distributed import dask_mapper, probe_scheduler
 
     with distributed.LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0"
     ) as cluster:
         assert probe_scheduler(cluster.scheduler_address)["type"] == "Scheduler"
         with dask_mapper(address=cluster.scheduler_address) as run:

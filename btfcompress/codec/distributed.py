@@ -71,7 +71,7 @@ def dask_mapper(address: str | None = None, workers: int | None = None) -> Itera
             n_workers=workers,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            dashboard_address=":0",
             silence_logs=50,
         )
         address = cluster.scheduler_address
