@@ -150,6 +150,7 @@ def encode(
     model_options: dict[str, Any] | None = None,
     texel_orders: str = "off",
     quiet: bool | None = None,
+    mapper=None,
 ) -> dict[str, Any]:
     """Compress a light stack to a ``.btfc`` file, streaming it in row blocks.
 
@@ -206,6 +207,11 @@ def encode(
         the allocation's rate and distortion (:mod:`btfcompress.texelorders`;
         header version 3); used only when predicted to save bytes. ``"always"``:
         used even when predicted to lose (to measure it).
+    mapper : callable, optional
+        ``map(fn, items) -> list`` that runs the measurement of the image-coded
+        planes (every plane at every level, most of an encode's time) elsewhere,
+        e.g. on a Dask cluster (:func:`btfcompress.codec.distributed.dask_mapper`);
+        the file is byte-identical. The rest runs in this process.
 
     Returns
     -------
@@ -294,6 +300,7 @@ def encode(
                 encoder,
                 unq,
                 quiet,
+                mapper=mapper,
                 coding_loss=coding_loss,
                 target_psnr=target_psnr,
                 max_bytes=max_bytes,
@@ -455,7 +462,7 @@ def _group_tiles(pipe: _Pipeline, stored, rows: int) -> None:
     pipe.rows = max(y1 - y0 for y0, y1 in merged)
 
 
-def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **targets):
+def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, mapper=None, **targets):
     """Measure, allocate and write the coded planes; the PSNR of what decoding returns.
 
     With ``max_bytes``, the header and tensors besides the tiles are first
@@ -483,6 +490,7 @@ def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, **tar
         max_bytes=budget,
         lossless=targets["lossless"],
         progress_fn=lambda it: progress(it, desc="measure", quiet=quiet),
+        mapper=mapper,
     )
     orders_report = None
     if texel_orders != "off":
