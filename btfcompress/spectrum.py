@@ -38,6 +38,7 @@ from .errors import BtfError
 from .principal import fix_signs
 
 __all__ = [
+    "DenseOperator",
     "Spectrum",
     "azimuthal_spectrum",
     "block_lanczos",
@@ -127,8 +128,27 @@ def gram_svd(
     return evals[:k].clamp(min=0).sqrt(), _fix_signs(evecs[:, :k])
 
 
+class DenseOperator:
+    """A dense matrix as the operator :func:`block_lanczos` takes: float32 products.
+
+    Any object with ``shape`` ``(R, L)``, ``mm(x)`` (``A @ x``, ``x`` ``(L, b)``
+    float32) and ``tmm(y)`` (``A^T @ y``, ``y`` ``(R, b)`` float32) works the same,
+    e.g. :class:`~btfcompress.simulate.ensemble.VGrooveOperator`.
+    """
+
+    def __init__(self, matrix: torch.Tensor):
+        self.matrix = matrix.to(torch.float32)
+        self.shape = tuple(self.matrix.shape)
+
+    def mm(self, x: torch.Tensor) -> torch.Tensor:
+        return self.matrix @ x
+
+    def tmm(self, y: torch.Tensor) -> torch.Tensor:
+        return self.matrix.T @ y
+
+
 def block_lanczos(
-    matrix: torch.Tensor,
+    matrix,
     top: int,
     *,
     block: int = 32,
@@ -138,14 +158,17 @@ def block_lanczos(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Top singular values and right vectors by block Lanczos on ``A^T A``.
 
-    Products with ``A`` run in float32; the Krylov basis (full
-    re-orthogonalisation, twice) and the Ritz step in float64. Stops when the
+    Products with ``A`` run in float32; the Krylov basis and the Ritz step in
+    float64. Each new block is orthogonalised by the block three-term recurrence
+    and then once more against the whole basis (full re-orthogonalisation). Stops when the
     top ``top`` Ritz values move by less than ``tol`` (relative) in one step,
-    or at ``max_dim`` (default ``min(L, 3 * top + block)``).
+    or at ``max_dim`` (default ``min(L, 3 * top + block)``). The Ritz values
+    come from the block-tridiagonal matrix in band storage (LAPACK's banded
+    symmetric solvers for the top ``top`` only, ``O(dim^2 block)`` per check).
 
     Parameters
     ----------
-    matrix : (R, L) torch.Tensor
+    matrix : (R, L) torch.Tensor, or an operator (see :class:`DenseOperator`)
     top : int
 
     Returns
@@ -158,30 +181,37 @@ def block_lanczos(
     >>> bool(torch.allclose(s, torch.linalg.svdvals(a)[:5], rtol=1e-4))
     True
     """
-    rows, cols = matrix.shape
+    op = DenseOperator(matrix) if torch.is_tensor(matrix) else matrix
+    rows, cols = op.shape
     top = min(top, cols)
-    a32 = matrix.to(torch.float32)
     max_dim = min(cols, 3 * top + block) if max_dim is None else min(max_dim, cols)
 
     def gram_times(x: torch.Tensor) -> torch.Tensor:
-        return (a32.T @ (a32 @ x.to(torch.float32))).to(torch.float64)
+        return op.tmm(op.mm(x.to(torch.float32))).to(torch.float64)
 
     gen = torch.Generator().manual_seed(int(seed))
     q, _ = torch.linalg.qr(torch.randn(cols, block, generator=gen, dtype=torch.float64))
-    basis = [q]
+    # the Krylov basis, filled block by block (no concatenation per step)
+    store = torch.empty(cols, max_dim + block, dtype=torch.float64)
+    store[:, :block] = q
+    dim = block
+    before = store[:, :0]  # the block before the last
     diag: list[torch.Tensor] = []
     off: list[torch.Tensor] = []
     previous = None
     while True:
-        w = gram_times(basis[-1])
-        a_j = basis[-1].T @ w
+        last = store[:, dim - q.shape[1] : dim]
+        w = gram_times(last)
+        a_j = last.T @ w
         diag.append(0.5 * (a_j + a_j.T))
-        full = torch.cat(basis, dim=1)
-        for _ in range(2):
-            w = w - full @ (full.T @ w)
-        dim = full.shape[1]
+        # the block three-term recurrence, then one pass against the whole basis
+        w = w - last @ diag[-1]
+        if off:
+            w = w - before @ off[-1].T
+        full = store[:, :dim]
+        w = w - full @ (full.T @ w)
         if dim >= top + block:
-            current = _ritz(diag, off)[:top]
+            current = _ritz(diag, off, top)
             if previous is not None:
                 change = ((current - previous).abs() / current.abs().clamp(min=1e-300)).max()
                 if float(change) < tol:
@@ -191,12 +221,23 @@ def block_lanczos(
             break
         q, b_j = torch.linalg.qr(w)
         off.append(b_j)
-        basis.append(q)
-    tri = _block_tridiagonal(diag, off)
-    evals, evecs = torch.linalg.eigh(tri)
-    evals, evecs = evals.flip(0)[:top], evecs.flip(1)[:, :top]
-    right = torch.cat(basis, dim=1) @ evecs
+        before = last
+        store[:, dim : dim + q.shape[1]] = q
+        dim += q.shape[1]
+    evals, evecs = _banded_eigh(diag, off[: len(diag) - 1], top, vectors=True)
+    right = store[:, :dim] @ evecs
     return evals.clamp(min=0).sqrt(), _fix_signs(right)
+
+
+def _band(diag: list[torch.Tensor], off: list[torch.Tensor]) -> np.ndarray:
+    """The block-tridiagonal matrix in LAPACK's lower band storage ``(b + 1, n)``."""
+    b = diag[0].shape[0]
+    tri = _block_tridiagonal(diag, off).numpy()
+    n = tri.shape[0]
+    band = np.zeros((b + 1, n), dtype=np.float64)
+    for k in range(b + 1):  # band[k, i] = T[i + k, i]
+        band[k, : n - k] = np.diagonal(tri, -k)
+    return band
 
 
 def _block_tridiagonal(diag: list[torch.Tensor], off: list[torch.Tensor]) -> torch.Tensor:
@@ -211,8 +252,28 @@ def _block_tridiagonal(diag: list[torch.Tensor], off: list[torch.Tensor]) -> tor
     return tri
 
 
-def _ritz(diag: list[torch.Tensor], off: list[torch.Tensor]) -> torch.Tensor:
-    return torch.linalg.eigvalsh(_block_tridiagonal(diag, off[: len(diag) - 1])).flip(0)
+def _banded_eigh(
+    diag: list[torch.Tensor], off: list[torch.Tensor], top: int, *, vectors: bool
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Top ``top`` eigenpairs (values descending) of the block-tridiagonal matrix."""
+    from scipy.linalg import eig_banded, eigvals_banded  # scipy: via scikit-image
+
+    band = _band(diag, off)
+    n = band.shape[1]
+    k = min(top, n)
+    select = (n - k, n - 1)
+    if vectors:
+        evals, evecs = eig_banded(band, lower=True, select="i", select_range=select)
+        return (
+            torch.from_numpy(evals[::-1].copy()),
+            torch.from_numpy(evecs[:, ::-1].copy()),
+        )
+    evals = eigvals_banded(band, lower=True, select="i", select_range=select)
+    return torch.from_numpy(evals[::-1].copy()), None
+
+
+def _ritz(diag: list[torch.Tensor], off: list[torch.Tensor], top: int) -> torch.Tensor:
+    return _banded_eigh(diag, off[: len(diag) - 1], top, vectors=False)[0]
 
 
 def _fix_signs(vectors: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,8 @@ import torch
 
 from btfcompress.cli import main as cli_main
 from btfcompress.directions import paper_grid, paper_grid_weights
-from btfcompress.simulate import simulate_surface, vgroove_btf
+from btfcompress.simulate import groove_parameters, simulate_surface, vgroove_btf
+from btfcompress.simulate.ensemble import VGrooveOperator, vgroove_visibility
 from btfcompress.spectrum import (
     azimuthal_spectrum,
     block_lanczos,
@@ -47,6 +48,42 @@ def test_gram_and_lanczos_match_numpy():
     np.testing.assert_allclose(s_gram.numpy(), ref, rtol=1e-6, atol=1e-9 * ref[0])
     s_lan, _ = block_lanczos(a, 40, block=16)
     np.testing.assert_allclose(s_lan.numpy(), ref[:40], rtol=1e-4)
+
+
+def test_vgroove_operator_is_the_weighted_visibility_matrix():
+    # exact: the structured operator's matrix is the dense one, bit for bit (tilt 0 included)
+    o, t = groove_parameters(40, seed=5)
+    t[0] = 0.0
+    dirs, w = paper_grid()[_IDX], paper_grid_weights()[_IDX] * 4
+    dense = vgroove_visibility(o, t, dirs, points=7) * w.sqrt().to(torch.float32)[None, :]
+    op = VGrooveOperator(o, t, dirs, points=7, weights=w)
+    assert op.shape == tuple(dense.shape)
+    assert torch.equal(op.dense(), dense)
+    assert op.nnz <= 40 * dirs.shape[0]
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(dirs.shape[0], 5, generator=gen)
+    y = torch.randn(dense.shape[0], 3, generator=gen)
+    ref_x = (dense.double() @ x.double()).float()
+    ref_y = (dense.double().T @ y.double()).float()
+    torch.testing.assert_close(op.mm(x), ref_x, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(op.tmm(y), ref_y, rtol=1e-5, atol=1e-5)
+
+
+def test_block_lanczos_on_the_operator_matches_numpy():
+    o, t = groove_parameters(60, seed=2)
+    dirs, w = paper_grid()[_IDX], paper_grid_weights()[_IDX] * 4
+    op = VGrooveOperator(o, t, dirs, points=10, weights=w)
+    ref = np.linalg.svd(op.dense().double().numpy(), compute_uv=False)[:64]
+    s_op, right = block_lanczos(op, 64, block=16)
+    np.testing.assert_allclose(s_op.numpy(), ref, rtol=1e-4)
+    s_dense, right_dense = block_lanczos(op.dense(), 64, block=16)
+    np.testing.assert_allclose(s_op.numpy(), s_dense.numpy(), rtol=1e-5)
+    # right vectors: orthonormal, and A v = sigma u with |u| = 1
+    torch.testing.assert_close(
+        right.T @ right, torch.eye(64, dtype=torch.float64), atol=1e-6, rtol=0
+    )
+    av = op.dense().double() @ right[:, :8]
+    np.testing.assert_allclose(av.norm(dim=0).numpy(), s_op[:8].numpy(), rtol=1e-5)
 
 
 def test_3d_slope(ensemble_spectrum):
