@@ -3,7 +3,8 @@
 ``python -m eval.bench pca --json``. The matrix is item3 as
 ``(texels, lights x 3)`` float32 in the stored 8-bit/255 scale (158,790 x 216);
 16 components. Ours (:func:`btfcompress.models.pca.pca_fit`, float64 Gram
-path), ``sklearn.decomposition.PCA(svd_solver="full")`` and
+path; ``speedup_gram32`` and ``rel_err_diff_gram32`` for its float32-product
+variant ``method="gram32"``), ``sklearn.decomposition.PCA(svd_solver="full")`` and
 ``PCA(svd_solver="randomized", random_state=0)`` run in this one process, each
 timed as the best of ``--repeats`` runs. ``speedup`` = time of the faster
 scikit-learn solver / ours. ``rel_err_diff`` = our relative reconstruction
@@ -76,12 +77,16 @@ def run(args) -> dict:
     k = args.components
 
     t_ours, (mean, comps, var, _) = best_time(lambda: pca_fit(x_t, k, method="gram"), args.repeats)
+    t_32, (mean32, comps32, _, _) = best_time(
+        lambda: pca_fit(x_t, k, method="gram32"), args.repeats
+    )
     t_full, sk_full = best_time(lambda: PCA(k, svd_solver="full").fit(x), max(1, args.repeats - 1))
     t_rand, sk_rand = best_time(
         lambda: PCA(k, svd_solver="randomized", random_state=0).fit(x), args.repeats
     )
 
     err_ours = relative_error(x, mean.numpy(), comps.numpy())
+    err_32 = relative_error(x, mean32.numpy(), comps32.numpy())
     err_full = relative_error(x, sk_full.mean_.astype(np.float64), sk_full.components_)
     err_rand = relative_error(x, sk_rand.mean_.astype(np.float64), sk_rand.components_)
     faster = "randomized" if t_rand <= t_full else "full"
@@ -93,6 +98,9 @@ def run(args) -> dict:
         "speedup": t_sk / t_ours,
         "rel_err_diff": err_ours - err_sk,
         "rel_err_diff_full": err_ours - err_full,
+        "speedup_gram32": t_sk / t_32,
+        "rel_err_diff_gram32": err_32 - err_sk,
+        "time_ours_gram32_s": t_32,
         "faster_sklearn_solver": faster,
         "time_ours_s": t_ours,
         "time_sklearn_full_s": t_full,

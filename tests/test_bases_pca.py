@@ -85,6 +85,24 @@ def test_pca_float32_input_gives_float64_accurate_components():
     torch.testing.assert_close(mean32, mean64, rtol=0, atol=1e-13)
 
 
+def test_pca_gram32_is_float32_accurate_with_the_same_error():
+    _, v = low_rank_values(texels=3000)
+    x32 = (v.reshape(v.shape[0], -1) + 0.4).float()  # an offset: the centring matters
+    mean, comps, var, total = pca_fit(x32, 6, method="gram32")
+    mean64, comps64, var64, total64 = pca_fit(x32, 6, method="gram")
+    assert comps.dtype == torch.float64
+    torch.testing.assert_close(comps, comps64, rtol=0, atol=1e-4)
+    torch.testing.assert_close(var, var64, rtol=1e-4, atol=0)
+    torch.testing.assert_close(total, total64, rtol=1e-5, atol=0)
+    torch.testing.assert_close(mean, mean64, rtol=0, atol=1e-7)
+    x = x32.double().numpy()
+    assert abs(our_rel_error(x, mean, comps) - our_rel_error(x, mean64, comps64)) < 1e-7
+    sk = PCA(6, svd_solver="full").fit(x32.numpy())  # scikit-learn in float32
+    assert abs(our_rel_error(x, mean, comps) - sk_rel_error(x, sk)) < 1e-6
+    peak = comps.gather(1, comps.abs().argmax(1, keepdim=True))
+    assert bool((peak > 0).all())
+
+
 @pytest.mark.parametrize("joint", [True, False])
 def test_model_at_fitted_lights_is_the_exact_pca_reconstruction(joint):
     d, v = low_rank_values()

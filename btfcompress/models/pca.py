@@ -15,9 +15,9 @@ eigenbasis and ``k = num_coeffs`` latents per texel; per channel
 latents, ``C * k`` in all. The data are centred (the mean is stored); the
 eigenbasis is the float64 eigendecomposition of the centred Gram matrix
 ``(X - mu)^T (X - mu)`` (``D x D``, 216 x 216 for 72 RGB lights), accumulated
-over row chunks in float64, so any number of texels costs one pass
-(``method="gram"``); ``method="svd"`` takes the float64 thin SVD of the centred
-matrix instead (the default ``"auto"`` uses it when ``T < 4 D``). Either way
+over row chunks in float64 (a symmetric rank-k update per chunk), so any number
+of texels costs one pass (``method="gram"``); ``method="svd"`` takes the float64
+thin SVD of the centred matrix instead (the default ``"auto"`` uses it when ``T < 4 D``). Either way
 float32 input gives float64-accurate components. Signs are deterministic: each
 component's largest-magnitude loading (first on ties) is positive. The
 explained variances (eigenvalue / (T - 1), as scikit-learn reports them) and
@@ -53,6 +53,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 
 from ..bases.base import basis_from_config, check_dirs
@@ -66,8 +67,11 @@ from .base import LightModel, register_model
 
 __all__ = ["PCAModel", "kmeans", "pca_fit"]
 
-#: Rows per float64 chunk of the Gram accumulation.
-CHUNK_ROWS = 32768
+#: Rows per float64 chunk of the Gram accumulation (16384 x 216 doubles: 28 MB).
+CHUNK_ROWS = 16384
+
+#: The ``method`` values of :func:`pca_fit` and :class:`PCAModel`.
+METHODS = ("auto", "gram", "gram32", "svd")
 
 #: The highest order of the automatic extension basis.
 MAX_EXTENSION_ORDER = 8
@@ -87,7 +91,11 @@ def pca_fit(
         Any floating dtype; never copied whole to float64 on the Gram path.
     num_coeffs : int
         k, ``1 <= k <= D``.
-    method : {"auto", "gram", "svd"}
+    method : {"auto", "gram", "gram32", "svd"}
+        ``"gram32"``: the Gram path with float32 chunk products (the chunks
+        centred on a float32 shift, their Gram matrices summed in float64):
+        fewer bytes and faster BLAS, components accurate to about ``1e-5``
+        (float32, as scikit-learn's on float32 input) instead of float64.
 
     Returns
     -------
@@ -111,8 +119,8 @@ def pca_fit(
         raise BtfError(f"pca: num_coeffs must be in 1..{d} (the vector length), got {num_coeffs}")
     if t < 2:
         raise BtfError(f"pca: needs at least 2 texels, got {t}")
-    if method not in ("auto", "gram", "svd"):
-        raise BtfError(f"pca: method must be 'auto', 'gram' or 'svd', got {method!r}")
+    if method not in METHODS:
+        raise BtfError(f"pca: method must be one of {', '.join(METHODS)}, got {method!r}")
     if method == "svd" or (method == "auto" and t < 4 * d):
         xd = x.to(torch.float64)
         mean = xd.mean(dim=0)
@@ -124,12 +132,10 @@ def pca_fit(
         # One pass: Gram of (x - shift), shift = mean of the first chunk (keeps
         # the cancellation of the mean correction small), then centre exactly.
         shift = x[: min(t, 1024)].to(torch.float64).mean(dim=0)
-        gram = torch.zeros(d, d, dtype=torch.float64)
-        total_sum = torch.zeros(d, dtype=torch.float64)
-        for start in range(0, t, CHUNK_ROWS):
-            chunk = x[start : start + CHUNK_ROWS].to(torch.float64) - shift
-            gram += chunk.T @ chunk
-            total_sum += chunk.sum(dim=0)
+        if method == "gram32":  # a float32 shift: then x - shift is the float32 centring
+            shift = shift.to(torch.float32).to(torch.float64)
+        dtype = np.float32 if method == "gram32" else np.float64
+        gram, total_sum = _shifted_gram(x.detach(), shift, dtype)
         offset = total_sum / t
         mean = shift + offset
         gram -= t * torch.outer(offset, offset)
@@ -140,6 +146,34 @@ def pca_fit(
         total = torch.diagonal(gram).sum().clamp(min=0.0)
     vecs = fix_signs(vecs)
     return mean, vecs.contiguous(), eig[:num_coeffs] / (t - 1), total / (t - 1)
+
+
+def _shifted_gram(
+    x: torch.Tensor, shift: torch.Tensor, dtype=np.float64
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(x - shift)^T (x - shift)`` and the column sums of ``x - shift``, float64 results.
+
+    Row chunks are shifted into one reused buffer of ``dtype`` and multiplied by
+    numpy's ``b.T @ b``, which BLAS computes as a symmetric rank-k update
+    (``syrk``: half the multiply-adds of a general product); the chunks' results
+    are summed in float64. With float64 each chunk is float64 arithmetic on the
+    input values, as before.
+    """
+    t, d = x.shape
+    shift_np = shift.numpy().astype(dtype)
+    gram = np.zeros((d, d), dtype=np.float64)
+    total = np.zeros(d, dtype=np.float64)
+    buf = np.empty((min(t, CHUNK_ROWS), d), dtype=dtype)
+    for start in range(0, t, CHUNK_ROWS):
+        chunk = x[start : start + CHUNK_ROWS]
+        b = buf[: chunk.shape[0]]
+        if chunk.dtype in (torch.float32, torch.float64):
+            np.subtract(chunk.numpy(), shift_np, out=b)
+        else:
+            b[...] = (chunk.to(torch.float64) - shift).numpy()
+        gram += b.T @ b  # the same buffer transposed: syrk
+        total += b.sum(axis=0, dtype=np.float64)
+    return torch.from_numpy(gram), torch.from_numpy(total)
 
 
 def kmeans(
@@ -227,7 +261,7 @@ class PCAModel(LightModel):
     joint : bool
     clusters : int
         G >= 1; G > 1 is clustered PCA with the cluster index as the last latent.
-    method : {"auto", "gram", "svd"}
+    method : {"auto", "gram", "gram32", "svd"}
         See :func:`pca_fit`.
     extension : dict, optional
         Basis config for extending eigenvectors to new directions; default
@@ -269,8 +303,8 @@ class PCAModel(LightModel):
         ):
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise BtfError(f"pca: {name} must be an integer >= {low}, got {value!r}")
-        if method not in ("auto", "gram", "svd"):
-            raise BtfError(f"pca: method must be 'auto', 'gram' or 'svd', got {method!r}")
+        if method not in METHODS:
+            raise BtfError(f"pca: method must be one of {', '.join(METHODS)}, got {method!r}")
         if not math.isfinite(extension_ridge) or extension_ridge < 0:
             raise BtfError(f"pca: extension_ridge must be finite and >= 0, got {extension_ridge}")
         self._channels, self.k, self.joint = channels, num_coeffs, bool(joint)
