@@ -15,7 +15,7 @@ eigenbasis and ``k = num_coeffs`` latents per texel; per channel
 latents, ``C * k`` in all. The data are centred (the mean is stored); the
 eigenbasis is the float64 eigendecomposition of the centred Gram matrix
 ``(X - mu)^T (X - mu)`` (``D x D``, 216 x 216 for 72 RGB lights), accumulated
-over row chunks in float64 (a symmetric rank-k update per chunk), so any number
+over row chunks in float64 (one reused buffer), so any number
 of texels costs one pass (``method="gram"``); ``method="svd"`` takes the float64
 thin SVD of the centred matrix instead (the default ``"auto"`` uses it when ``T < 4 D``). Either way
 float32 input gives float64-accurate components. Signs are deterministic: each
@@ -53,7 +53,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
 import torch
 
 from ..bases.base import basis_from_config, check_dirs
@@ -134,7 +133,7 @@ def pca_fit(
         shift = x[: min(t, 1024)].to(torch.float64).mean(dim=0)
         if method == "gram32":  # a float32 shift: then x - shift is the float32 centring
             shift = shift.to(torch.float32).to(torch.float64)
-        dtype = np.float32 if method == "gram32" else np.float64
+        dtype = torch.float32 if method == "gram32" else torch.float64
         gram, total_sum = _shifted_gram(x.detach(), shift, dtype)
         offset = total_sum / t
         mean = shift + offset
@@ -149,31 +148,31 @@ def pca_fit(
 
 
 def _shifted_gram(
-    x: torch.Tensor, shift: torch.Tensor, dtype=np.float64
+    x: torch.Tensor, shift: torch.Tensor, dtype: torch.dtype = torch.float64
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(x - shift)^T (x - shift)`` and the column sums of ``x - shift``, float64 results.
 
-    Row chunks are shifted into one reused buffer of ``dtype`` and multiplied by
-    numpy's ``b.T @ b``, which BLAS computes as a symmetric rank-k update
-    (``syrk``: half the multiply-adds of a general product); the chunks' results
-    are summed in float64. With float64 each chunk is float64 arithmetic on the
-    input values, as before.
+    Row chunks are shifted into one reused buffer of ``dtype`` (no temporaries, no
+    fresh pages per chunk) and multiplied into the float64 Gram matrix. With float64
+    each chunk is float64 arithmetic on the input values, as before. (numpy's
+    ``b.T @ b`` would take half the multiply-adds as ``syrk``, but its BLAS threads
+    beside torch's stalled it 5-10x on a loaded 2-core machine.)
     """
     t, d = x.shape
-    shift_np = shift.numpy().astype(dtype)
-    gram = np.zeros((d, d), dtype=np.float64)
-    total = np.zeros(d, dtype=np.float64)
-    buf = np.empty((min(t, CHUNK_ROWS), d), dtype=dtype)
+    gram = torch.zeros(d, d, dtype=torch.float64)
+    total = torch.zeros(d, dtype=torch.float64)
+    buf = torch.empty(min(t, CHUNK_ROWS), d, dtype=dtype)
+    s = shift.to(dtype)
     for start in range(0, t, CHUNK_ROWS):
         chunk = x[start : start + CHUNK_ROWS]
         b = buf[: chunk.shape[0]]
-        if chunk.dtype in (torch.float32, torch.float64):
-            np.subtract(chunk.numpy(), shift_np, out=b)
+        torch.sub(chunk, s, out=b)  # promoted, rounded into b
+        if dtype == torch.float64:
+            gram.addmm_(b.T, b)
         else:
-            b[...] = (chunk.to(torch.float64) - shift).numpy()
-        gram += b.T @ b  # the same buffer transposed: syrk
-        total += b.sum(axis=0, dtype=np.float64)
-    return torch.from_numpy(gram), torch.from_numpy(total)
+            gram += (b.T @ b).to(torch.float64)
+        total += b.sum(dim=0, dtype=torch.float64)
+    return gram, total
 
 
 def kmeans(
