@@ -193,8 +193,8 @@ def block_lanczos(
     q, _ = torch.linalg.qr(torch.randn(cols, block, generator=gen, dtype=torch.float64))
     # the Krylov basis, filled block by block (no concatenation per step)
     store = torch.empty(cols, max_dim + block, dtype=torch.float64)
-    store[:, :block] = q
-    dim = block
+    store[:, : q.shape[1]] = q
+    dim = q.shape[1]
     before = store[:, :0]  # the block before the last
     diag: list[torch.Tensor] = []
     off: list[torch.Tensor] = []
