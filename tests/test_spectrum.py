@@ -48,6 +48,11 @@ def test_gram_and_lanczos_match_numpy():
     np.testing.assert_allclose(s_gram.numpy(), ref, rtol=1e-6, atol=1e-9 * ref[0])
     s_lan, _ = block_lanczos(a, 40, block=16)
     np.testing.assert_allclose(s_lan.numpy(), ref[:40], rtol=1e-4)
+    # fewer columns than the block: one exact step
+    narrow = a[:, :12]
+    s_narrow, _ = block_lanczos(narrow, 5)
+    ref_narrow = np.linalg.svd(narrow.double().numpy(), compute_uv=False)[:5]
+    np.testing.assert_allclose(s_narrow.numpy(), ref_narrow, rtol=1e-5)
 
 
 def test_vgroove_operator_is_the_weighted_visibility_matrix():
