@@ -18,6 +18,7 @@ and high orders then fit noise). An ill-conditioned but full-rank design
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import asdict, dataclass
@@ -137,6 +138,12 @@ class FitOperator:
             num_coeffs=k,
             ridge=float(ridge),
         )
+
+    @functools.cached_property
+    def matrix_t32(self) -> torch.Tensor:
+        """``matrix.T`` ``(N, K)`` float32, contiguous: the right operand of a float32 GEMM
+        ``values (T, N) @ matrix_t32`` whose output is texels x coefficients."""
+        return self.matrix.T.to(torch.float32).contiguous()
 
     def apply(self, values: torch.Tensor, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """Coefficients of ``values`` of shape ``(..., N)`` -> ``(..., K)``.

@@ -50,13 +50,22 @@ WARN_LOSS_DB = 0.5
 QUIET_ABOVE_DB = 60.0
 
 
-def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+def project(
+    model: LightModel,
+    dirs: torch.Tensor,
+    values: torch.Tensor,
+    *,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Coefficient planes ``(P, H, W)`` float32 of a block ``values`` ``(L, H, W, C)``.
 
     ``values`` are already in the fitting domain and colour-decorrelated;
     plane ``p`` is latent ``p`` of every texel (see ``LightModel.encode_planes``).
+    The planes may be a strided view (analytic bases: of ``(H, W, P)`` memory);
+    ``out``, a contiguous float32 buffer of at least ``P H W`` values, is used
+    for them when the model can (the encoder reuses one buffer for every tile).
     """
-    return model.encode_planes(dirs, values)
+    return model.encode_planes(dirs, values, out=out)
 
 
 @dataclass
@@ -71,6 +80,7 @@ class _Pipeline:
     block: int
     rows: int
     tiles: list[list[int]] = field(default_factory=list)
+    _buffer: torch.Tensor | None = field(default=None, repr=False)
 
     @property
     def reads_stored(self) -> bool:
@@ -83,8 +93,16 @@ class _Pipeline:
         return self.transfer.name == "srgb"
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:
-        """Planes of a block read by :meth:`blocks` (already in the fitting domain)."""
-        return project(self.model, self.dirs, self.colour.forward(values))
+        """Planes of a block read by :meth:`blocks` (already in the fitting domain).
+
+        The planes live in one buffer reused for every block: use them before the
+        next call (the project pass spills them at once).
+        """
+        _, h, w, _ = values.shape
+        need = self.model.num_latents * h * w
+        if self._buffer is None or self._buffer.numel() < need:
+            self._buffer = torch.empty(need, dtype=torch.float32)
+        return project(self.model, self.dirs, self.colour.forward(values), out=self._buffer)
 
     def blocks(self):
         return self.source.iter_row_blocks(self.rows, stored=self.reads_stored)

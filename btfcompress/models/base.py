@@ -97,8 +97,14 @@ class LightModel:
         """Least-squares fit diagnostics per channel at ``dirs`` (empty if not a fit)."""
         return []
 
-    def encode_planes(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-        """Latent planes ``(P, H, W)`` float32 of a block ``values`` ``(L, H, W, C)``."""
+    def encode_planes(
+        self, dirs: torch.Tensor, values: torch.Tensor, *, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Latent planes ``(P, H, W)`` float32 of a block ``values`` ``(L, H, W, C)``.
+
+        The planes may be a strided view; ``out`` is a buffer a model may write them
+        into (this general path allocates its own).
+        """
         num_lights, h, w, c = values.shape
         texels = values.permute(1, 2, 3, 0).reshape(h * w, c, num_lights)
         check_finite(texels, "input values")

@@ -96,35 +96,46 @@ class BasisModel(LightModel):
         for count in sorted(set(self.counts)):
             self.operator(dirs, count)
 
-    def encode_planes(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-        """One float32 product ``matrix (K, L) @ values (L, H W C)`` per distinct count.
+    def encode_planes(
+        self, dirs: torch.Tensor, values: torch.Tensor, *, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Planes ``(P, H, W)`` float32, texel-major: a view of ``(H, W, P)`` memory.
 
-        The same work as one matmul, on the stack as it lies in memory (no copy).
+        One float32 GEMM ``values^T (H W C, L) @ matrix^T (L, K)`` per distinct count,
+        reading the stack as it lies in memory (a transposed operand, no copy) and
+        writing the texels x coefficients layout, which for equal counts already is
+        ``(H, W, C K)``: no reordering pass. ``out`` (float32, contiguous, at least
+        ``H W P`` values) is written instead of a new buffer (the codec reuses one
+        per tile). Finiteness: NaN / Inf inputs propagate to every coefficient of
+        their texel and channel, so the sums of each channel's first coefficient
+        (1/K of the output) find them; overflows elsewhere are refused by the codec's range meter.
         """
         num_lights, h, w, c = values.shape
-        flat = values.reshape(num_lights, h * w * c)
+        t, p = h * w, self.num_latents
+        flat = values.reshape(num_lights, t * c)
         if flat.dtype != torch.float32:
             flat = flat.to(torch.float32)
-        planes = torch.empty(self.num_latents, h * w, dtype=torch.float32)
-        total = 0.0
-        for count in sorted(set(self.counts)):
-            matrix = self.operator(dirs, count).matrix.to(torch.float32)
-            # one more row, the operator's column sums: its output sums all planes (up to
-            # rounding) and is NaN / Inf when an input is: a pass over 1/count of the
-            # output instead of all of it (the encoder's range meter catches the rest)
-            check = torch.cat([matrix, matrix.sum(0, keepdim=True)])
-            out = torch.matmul(check, flat).view(count + 1, h * w, c)
-            total += float(out[count].sum())
-            if all(k == count for k in self.counts):  # one reordering copy, not C
-                planes.view(c, count, h * w).copy_(out[:count].permute(2, 0, 1))
+        if out is None:
+            out = torch.empty(t, p, dtype=torch.float32)
+        else:
+            if out.dtype != torch.float32 or not out.is_contiguous() or out.numel() < t * p:
+                raise BtfError(f"out: expected a contiguous float32 buffer of >= {t * p} values")
+            out = out.view(-1)[: t * p].view(t, p)
+        counts = sorted(set(self.counts))
+        for count in counts:
+            matrix_t = self.operator(dirs, count).matrix_t32  # (L, K)
+            if len(counts) == 1:  # (T C, L) @ (L, K) straight into (T, C K)
+                torch.matmul(flat.T, matrix_t, out=out.view(t * c, count))
                 break
+            part = torch.matmul(flat.T, matrix_t).view(t, c, count)
             for ch, k in enumerate(self.counts):
                 if k == count:
-                    planes[self.offsets[ch] : self.offsets[ch] + k] = out[:count, :, ch]
-        if not math.isfinite(total):
+                    out[:, self.offsets[ch] : self.offsets[ch] + k] = part[:, ch]
+        if not math.isfinite(sum(float(out[:, o].sum()) for o in self.offsets)):
             check_finite(values, "input values")
-            raise BtfError("input values: the projection overflowed float32")
-        return planes.view(self.num_latents, h, w)
+            if not bool(torch.isfinite(out).all()):
+                raise BtfError("input values: the projection overflowed float32")
+        return out.view(h, w, p).permute(2, 0, 1)
 
     def decode_planes(self, flat: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """One float32 product ``design (N, K) @ planes (K, T C)`` into ``(N, T, C)``.

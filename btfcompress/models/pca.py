@@ -453,7 +453,9 @@ class PCAModel(LightModel):
         _, exact = self._match(dirs)
         return bool(exact.all()) and dirs.shape[0] == self.light_dirs.shape[0]
 
-    def encode_planes(self, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    def encode_planes(
+        self, dirs: torch.Tensor, values: torch.Tensor, *, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Latent planes ``(P, H, W)`` of ``values`` ``(L, H, W, C)`` at the learned lights.
 
         One float32 product ``(C k, L) @ (L, H W C)`` on the block as it lies in
