@@ -2,7 +2,8 @@
 
 A 400 x 400 x 3 stack at 151 lights from legendre-fourier order 6 (49
 functions per channel): :func:`btfcompress.codec.reconstruct_planes` (basis
-evaluation in float64, then one float32 product per channel) against one
+evaluation in float64, then one float32 product on texel-major planes, the
+layout the codec produces) against one
 float32 ``torch.matmul`` ``(151, 49) @ (49, 480000)``, the same multiply-adds.
 ``speedup`` = matmul time / decode time (best of ``--repeats``; 1.0 would be
 the ceiling). ``max_abs_err`` is against the same decode in float64.
@@ -33,7 +34,10 @@ def run(args) -> dict:
 
     gen, dirs, basis, model = lf_setup(args)
     size, num_lights, k = args.size, args.lights, basis.num_coeffs
-    planes = torch.randn(3 * k, size, size, generator=gen) / k  # channel-major, like the codec
+    # texel-major, (3K, H, W) viewing (H, W, 3K), as the codec's projection and
+    # CompressedStack.planes (u8/u16 files) hand them to the decoding GEMM
+    planes = (torch.randn(3 * k, size, size, generator=gen) / k).permute(1, 2, 0).contiguous()
+    planes = planes.permute(2, 0, 1)
     weights = torch.randn(num_lights, k, generator=gen)
     flat = torch.randn(k, size * size * 3, generator=gen)
 

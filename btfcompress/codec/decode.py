@@ -138,7 +138,7 @@ class CompressedStack:
             shape = (-(-(y1 - y0) // b), -(-self.width // b))
             planes = self.coder.decode_tile(blob, self.coding_lengths[i], shape)
         else:
-            planes = self.quantizer.inverse(blob)
+            planes = self.quantizer.inverse_texel_major(blob)
         if self.spatial is not None:
             planes = self.spatial.inverse(
                 planes, planes=self.num_latents, height=y1 - y0, width=self.width
@@ -148,13 +148,16 @@ class CompressedStack:
     def planes(self, y0: int = 0, y1: int | None = None) -> torch.Tensor:
         """Dequantised coefficient planes ``(P, y1 - y0, W)`` of rows ``[y0, y1)``.
 
-        Reads only the row-block tiles that overlap the rows.
+        Reads only the row-block tiles that overlap the rows. ``--quant`` files give
+        a texel-major view (of ``(y1 - y0, W, P)`` memory), which decodes without a copy.
         """
         y1 = self.height if y1 is None else y1
         if not 0 <= y0 < y1 <= self.height:
             raise BtfError(f"rows [{y0}, {y1}): expected 0 <= y0 < y1 <= {self.height}")
         if self.spatial is None and self.coder is None:  # dequantise straight into the result
-            out = torch.empty(self.num_latents, y1 - y0, self.width, dtype=torch.float32)
+            # texel-major, (P, rows, W) viewing (rows, W, P): the decoding GEMM reads it as is
+            buf = torch.empty(y1 - y0, self.width, self.num_latents, dtype=torch.float32)
+            out = buf.permute(2, 0, 1)
             for i, (t0, t1) in enumerate(self.tiles):
                 if t1 <= y0 or t0 >= y1:
                     continue
@@ -163,7 +166,7 @@ class CompressedStack:
                 if (a, b) == (t0, t1):
                     self.quantizer.inverse(stored, out=out[:, a - y0 : b - y0])
                 else:
-                    out[:, a - y0 : b - y0] = self.quantizer.inverse(stored[:, a - t0 : b - t0])
+                    self.quantizer.inverse(stored[:, a - t0 : b - t0], out=out[:, a - y0 : b - y0])
             return out
         parts = []
         for i, (t0, t1) in enumerate(self.tiles):

@@ -332,8 +332,22 @@ class Quantizer:
         return planes.to(torch.float32).numpy().astype(_NP_DTYPES[self.mode])
 
     def inverse(self, stored: np.ndarray, out: torch.Tensor | None = None) -> torch.Tensor:
-        """Stored planes -> float32 planes (written into ``out`` if given, e.g. a row slice)."""
+        """Stored planes -> float32 planes (written into ``out`` if given, e.g. a row slice).
+
+        ``out`` may be texel-major (a ``(Q, ...)`` view of ``(..., Q)`` memory, the
+        layout :meth:`inverse_texel_major` returns); u8 planes then go through a
+        per-plane table of their 256 values, made by the same float64 formula, so the
+        float32 values are the same either way.
+        """
         stored = np.asarray(stored)
+        if (
+            out is not None
+            and self.mode == "u8"
+            and stored.ndim >= 2
+            and out.movedim(0, -1).is_contiguous()
+        ):
+            self._table_into(stored, out.movedim(0, -1).numpy())
+            return out
         if self.mode in _LEVELS:  # offset + q * scale in float64, in one pass
             q = torch.from_numpy(stored).to(torch.float64)
             scale, offset = self._shape(self.scale, q.ndim), self._shape(self.offset, q.ndim)
@@ -343,6 +357,34 @@ class Quantizer:
         if out is None:
             return x.to(torch.float32)
         return out.copy_(x)
+
+    def inverse_texel_major(self, stored: np.ndarray) -> torch.Tensor:
+        """:meth:`inverse` into a new texel-major buffer: ``(Q, ...)`` viewing ``(..., Q)``.
+
+        The layout the light models' decoding GEMM reads without a copy.
+        """
+        stored = np.asarray(stored)
+        buf = torch.empty(*stored.shape[1:], stored.shape[0], dtype=torch.float32)
+        return self.inverse(stored, out=buf.movedim(-1, 0))
+
+    def _table_into(self, stored: np.ndarray, out: np.ndarray) -> None:
+        """u8 codes ``(Q, ...)`` into contiguous float32 ``(..., Q)`` through a (Q, 256) table:
+        the codes are transposed once (bytes), then gathered a row block at a time."""
+        q_count = stored.shape[0]
+        flat, base = getattr(self, "_u8_table", (None, None))
+        if flat is None or base.shape[0] != q_count:
+            codes = torch.arange(256, dtype=torch.float64)[None, :]
+            table = torch.addcmul(self.offset[:, None], codes, self.scale[:, None])
+            flat = table.to(torch.float32).numpy().reshape(-1)
+            base = np.arange(q_count, dtype=np.intp) * 256
+            self._u8_table = flat, base  # made once per quantiser (scale, offset fixed)
+        rows = np.moveaxis(stored, 0, -1).reshape(-1, q_count)  # (N, Q) codes, strided
+        dest = out.reshape(-1, q_count)
+        step = max(1, (1 << 20) // q_count)  # about 1M values (8 MB of indices) a block
+        for r0 in range(0, rows.shape[0], step):
+            idx = rows[r0 : r0 + step].astype(np.intp, order="C")
+            idx += base
+            np.take(flat, idx, out=dest[r0 : r0 + step], mode="clip")
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
         """Bound ``(Q,)`` float64 on ``|inverse(forward(x)) - x|`` per plane.
