@@ -145,6 +145,13 @@ class FitOperator:
         ``values (T, N) @ matrix_t32`` whose output is texels x coefficients."""
         return self.matrix.T.to(torch.float32).contiguous()
 
+    @functools.cached_property
+    def matrix_rows32(self) -> torch.Tensor:
+        """``(K + 1, N)`` float32: ``matrix`` and its column sums (the sum of all
+        coefficients), the left operand of a float32 GEMM ``@ values (N, T)``."""
+        matrix = self.matrix.to(torch.float32)
+        return torch.cat([matrix, matrix.sum(0, keepdim=True)])
+
     def apply(self, values: torch.Tensor, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """Coefficients of ``values`` of shape ``(..., N)`` -> ``(..., K)``.
 

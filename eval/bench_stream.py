@@ -15,7 +15,8 @@ file-backed pages of memory maps included), reset through
 ``/proc/self/clear_refs`` just before the encode, so it is the encode's own
 peak (``peak_rss_scope`` says whether the reset worked).
 ``speedup`` = baseline read time / encode time (below 1: encoding costs
-more than reading the file once).
+more than reading the file once); ``encode_mb_per_second`` is MB (1e6 bytes)
+of input encoded per second.
 """
 
 from __future__ import annotations
@@ -133,10 +134,12 @@ def run(args) -> dict:
         "peak_rss_scope": "encode only (VmHWM reset before it)"
         if reset
         else "whole process (VmHWM could not be reset)",
-        "target_peak_rss_gb": 1.5,
+        "target_peak_rss_gb": 0.5,
         "read_seconds": read_seconds,
         "encode_seconds": encode_seconds,
         "speedup": read_seconds / encode_seconds,
+        "encode_mb_per_second": source.raw_bytes() / 1e6 / encode_seconds,
+        "read_mb_per_second": source.raw_bytes() / 1e6 / read_seconds,
         "write_seconds": write_seconds,
         "psnr_db": report["psnr_db"],
         "ratio": report["ratio"],

@@ -131,7 +131,8 @@ class _Pipeline:
         else:
             out = self.inverse(planes)
             ref = source.read_rows(y0, y1)
-            diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
+            # in place (``stored_scale`` may return ``out`` itself): no third block in memory
+            diff = stored_scale(out, **kw).sub_(stored_scale(ref, **kw))
         release(source, y0, y1)
         # float32 partial sums of 4,096 squares (torch sums pairwise), added in float64:
         # as exact as a float64 sum here, ~20x faster than sum(dtype=torch.float64)
@@ -334,6 +335,18 @@ def _rows(source: StackSource, block: int, rows: int | None) -> int:
     return tile_rows(source, block, rows)
 
 
+#: Values per slice of the float64 error sums.
+_SUM_SLICE = 1 << 20
+
+
+def _sum_squares_(diff: torch.Tensor) -> float:
+    """``sum(diff^2)`` in float64, squaring ``diff`` in place; float64 in slices of
+    :data:`_SUM_SLICE` values (``sum(dtype=torch.float64)`` of a whole block first makes
+    a float64 copy of it)."""
+    sq = diff.square_().reshape(-1)
+    return float(sum(float(part.sum(dtype=torch.float64)) for part in sq.split(_SUM_SLICE)))
+
+
 class _Unquantised:
     """The error of the model (and spatial stage) before quantisation or coding.
 
@@ -348,22 +361,30 @@ class _Unquantised:
 
     def add(self, pipe: _Pipeline, values: torch.Tensor, planes: torch.Tensor) -> None:
         """``values``: a block as :meth:`_Pipeline.blocks` reads it (already in the fitting
-        domain when ``pipe.reads_stored``)."""
-        fitted = values if pipe.reads_stored else pipe.transfer.forward(values)
+        domain when ``pipe.reads_stored``).
+
+        The differences are formed and summed a slice of :data:`_SUM_SLICE` values at a
+        time (the same float64 partial sums as one pass), so the streaming encode holds
+        the block and its reconstruction, not a third block of differences.
+        """
         p, h, w = planes.shape
         rec = pipe.model.decode_planes(planes.reshape(p, h * w), pipe.dirs)
-        rec = pipe.colour.inverse(rec.reshape(pipe.dirs.shape[0], h, w, -1))
-        self.fit_sse += float((rec - fitted).square().sum(dtype=torch.float64))
+        rec = pipe.colour.inverse(rec.reshape(pipe.dirs.shape[0], h, w, -1)).reshape(-1)
+        vals = values.reshape(-1)
         source = pipe.source
-        if pipe.reads_stored:  # the stored scale is the fitting domain (see stored_error)
-            integer = source.bit_depth in (8, 16)
-            out = rec.clamp(0.0, 1.0) if integer else rec.clamp(min=0.0)
-            diff = out - (values.clamp(0.0, 1.0) if integer else values)
-        else:
-            kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
-            diff = stored_scale(pipe.transfer.inverse(rec), **kw) - stored_scale(values, **kw)
-        self.stored_sse += float(diff.square_().sum(dtype=torch.float64))
-        self.count += diff.numel()
+        integer = source.bit_depth in (8, 16)
+        kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+        for s0 in range(0, rec.numel(), _SUM_SLICE):
+            r, v = rec[s0 : s0 + _SUM_SLICE], vals[s0 : s0 + _SUM_SLICE]
+            fitted = v if pipe.reads_stored else pipe.transfer.forward(v)
+            self.fit_sse += _sum_squares_(r - fitted)
+            if pipe.reads_stored:  # the stored scale is the fitting domain (see stored_error)
+                out = r.clamp(0.0, 1.0) if integer else r.clamp(min=0.0)
+                diff = out.sub_(v.clamp(0.0, 1.0) if integer else v)
+            else:
+                diff = stored_scale(pipe.transfer.inverse(r), **kw) - stored_scale(v, **kw)
+            self.stored_sse += _sum_squares_(diff)
+        self.count += rec.numel()
 
     def add_spatial(self, mse: float) -> None:
         """The spatial PCA's own error (orthogonal to the fit residual, so it adds)."""
@@ -611,7 +632,7 @@ def _decoded_error(path, pipe, quiet):
         ref = source.read_rows(y0, y1)
         release(source, y0, y1)
         diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
-        sse += float(diff.square_().sum(dtype=torch.float64))
+        sse += _sum_squares_(diff)
         count += diff.numel()
         del out, ref, diff
     return sse, count

@@ -242,8 +242,16 @@ def _tiff(ref: ImageRef, data: bytes | None, *, header_only: bool):
     return array.astype(np.float32) if dtype == np.float16 else array
 
 
-def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
-    """The stored samples of one image, ``(H, W, C)``, full bit depth, alpha dropped."""
+def decode(
+    ref: ImageRef, data: bytes | None = None, *, out: np.ndarray | None = None
+) -> np.ndarray:
+    """The stored samples of one image, ``(H, W, C)``, full bit depth, alpha dropped.
+
+    ``out``: a ``uint8`` ``(H, W, 3)`` array (e.g. a slot of a preallocated stack) that
+    an RGB JPEG is decoded straight into; the result is then ``out`` itself. Any other
+    image (or a JPEG of another size) is returned in a new array, ``out`` untouched
+    or partly written.
+    """
     if ref.suffix in EXR_SUFFIXES:
         return _decode_exr(ref, data)
     if data is None:
@@ -256,7 +264,7 @@ def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
     if data[:4] in _TIFF_MAGIC:
         return _tiff(ref, data, header_only=False)
     if data.startswith(b"\xff\xd8"):
-        fast = _decode_jpeg_fast(data)
+        fast = _decode_jpeg_fast(data, out)
         if fast is not None:
             return fast
     from PIL import Image, UnidentifiedImageError
@@ -282,7 +290,7 @@ def decode(ref: ImageRef, data: bytes | None = None) -> np.ndarray:
         raise BtfError(f"{ref.name}: unreadable or truncated image ({_reason(exc)})") from None
 
 
-def _decode_jpeg_fast(data: bytes) -> np.ndarray | None:
+def _decode_jpeg_fast(data: bytes, out: np.ndarray | None = None) -> np.ndarray | None:
     """A grey or RGB JPEG through imagecodecs' libjpeg-turbo, else None (Pillow then decodes).
 
     The same library and settings as Pillow's decoder (islow IDCT, fancy
@@ -297,6 +305,13 @@ def _decode_jpeg_fast(data: bytes) -> np.ndarray | None:
         import imagecodecs
     except ImportError:
         return None
+    if out is not None:  # straight into the caller's array (no copy), when it fits
+        try:
+            arr = imagecodecs.jpeg8_decode(data, out=out)
+            if arr.dtype == np.uint8 and arr.shape == out.shape and np.shares_memory(arr, out):
+                return out
+        except Exception:  # noqa: BLE001, S110 - another size or colour type: decode anew
+            pass
     try:
         arr = imagecodecs.jpeg8_decode(data)
     except Exception:  # noqa: BLE001 - Pillow decodes again and explains

@@ -51,10 +51,39 @@ class NativeSource(StackSource):
 
     def read_rows(self, y0: int, y1: int) -> torch.Tensor:
         # Always a private copy: the memory map is read-only (torch warns on it).
-        block = np.array(self._values[:, y0:y1], dtype=np.float32, order="C", copy=True)
+        block = self._read_file_rows(y0, y1)
+        if block is None:
+            block = np.array(self._values[:, y0:y1], dtype=np.float32, order="C", copy=True)
         import torch
 
         return torch.from_numpy(block)
+
+    def _read_file_rows(self, y0: int, y1: int) -> np.ndarray | None:
+        """Rows ``[y0, y1)`` of every light by plain reads of ``values.npy`` (float32, C order).
+
+        Through the memory map a row block would map several times its own size of file
+        pages into this process (the kernel's read-ahead and fault-around, per light),
+        all of it resident until released; plain reads leave the file in the page cache
+        only. None when the values are not a C-ordered map of a file.
+        """
+        values = self._values
+        name = getattr(values, "filename", None)
+        if name is None or values.ndim != 4 or not values.flags.c_contiguous:
+            return None
+        num_lights, height, width, channels = values.shape
+        out = np.empty((num_lights, y1 - y0, width, channels), dtype=values.dtype)
+        row = width * channels * values.dtype.itemsize
+        with open(name, "rb", buffering=0) as f:
+            for i in range(num_lights):
+                view = memoryview(out[i]).cast("B")
+                f.seek(values.offset + (i * height + y0) * row)
+                done = 0
+                while done < len(view):
+                    n = f.readinto(view[done:])
+                    if not n:
+                        raise BtfError(f"{name}: truncated (rows {y0}..{y1} of light {i})")
+                    done += n
+        return out if out.dtype == np.float32 else out.astype(np.float32)
 
     def release_rows(self, y0: int, y1: int) -> None:
         """Drop this process's mapping of pages already read (streaming keeps RSS bounded).

@@ -114,7 +114,11 @@ class ImageStackSource(StackSource):
         if cache is None:
             return self._decode_checked(index)
         if not self._decoded[index]:
-            arr = self._decode_checked(index)
+            slot = cache[index]
+            arr = self._decode_checked(index, out=slot if slot.shape[-1] == 3 else None)
+            if arr is slot:  # decoded in place (RGB JPEG): no copy into the stack
+                self._decoded[index] = True
+                return slot
             if arr.dtype != cache.dtype:  # a mixed-depth stack: no cache for it
                 raise BtfError(
                     f"{self.images[index].name}: {arr.dtype} samples, expected "
@@ -159,9 +163,9 @@ class ImageStackSource(StackSource):
         if self.divisors is not None:
             out /= self.divisors[index]
 
-    def _decode_checked(self, index: int) -> np.ndarray:
+    def _decode_checked(self, index: int, out: np.ndarray | None = None) -> np.ndarray:
         ref = self.images[index]
-        arr = decode(ref)
+        arr = decode(ref, out=out)
         if arr.shape != (self.height, self.width, self.channels):
             raise BtfError(
                 f"{ref.name}: decoded size {arr.shape[1]}x{arr.shape[0]}x"

@@ -40,6 +40,14 @@ class _FirstColumns(Basis):
         return {"name": self.name, "basis": self.basis.to_config(), "count": self.count}
 
 
+#: From this many coefficients per channel the projection is one GEMM in the texels x
+#: coefficients layout. Below it MKL's kernels for so few output columns round some
+#: products differently from the (coefficients, texels) product used before, so that
+#: product (with its former extra row) is kept and reordered: files stay byte-identical.
+#: Measured with torch 2.13 / MKL 2024.2: equal for 16, 25, 36, 49, 64; not for 3..10.
+TEXEL_MAJOR_MIN_COUNT = 16
+
+
 @register_model
 class BasisModel(LightModel):
     """Per-channel least-squares coefficients in an analytic basis.
@@ -104,11 +112,13 @@ class BasisModel(LightModel):
         One float32 GEMM ``values^T (H W C, L) @ matrix^T (L, K)`` per distinct count,
         reading the stack as it lies in memory (a transposed operand, no copy) and
         writing the texels x coefficients layout, which for equal counts already is
-        ``(H, W, C K)``: no reordering pass. ``out`` (float32, contiguous, at least
-        ``H W P`` values) is written instead of a new buffer (the codec reuses one
-        per tile). Finiteness: NaN / Inf inputs propagate to every coefficient of
-        their texel and channel, so the sums of each channel's first coefficient
-        (1/K of the output) find them; overflows elsewhere are refused by the codec's range meter.
+        ``(H, W, C K)``: no reordering pass (counts below :data:`TEXEL_MAJOR_MIN_COUNT`:
+        the former product and one reordering copy, for the same float32 values).
+        ``out`` (float32, contiguous, at least ``H W P`` values) is written instead of
+        a new buffer (the codec reuses one per tile). Finiteness: NaN / Inf inputs
+        propagate to every coefficient of their texel and channel, so the sums of each
+        channel's first coefficient (1/K of the output) find them; overflows elsewhere
+        are refused by the codec's range meter.
         """
         num_lights, h, w, c = values.shape
         t, p = h * w, self.num_latents
@@ -123,11 +133,18 @@ class BasisModel(LightModel):
             out = out.view(-1)[: t * p].view(t, p)
         counts = sorted(set(self.counts))
         for count in counts:
-            matrix_t = self.operator(dirs, count).matrix_t32  # (L, K)
-            if len(counts) == 1:  # (T C, L) @ (L, K) straight into (T, C K)
-                torch.matmul(flat.T, matrix_t, out=out.view(t * c, count))
-                break
-            part = torch.matmul(flat.T, matrix_t).view(t, c, count)
+            op = self.operator(dirs, count)
+            if count >= TEXEL_MAJOR_MIN_COUNT:
+                if len(counts) == 1:  # (T C, L) @ (L, K) straight into (T, C K)
+                    torch.matmul(flat.T, op.matrix_t32, out=out.view(t * c, count))
+                    break
+                part = torch.matmul(flat.T, op.matrix_t32).view(t, c, count)
+            else:  # (K + 1, L) @ (L, T C) as before, then one (small) reordering copy
+                rows = op.matrix_rows32
+                part = torch.matmul(rows, flat)[:count].view(count, t, c).permute(1, 2, 0)
+                if len(counts) == 1:
+                    out.view(t, c, count).copy_(part)
+                    break
             for ch, k in enumerate(self.counts):
                 if k == count:
                     out[:, self.offsets[ch] : self.offsets[ch] + k] = part[:, ch]
