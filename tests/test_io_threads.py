@@ -81,9 +81,9 @@ def test_cache_decodes_once_and_reads_equal(tmp_path, monkeypatch):
     calls = []
     real = images_mod.decode
 
-    def counting(ref, data=None):
+    def counting(ref, data=None, **kw):
         calls.append(ref.name)
-        return real(ref, data)
+        return real(ref, data, **kw)
 
     monkeypatch.setattr("btfcompress.io.stack.decode", counting)
     cached = open_stack(folder)
