@@ -163,6 +163,10 @@ class BasisModel(LightModel):
         (larger) output.
         """
         design = self.basis.evaluate(dirs.to(torch.float64)).to(torch.float32)
+        if dirs.shape[0] < TEXEL_MAJOR_MIN_COUNT and not flat.is_contiguous():
+            # so few lights (output rows): MKL rounds a product with texel-major planes
+            # differently from the channel-major one; keep the former values
+            flat = flat.contiguous()
         c, k = len(self.counts), max(self.counts)
         if all(n == k for n in self.counts):
             # One product (N, K) @ (K, T C) that writes the output in its final (N, T, C)
