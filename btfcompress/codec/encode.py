@@ -50,13 +50,22 @@ WARN_LOSS_DB = 0.5
 QUIET_ABOVE_DB = 60.0
 
 
-def project(model: LightModel, dirs: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+def project(
+    model: LightModel,
+    dirs: torch.Tensor,
+    values: torch.Tensor,
+    *,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Coefficient planes ``(P, H, W)`` float32 of a block ``values`` ``(L, H, W, C)``.
 
     ``values`` are already in the fitting domain and colour-decorrelated;
     plane ``p`` is latent ``p`` of every texel (see ``LightModel.encode_planes``).
+    The planes may be a strided view (analytic bases: of ``(H, W, P)`` memory);
+    ``out``, a contiguous float32 buffer of at least ``P H W`` values, is used
+    for them when the model can (the encoder reuses one buffer for every tile).
     """
-    return model.encode_planes(dirs, values)
+    return model.encode_planes(dirs, values, out=out)
 
 
 @dataclass
@@ -71,6 +80,7 @@ class _Pipeline:
     block: int
     rows: int
     tiles: list[list[int]] = field(default_factory=list)
+    _buffer: torch.Tensor | None = field(default=None, repr=False)
 
     @property
     def reads_stored(self) -> bool:
@@ -83,8 +93,16 @@ class _Pipeline:
         return self.transfer.name == "srgb"
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:
-        """Planes of a block read by :meth:`blocks` (already in the fitting domain)."""
-        return project(self.model, self.dirs, self.colour.forward(values))
+        """Planes of a block read by :meth:`blocks` (already in the fitting domain).
+
+        The planes live in one buffer reused for every block: use them before the
+        next call (the project pass spills them at once).
+        """
+        _, h, w, _ = values.shape
+        need = self.model.num_latents * h * w
+        if self._buffer is None or self._buffer.numel() < need:
+            self._buffer = torch.empty(need, dtype=torch.float32)
+        return project(self.model, self.dirs, self.colour.forward(values), out=self._buffer)
 
     def blocks(self):
         return self.source.iter_row_blocks(self.rows, stored=self.reads_stored)
@@ -113,7 +131,8 @@ class _Pipeline:
         else:
             out = self.inverse(planes)
             ref = source.read_rows(y0, y1)
-            diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
+            # in place (``stored_scale`` may return ``out`` itself): no third block in memory
+            diff = stored_scale(out, **kw).sub_(stored_scale(ref, **kw))
         release(source, y0, y1)
         # float32 partial sums of 4,096 squares (torch sums pairwise), added in float64:
         # as exact as a float64 sum here, ~20x faster than sum(dtype=torch.float64)
@@ -335,6 +354,18 @@ def _rows(source: StackSource, block: int, rows: int | None) -> int:
     return tile_rows(source, block, rows)
 
 
+#: Values per slice of the float64 error sums.
+_SUM_SLICE = 1 << 20
+
+
+def _sum_squares_(diff: torch.Tensor) -> float:
+    """``sum(diff^2)`` in float64, squaring ``diff`` in place; float64 in slices of
+    :data:`_SUM_SLICE` values (``sum(dtype=torch.float64)`` of a whole block first makes
+    a float64 copy of it)."""
+    sq = diff.square_().reshape(-1)
+    return float(sum(float(part.sum(dtype=torch.float64)) for part in sq.split(_SUM_SLICE)))
+
+
 class _Unquantised:
     """The error of the model (and spatial stage) before quantisation or coding.
 
@@ -349,22 +380,30 @@ class _Unquantised:
 
     def add(self, pipe: _Pipeline, values: torch.Tensor, planes: torch.Tensor) -> None:
         """``values``: a block as :meth:`_Pipeline.blocks` reads it (already in the fitting
-        domain when ``pipe.reads_stored``)."""
-        fitted = values if pipe.reads_stored else pipe.transfer.forward(values)
+        domain when ``pipe.reads_stored``).
+
+        The differences are formed and summed a slice of :data:`_SUM_SLICE` values at a
+        time (the same float64 partial sums as one pass), so the streaming encode holds
+        the block and its reconstruction, not a third block of differences.
+        """
         p, h, w = planes.shape
         rec = pipe.model.decode_planes(planes.reshape(p, h * w), pipe.dirs)
-        rec = pipe.colour.inverse(rec.reshape(pipe.dirs.shape[0], h, w, -1))
-        self.fit_sse += float((rec - fitted).square().sum(dtype=torch.float64))
+        rec = pipe.colour.inverse(rec.reshape(pipe.dirs.shape[0], h, w, -1)).reshape(-1)
+        vals = values.reshape(-1)
         source = pipe.source
-        if pipe.reads_stored:  # the stored scale is the fitting domain (see stored_error)
-            integer = source.bit_depth in (8, 16)
-            out = rec.clamp(0.0, 1.0) if integer else rec.clamp(min=0.0)
-            diff = out - (values.clamp(0.0, 1.0) if integer else values)
-        else:
-            kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
-            diff = stored_scale(pipe.transfer.inverse(rec), **kw) - stored_scale(values, **kw)
-        self.stored_sse += float(diff.square_().sum(dtype=torch.float64))
-        self.count += diff.numel()
+        integer = source.bit_depth in (8, 16)
+        kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+        for s0 in range(0, rec.numel(), _SUM_SLICE):
+            r, v = rec[s0 : s0 + _SUM_SLICE], vals[s0 : s0 + _SUM_SLICE]
+            fitted = v if pipe.reads_stored else pipe.transfer.forward(v)
+            self.fit_sse += _sum_squares_(r - fitted)
+            if pipe.reads_stored:  # the stored scale is the fitting domain (see stored_error)
+                out = r.clamp(0.0, 1.0) if integer else r.clamp(min=0.0)
+                diff = out.sub_(v.clamp(0.0, 1.0) if integer else v)
+            else:
+                diff = stored_scale(pipe.transfer.inverse(r), **kw) - stored_scale(v, **kw)
+            self.stored_sse += _sum_squares_(diff)
+        self.count += rec.numel()
 
     def add_spatial(self, mse: float) -> None:
         """The spatial PCA's own error (orthogonal to the fit residual, so it adds)."""
@@ -643,7 +682,7 @@ def _decoded_error(path, pipe, quiet):
         ref = source.read_rows(y0, y1)
         release(source, y0, y1)
         diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
-        sse += float(diff.square_().sum(dtype=torch.float64))
+        sse += _sum_squares_(diff)
         count += diff.numel()
         del out, ref, diff
     return sse, count
