@@ -319,3 +319,75 @@ def test_early_stopped_file_is_byte_identical(tmp_path):
     assert reports[0]["psnr_db"] == reports[1]["psnr_db"]
     assert reports[0]["training"]["planned_steps"] == 120  # encode --json reports it
     assert reports[0]["training"]["steps"] == reports[1]["training"]["steps"] <= 120
+
+
+def _rank3_stack(num_texels: int = 300, num_lights: int = 20):
+    """Exactly rank-3 texels: fewer than the 9 latents asked for."""
+    gen = torch.Generator().manual_seed(0)
+    dirs = directions.fibonacci_hemisphere(num_lights).to(torch.float32)
+    a = torch.rand(num_texels, 3, generator=gen)
+    b = torch.rand(3, 3 * num_lights, generator=gen)
+    return dirs, (a @ b / 3).reshape(num_texels, 3, num_lights)
+
+
+def test_more_latents_than_the_data_rank_never_ends_below_pca():
+    """k = 9 on rank-3 data used to collapse (6 dB against PCA's 65 dB)."""
+    dirs, values = _rank3_stack()
+    model = NeuralModel(channels=3, num_coeffs=9, **TINY)
+    model.learn(dirs, values)
+    report = model.report
+    assert report["psnr_db"] >= report["pca_psnr_db"] > 60.0
+    decoded = model.decode(model.encode(dirs, values), dirs)
+    assert _psnr(decoded.clamp(0, 1), values) >= report["pca_psnr_db"] - 1e-6
+    # a longer run on the same data ends no worse either
+    longer = train_neural(dirs, values, num_latents=9, **TINY, joint_steps=40, max_epochs=1e3)
+    assert longer.report["psnr_db"] >= longer.report["pca_psnr_db"]
+    assert bool((longer.latents >= longer.latent_lo - 1e-6).all())
+    assert bool((longer.latents <= longer.latent_hi + 1e-6).all())
+
+
+def test_saved_file_decodes_to_the_in_memory_model(tmp_path):
+    """The file's decode reproduces the PSNR ``encode`` measured on its in-memory model."""
+    from btfcompress import codec
+    from btfcompress.btf import BTF
+    from btfcompress.codec import open_compressed
+
+    dirs, values = _stack(num_texels=64, num_lights=20)
+    btf = BTF(values.permute(2, 0, 1).reshape(20, 8, 8, 3).contiguous(), dirs.double())
+    path = tmp_path / "n.btfc"
+    report = codec.encode(
+        btf, path, basis="neural", coeffs=3, quant="u8", quiet=True, model_options=TINY
+    )
+    decoded = open_compressed(path).decode().values.double()
+    assert abs(_psnr(decoded, btf.values) - report["psnr_db"]) < 1e-6
+    assert report["psnr_db"] > 20.0
+
+
+FIXTURE = __import__("pathlib").Path(__file__).parent / "data" / "neural_k3_u8_8x8.btfc"
+
+
+def test_file_written_by_the_previous_version_decodes_the_same():
+    """``tests/data/neural_k3_u8_8x8.btfc`` was written by btfcompress before the
+    trainer's 4,500-step default (commit 697686b, ``config="tiny"``, a Lambertian
+    8 x 8 x 20-light stack, k = 3, u8); the values below were decoded by that version."""
+    from btfcompress.codec import open_compressed
+
+    stack = open_compressed(FIXTURE)
+    v = stack.decode().values.double()
+    assert v.shape == (20, 8, 8, 3)
+    assert abs(float(v.sum()) - 919.1408874524059) < 1e-6
+    assert abs(float(v.square().sum()) - 327.39885311324497) < 1e-6
+    expected = [
+        [0.598855197429657, 0.6540216207504272, 0.5773327946662903],
+        [0.36512765288352966, 0.38694924116134644, 0.3533003330230713],
+        [-0.009910613298416138, -0.007569011300802231, -0.004565594717860222],
+    ]
+    assert torch.equal(v[[0, 7, 19], 5, 2], torch.tensor(expected, dtype=torch.float64))
+    new = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=torch.float64)
+    w = stack.decode(new).values.double()
+    assert abs(float(w.sum()) - 162.1032924093306) < 1e-6
+    expected_new = [
+        [0.41630199551582336, 0.40419867634773254, 0.4399920701980591],
+        [0.324873149394989, 0.31705597043037415, 0.3486576974391937],
+    ]
+    assert torch.equal(w[:, 3, 6], torch.tensor(expected_new, dtype=torch.float64))

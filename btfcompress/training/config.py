@@ -30,10 +30,11 @@ class NeuralTrainConfig:
     of its last ``patience // 2`` steps is not ``tolerance`` (relative) below the mean
     of the ``patience // 2`` steps before (``patience = 0``: never early).
 
-    The defaults meet the RealRTI item3 targets within 15 minutes on a 2-core CPU.
+    The defaults (4,500 steps) are sized for RealRTI item3 (158,790 texels) in about
+    5 minutes on an idle 2-core CPU (README, "Measured").
 
     >>> NeuralTrainConfig().total_steps
-    1000
+    4500
     """
 
     seed: int = 0
@@ -42,9 +43,9 @@ class NeuralTrainConfig:
     rbf: bool = True
     rbf_ridge: float = 1e-4
     batch_texels: int = 256
-    residual_steps: int = 150
-    joint_steps: int = 650
-    quantized_steps: int = 200
+    residual_steps: int = 600
+    joint_steps: int = 3000
+    quantized_steps: int = 900
     max_epochs: float = 50.0
     patience: int = 200
     tolerance: float = 1e-3
@@ -78,9 +79,9 @@ class NeuralTrainConfig:
         :attr:`total_steps`, split in the configured proportions.
 
         >>> NeuralTrainConfig().budget(64 * 43)  # 10 batches an epoch, 50 epochs
-        (75, 325, 100)
+        (67, 333, 100)
         >>> NeuralTrainConfig().budget(402 * 395)  # capped
-        (150, 650, 200)
+        (600, 3000, 900)
         """
         total = self.total_steps
         per_epoch = max(1, num_texels // max(1, min(self.batch_texels, num_texels)))
@@ -115,12 +116,12 @@ class NeuralTrainConfig:
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
-#: Named configurations: ``"default"`` for real captures (within 15 minutes on 2 busy
-#: cores), ``"long"`` for more accuracy, ``"tiny"`` for tests.
+#: Named configurations: ``"default"`` for real captures (about 5 minutes on 2 idle
+#: cores for a 402 x 395 capture), ``"long"`` for more accuracy, ``"tiny"`` for tests.
 CONFIGS: dict[str, NeuralTrainConfig] = {
     "default": NeuralTrainConfig(),
-    # 2.6x the steps: about 37 dB on item3 (3200 steps measured), for an idle machine.
-    "long": NeuralTrainConfig(residual_steps=400, joint_steps=1600, quantized_steps=600),
+    # twice the default's steps (not measured on item3)
+    "long": NeuralTrainConfig(residual_steps=1200, joint_steps=6000, quantized_steps=1800),
     "tiny": NeuralTrainConfig(
         hidden=16,
         batch_texels=32,

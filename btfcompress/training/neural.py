@@ -56,6 +56,7 @@ class TrainResult:
         ``stopped_early`` (a phase ended on the convergence rule),
         ``psnr_db`` (working domain, training lights, clipped to [0, 1]),
         ``pca_psnr_db`` (PCA with u8 latents, same measure),
+        ``kept_pca_start`` (training ended worse than the PCA start, which is returned),
         ``resumed_from_step``.
     """
 
@@ -251,7 +252,11 @@ def _initial_run(
         hidden=cfg.hidden,
         width=rbf_width(dirs),
     )
-    decoder.latent_scale.copy_(pca_latents.std(dim=0).clamp(min=1e-6).to(torch.float32))
+    std = pca_latents.std(dim=0) if num_texels > 1 else torch.ones(k, dtype=torch.float64)
+    # latents beyond the data's rank have (near) zero spread: a floor relative to the
+    # largest keeps their MLP inputs bounded
+    floor = max(float(std.max()) * 1e-3, 1e-6)
+    decoder.latent_scale.copy_(std.clamp(min=floor).to(torch.float32))
     fit_tables(decoder, dirs, mean, eigvecs, ridge=cfg.rbf_ridge)
     init_lo = pca_latents.min(dim=0).values.to(torch.float32)
     init_hi = pca_latents.max(dim=0).values.to(torch.float32)
@@ -360,6 +365,10 @@ def _optimise_step(
     run.opt.step()
     if phase == 1:
         run.opt_latents.step()
+        with torch.no_grad():  # the latents stay on the grid's range (what the forward saw)
+            run.latents.weight[idx] = torch.maximum(
+                torch.minimum(run.latents.weight[idx], run.hi), run.lo
+            )
     return phase, float(loss.detach())
 
 
@@ -421,6 +430,12 @@ def _train(
 ) -> TrainResult:
     t_start, cpu_start = time.perf_counter(), time.process_time()
     run, pca_mse = _initial_run(dirs, values, k, cfg)
+    start = (
+        {n: t.detach().clone() for n, t in run.decoder.state_dict().items()},
+        u8_grid(run.latents.weight.detach(), run.lo, run.hi),
+        run.lo.clone(),
+        run.hi.clone(),
+    )
     ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     if ckpt_dir is not None:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -434,6 +449,12 @@ def _train(
     _round_to(run.decoder, weights_dtype)
     run.decoder.eval()
     mse = _mse_clipped(run.decoder, final_latents, dirs, values)
+    kept_start = not mse <= pca_mse  # never worse than the PCA start (NaN included)
+    if kept_start:
+        run.decoder.load_state_dict(start[0])
+        final_latents, run.lo, run.hi = start[1:]
+        _round_to(run.decoder, weights_dtype)  # the residual's last layer is zero: still PCA
+        mse = _mse_clipped(run.decoder, final_latents, dirs, values)
     report = {
         "train_seconds": time.perf_counter() - t_start,
         "train_cpu_seconds": time.process_time() - cpu_start,
@@ -442,6 +463,7 @@ def _train(
         "stopped_early": run.stopped_early,
         "psnr_db": _psnr(mse),
         "pca_psnr_db": _psnr(pca_mse),
+        "kept_pca_start": kept_start,
         "resumed_from_step": run.resumed_from,
         "config": cfg.identity(),
     }
