@@ -265,8 +265,8 @@ def test_step_budget_grows_with_texels_up_to_the_cap():
     assert seen == [2, 4, 8, cap, cap]
     # the phases share the budget in the configured proportions, summing to it exactly
     cfg = get_config("default")
-    assert cfg.budget(2752) == (75, 325, 100) and sum(cfg.budget(10**6)) == cfg.total_steps
-    assert [sum(cfg.budget(t)) for t in (256, 2560, 5120)] == [50, 500, cfg.total_steps]
+    assert cfg.budget(2752) == (67, 333, 100) and sum(cfg.budget(10**6)) == cfg.total_steps
+    assert [sum(cfg.budget(t)) for t in (256, 2560, 5120, 25600)] == [50, 500, 1000, 4500]
     with pytest.raises(BtfError, match="max_epochs"):
         get_config("tiny", max_epochs=0)
     with pytest.raises(BtfError, match="patience"):
