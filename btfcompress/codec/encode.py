@@ -306,7 +306,14 @@ def encode(
     report["coding"] = coding
     training = getattr(pipe.model, "report", None)  # a learned model's training, if it ran
     if training:
-        keep = ("steps", "planned_steps", "stopped_early", "train_seconds", "psnr_db")
+        keep = (
+            "steps",
+            "planned_steps",
+            "stopped_early",
+            "kept_pca_start",
+            "train_seconds",
+            "psnr_db",
+        )
         report["training"] = {k: training[k] for k in keep if k in training}
     _warn_loss(path, report, shares, pipe.model)
     return report
