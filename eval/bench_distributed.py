@@ -27,9 +27,9 @@ from pathlib import Path
 
 def add_arguments(parser) -> None:
     parser.add_argument("--kind", choices=("multiview", "single"), default="multiview")
-    parser.add_argument("--views", type=int, default=8)
+    parser.add_argument("--views", type=int, default=16)
     parser.add_argument("--lights", type=int, default=150)
-    parser.add_argument("--size", type=int, default=96)
+    parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--single-size", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=3)
 
