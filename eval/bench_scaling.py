@@ -147,6 +147,7 @@ def plot(results: dict, path: str, *, note: str = "") -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     panels = [("texels", "texels"), ("lights", "lights"), ("coeffs", "coefficients per channel")]
     fig, axes = plt.subplots(2, 3, figsize=(10.5, 5.6), dpi=80, sharex="col")
@@ -189,6 +190,7 @@ def plot(results: dict, path: str, *, note: str = "") -> None:
         top.legend(fontsize=7)
         bottom.legend(fontsize=7)
         bottom.set_xlabel(label)
+        bottom.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         if name != "coeffs":
             bottom.set_ylim(
                 0, max(1e3 * max(p["encode_peak_gb"] for p in results[name]["points"]), 100) * 1.5
