@@ -28,10 +28,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 import time
 import warnings
 from pathlib import Path
+
+from btfcompress.atomic import atomic_dir
+from btfcompress.errors import BtfError
+from btfcompress.outputs import check_dir
 
 LF4C = {"basis": "legendre-fourier", "order": 4, "model_options": {"constant": True}}
 SIMULATED = ("gravel", "moss", "sponge", "flat")
@@ -158,6 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="*", default=None, help="dataset names to run")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
     args = parser.parse_args(argv)
+    try:  # before minutes of work: never a folder holding someone else's files
+        out = check_dir(args.out, command="texel_orders") if args.out else None
+    except BtfError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for spec in _datasets(args.crop, args.only):
@@ -166,11 +176,10 @@ def main(argv: list[str] | None = None) -> int:
             if not args.json:
                 print("\n".join(table(new).splitlines()[2:]), flush=True)
     md = table(rows)
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "texel_orders.json").write_text(json.dumps(rows, indent=1))
-        (out / "texel_orders.md").write_text(md)
+    if out is not None:
+        with atomic_dir(out, command="texel_orders") as tmp:
+            (tmp / "texel_orders.json").write_text(json.dumps(rows, indent=1))
+            (tmp / "texel_orders.md").write_text(md)
     print(json.dumps(rows, indent=1) if args.json else md)
     return 0
 
