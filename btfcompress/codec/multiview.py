@@ -61,6 +61,7 @@ from ..progress import progress
 from ..protocol import compression_ratio, psnr_from_mse, stored_scale
 from .decode import reconstruct_planes
 from .stages import Colour, Transfer, check_quant
+from .streaming import memory_header
 
 __all__ = [
     "KIND",
@@ -145,18 +146,7 @@ def _as_source(data) -> MultiViewSource:
     if isinstance(data, MultiViewSource):
         return data
     if isinstance(data, MultiViewBTF):
-        src = _Memory(
-            path=str(data.metadata.get("source", "<memory>")),
-            format="memory",
-            view_dirs=data.view_dirs,
-            light_dirs=data.light_dirs,
-            height=data.height,
-            width=data.width,
-            channels=data.channels,
-            color_space=data.color_space,
-            bit_depth=data.bit_depth,
-            metadata=dict(data.metadata),
-        )
+        src = _Memory(**memory_header(data), view_dirs=data.view_dirs, light_dirs=data.light_dirs)
         src._btf = data
         return src
     from ..io.multiview import open_btf

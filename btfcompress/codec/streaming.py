@@ -44,20 +44,23 @@ def as_source(data: BTF | StackSource) -> StackSource:
     """A :class:`StackSource` for a loaded BTF (or ``data`` itself)."""
     if isinstance(data, StackSource):
         return data
-    src = _MemorySource(
-        path=str(data.metadata.get("source", "<memory>")),
-        format="memory",
-        light_dirs=data.light_dirs,
-        height=data.height,
-        width=data.width,
-        channels=data.channels,
-        color_space=data.color_space,
-        bit_depth=data.bit_depth,
-        metadata=dict(data.metadata),
-        mask=data.mask,
-    )
+    src = _MemorySource(**memory_header(data), light_dirs=data.light_dirs, mask=data.mask)
     src._btf = data
     return src
+
+
+def memory_header(data) -> dict:
+    """The header fields every in-memory source takes from a loaded BTF (one view or many)."""
+    return {
+        "path": str(data.metadata.get("source", "<memory>")),
+        "format": "memory",
+        "height": data.height,
+        "width": data.width,
+        "channels": data.channels,
+        "color_space": data.color_space,
+        "bit_depth": data.bit_depth,
+        "metadata": dict(data.metadata),
+    }
 
 
 def release(source: StackSource, y0: int, y1: int) -> None:
