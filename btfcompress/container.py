@@ -41,6 +41,7 @@ import json
 import math
 import os
 import struct
+import threading
 import zlib
 from pathlib import Path
 from typing import Any
@@ -207,7 +208,7 @@ class ContainerReader:
             raise BtfError(f"{self.path}: corrupt .btfc header (tensors or meta not an object)")
         for name, entry in self.tensors.items():
             self._check_entry(name, entry)
-        self._decompressor = zstandard.ZstdDecompressor()
+        self._local = threading.local()  # a zstd context per thread: read() is thread-safe
 
     def _check_entry(self, name: str, entry: Any) -> None:
         """Refuse a tensor entry that is malformed or declares an absurd size, before any read."""
@@ -250,8 +251,17 @@ class ContainerReader:
     def __contains__(self, name: str) -> bool:
         return name in self.tensors
 
-    def read(self, name: str) -> np.ndarray:
-        """The tensor ``name`` as a writable numpy array."""
+    def _decompressor(self) -> zstandard.ZstdDecompressor:
+        dctx = getattr(self._local, "dctx", None)
+        if dctx is None:
+            dctx = self._local.dctx = zstandard.ZstdDecompressor()
+        return dctx
+
+    def read(self, name: str, *, writable: bool = True) -> np.ndarray:
+        """The tensor ``name`` as a numpy array (read-only, without a copy, if not ``writable``).
+
+        Safe to call from several threads at once (the hashing and zstd release the GIL).
+        """
         if name not in self.tensors:
             raise BtfError(f"{self.path}: no tensor {name!r} in the file")
         entry = self.tensors[name]
@@ -277,7 +287,7 @@ class ContainerReader:
                 )
         try:
             raw = (
-                self._decompressor.decompress(data, max_output_size=expected)
+                self._decompressor().decompress(data, max_output_size=expected)
                 if entry["codec"] == "zstd"
                 else data
             )
@@ -287,7 +297,7 @@ class ContainerReader:
             raise BtfError(
                 f"{self.path}: tensor {name!r} has {len(raw)} bytes, expected {expected}"
             )
-        return np.frombuffer(bytearray(raw), dtype=dtype).reshape(shape)
+        return np.frombuffer(bytearray(raw) if writable else raw, dtype=dtype).reshape(shape)
 
     def tensor_bytes(self, prefix: str = "") -> int:
         """Stored bytes of the tensors whose names start with ``prefix``."""

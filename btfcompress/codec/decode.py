@@ -13,6 +13,7 @@ bound linear values).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -22,6 +23,7 @@ from ..container import ContainerReader
 from ..errors import BtfError
 from ..limits import check_btfc_meta
 from ..models import LightModel, model_from_state
+from ..threads import get_threads
 from .header import FileHeader
 from .stages import Colour, Quantizer, SpatialPCA, Transfer
 
@@ -166,15 +168,29 @@ class CompressedStack:
             # texel-major, (P, rows, W) viewing (rows, W, P): the decoding GEMM reads it as is
             buf = torch.empty(y1 - y0, self.width, self.num_latents, dtype=torch.float32)
             out = buf.permute(2, 0, 1)
-            for i, (t0, t1) in enumerate(self.tiles):
-                if t1 <= y0 or t0 >= y1:
-                    continue
-                a, b = max(y0, t0), min(y1, t1)
-                stored = self.reader.read(f"tile/{i:06d}")
-                if (a, b) == (t0, t1):
-                    self.quantizer.inverse(stored, out=out[:, a - y0 : b - y0])
-                else:
-                    self.quantizer.inverse(stored[:, a - t0 : b - t0], out=out[:, a - y0 : b - y0])
+            jobs = [
+                (i, max(y0, t0), min(y1, t1), t0)
+                for i, (t0, t1) in enumerate(self.tiles)
+                if t1 > y0 and t0 < y1
+            ]
+            # u8 tables only read the codes: no writable copy of the decompressed bytes
+            writable = self.quantizer.mode != "u8"
+
+            def one(job: tuple[int, int, int, int]) -> None:
+                i, a, b, t0 = job
+                stored = self.reader.read(f"tile/{i:06d}", writable=writable)
+                if b - a != stored.shape[1]:
+                    stored = stored[:, a - t0 : b - t0]
+                self.quantizer.inverse(stored, out=out[:, a - y0 : b - y0])
+
+            # zstd, blake2b and the numpy table gather release the GIL: tiles in parallel
+            workers = min(get_threads(), len(jobs))
+            if workers > 1:
+                with ThreadPoolExecutor(workers) as pool:
+                    list(pool.map(one, jobs))
+            else:
+                for job in jobs:
+                    one(job)
             return out
         parts = []
         for i, (t0, t1) in enumerate(self.tiles):

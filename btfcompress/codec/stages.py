@@ -376,14 +376,17 @@ class Quantizer:
             codes = torch.arange(256, dtype=torch.float64)[None, :]
             table = torch.addcmul(self.offset[:, None], codes, self.scale[:, None])
             flat = table.to(torch.float32).numpy().reshape(-1)
-            base = np.arange(q_count, dtype=np.intp) * 256
+            # the narrowest index type holding Q * 256 (uint16 up to 256 planes): less
+            # memory traffic in the gather than intp indices
+            itype = np.uint16 if q_count <= 256 else np.int32 if q_count < 1 << 23 else np.intp
+            base = np.arange(q_count, dtype=itype) * itype(256)
             self._u8_table = flat, base  # made once per quantiser (scale, offset fixed)
         rows = np.moveaxis(stored, 0, -1).reshape(-1, q_count)  # (N, Q) codes, strided
         dest = out.reshape(-1, q_count)
-        step = max(1, (1 << 20) // q_count)  # about 1M values (8 MB of indices) a block
+        step = max(1, (1 << 20) // q_count)  # about 1M values a block
         for r0 in range(0, rows.shape[0], step):
-            idx = rows[r0 : r0 + step].astype(np.intp, order="C")
-            idx += base
+            idx = rows[r0 : r0 + step].astype(base.dtype, order="C")
+            idx += base  # every index in [0, Q * 256): codes are below 256
             np.take(flat, idx, out=dest[r0 : r0 + step], mode="clip")
 
     def half_steps(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:

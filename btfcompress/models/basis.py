@@ -79,6 +79,7 @@ class BasisModel(LightModel):
         self.basis, self.counts, self.ridge = basis, counts, float(ridge)
         self.offsets = [sum(counts[:c]) for c in range(len(counts))]
         self._operators: dict[tuple, FitOperator] = {}
+        self._design: tuple[bytes, torch.Tensor] | None = None  # the last decoding design
 
     @property
     def num_latents(self) -> int:
@@ -162,7 +163,7 @@ class BasisModel(LightModel):
         output in its final layout: one copy of the planes instead of one of the
         (larger) output.
         """
-        design = self.basis.evaluate(dirs.to(torch.float64)).to(torch.float32)
+        design = self._design_at(dirs)
         if dirs.shape[0] < TEXEL_MAJOR_MIN_COUNT and not flat.is_contiguous():
             # so few lights (output rows): MKL rounds a product with texel-major planes
             # differently from the channel-major one; keep the former values
@@ -179,6 +180,15 @@ class BasisModel(LightModel):
             torch.matmul(design[:, :n], flat[o : o + n]) for o, n in zip(self.offsets, self.counts)
         ]
         return torch.stack(parts, dim=-1)  # (N, T, C)
+
+    def _design_at(self, dirs: torch.Tensor) -> torch.Tensor:
+        """The float32 design matrix at ``dirs``; the last one is kept, so decoding tile
+        after tile at the same lights evaluates the basis once."""
+        dirs = dirs.detach().to(torch.float64)
+        key = dirs.contiguous().numpy().tobytes() + repr(tuple(dirs.shape)).encode()
+        if self._design is None or self._design[0] != key:
+            self._design = key, self.basis.evaluate(dirs).to(torch.float32)
+        return self._design[1]
 
     def error_bound(self, dirs: torch.Tensor, latent_error: torch.Tensor) -> torch.Tensor:
         """``sum_k |A[l, k]| e_(c, k)`` per light and channel, ``A`` the design matrix."""
