@@ -6,9 +6,13 @@ around the functions of each stage and prints a table (and ``--json``):
 * ``open``: opening the input (header probes);
 * ``read``: decoding images / reading rows (``StackSource.read_rows`` of every pass);
 * ``colour``: the transfer and colour transforms of the input values;
+* ``sample``: gathering the texels a data-driven model learns from (``sample_texels``,
+  its reads excluded);
 * ``learn``: a data-driven model's ``learn``;
 * ``project``: the projection onto the light model (``codec.project``);
 * ``code``: quantisation and zstd coding of the tiles and the file's write-out;
+* ``unquant``: the projection pass's error of the unquantised model
+  (``psnr_unquantised_db``: reconstruction, differences and float64 sums);
 * ``psnr``: the pass that reconstructs every fitted light to measure PSNR
   (reconstruction and the stored-scale transfer of both sides);
 * ``other``: the rest of ``encode`` (sampling, bookkeeping).
@@ -43,6 +47,7 @@ TARGETS = [
     ("read", "btfcompress.io.native", "NativeSource.read_rows"),
     ("colour", "btfcompress.codec.stages", "Transfer.forward"),
     ("colour", "btfcompress.codec.stages", "Colour.forward"),
+    ("sample", "btfcompress.codec.encode", "sample_texels"),
     ("learn", "btfcompress.models.pca", "PCAModel.learn"),
     ("learn", "btfcompress.models.neural", "NeuralModel.learn"),
     ("project", "btfcompress.codec.encode", "project"),
@@ -50,11 +55,24 @@ TARGETS = [
     ("code", "btfcompress.codec.stages", "Quantizer.inverse"),
     ("code", "btfcompress.container", "ContainerWriter.add"),
     ("code", "btfcompress.container", "ContainerWriter.__exit__"),
+    ("unquant", "btfcompress.codec.encode", "_Unquantised.add"),
     ("psnr", "btfcompress.codec.encode", "reconstruct_planes"),
     ("psnr", "btfcompress.codec.encode", "stored_scale"),
     ("psnr", "btfcompress.codec.encode", "_stored_error"),
+    ("psnr", "btfcompress.codec.encode", "_Pipeline.stored_error"),
 ]
-STAGES = ["open", "read", "colour", "learn", "project", "code", "psnr", "other"]
+STAGES = [
+    "open",
+    "read",
+    "colour",
+    "sample",
+    "learn",
+    "project",
+    "unquant",
+    "code",
+    "psnr",
+    "other",
+]
 
 
 class _Clock:

@@ -290,7 +290,7 @@ def test_region_decode_equals_crop(tmp_path, spatial):
     # only the overlapping tiles are read
     reads = []
     original = stack.reader.read
-    stack.reader.read = lambda name: reads.append(name) or original(name)
+    stack.reader.read = lambda name, **kw: reads.append(name) or original(name, **kw)
     stack.decode(region=(5, 7, 0, 9))
     assert reads == ["tile/000001"]
 
