@@ -33,7 +33,15 @@ from ..protocol import compression_ratio, psnr_from_mse, stored_scale
 from .decode import reconstruct_planes
 from .header import HEADER_VERSION, HEADER_VERSION_GROUPS, FileHeader, SourceInfo
 from .stages import Colour, Quantizer, RangeMeter, SpatialPCA, Transfer, check_quant, to_patches
-from .streaming import Spill, as_source, release, sample_texels, tile_rows
+from .streaming import (
+    KEEP_BLOCKS_BYTES,
+    Spill,
+    as_source,
+    release,
+    sample_texels,
+    source_bytes,
+    tile_rows,
+)
 
 __all__ = ["encode", "project"]
 
@@ -81,6 +89,9 @@ class _Pipeline:
     rows: int
     tiles: list[list[int]] = field(default_factory=list)
     _buffer: torch.Tensor | None = field(default=None, repr=False)
+    #: Keep the blocks :meth:`blocks` reads, for :meth:`stored_error` (a small input).
+    keep_blocks: bool = False
+    _kept: dict = field(default_factory=dict, repr=False)
 
     @property
     def reads_stored(self) -> bool:
@@ -105,7 +116,18 @@ class _Pipeline:
         return project(self.model, self.dirs, self.colour.forward(values), out=self._buffer)
 
     def blocks(self):
-        return self.source.iter_row_blocks(self.rows, stored=self.reads_stored)
+        for y0, y1, values in self.source.iter_row_blocks(self.rows, stored=self.reads_stored):
+            if self.keep_blocks:
+                self._kept[y0, y1] = values
+            yield y0, y1, values
+
+    def _rows_again(self, y0: int, y1: int, stored: bool) -> torch.Tensor:
+        """Rows ``[y0, y1)`` as :meth:`blocks` read them: the kept block (dropped now), or
+        read again."""
+        kept = self._kept.pop((y0, y1), None)
+        if kept is not None and stored == self.reads_stored:
+            return kept
+        return self.source.read_stored_rows(y0, y1) if stored else self.source.read_rows(y0, y1)
 
     def inverse(self, planes: torch.Tensor) -> torch.Tensor:
         return reconstruct_planes(
@@ -124,22 +146,17 @@ class _Pipeline:
         if self.reads_stored:
             out = reconstruct_planes(self.model, planes, self.dirs, self.colour.mode, "linear")
             out = out.clamp_(0.0, 1.0) if source.bit_depth in (8, 16) else out.clamp_(min=0.0)
-            ref = source.read_stored_rows(y0, y1)
+            ref = self._rows_again(y0, y1, stored=True)
             if source.bit_depth in (8, 16):
                 ref = ref.clamp(0.0, 1.0)
             diff = out.sub_(ref)
         else:
             out = self.inverse(planes)
-            ref = source.read_rows(y0, y1)
+            ref = self._rows_again(y0, y1, stored=False)
             # in place (``stored_scale`` may return ``out`` itself): no third block in memory
             diff = stored_scale(out, **kw).sub_(stored_scale(ref, **kw))
         release(source, y0, y1)
-        # float32 partial sums of 4,096 squares (torch sums pairwise), added in float64:
-        # as exact as a float64 sum here, ~20x faster than sum(dtype=torch.float64)
-        sq = diff.square_().reshape(-1)
-        cut = sq.numel() - sq.numel() % 4096
-        sse = sq[:cut].view(-1, 4096).sum(1).double().sum() + sq[cut:].double().sum()
-        return float(sse), diff.numel()
+        return _sum_squares_(diff), diff.numel()
 
 
 def encode(
@@ -278,6 +295,9 @@ def encode(
         del texels
     block = spatial_block if spatial else 1
     pipe = _Pipeline(source, dirs, transfer, colour, model, block, _rows(source, block, tile_rows))
+    # a small input's blocks are kept from the projection pass for the write pass's error
+    # (the same values; read once less); image-coded files check what the file decodes to
+    pipe.keep_blocks = quant is not None and source_bytes(source) <= KEEP_BLOCKS_BYTES
     setup = pc.setup_for_model(model, dirs, color_matrix=pc.color_matrix(colour.mode))
     spill_dir = str(path.parent) if str(path.parent) else "."
     spills: list[Spill] = []
@@ -361,16 +381,20 @@ def _rows(source: StackSource, block: int, rows: int | None) -> int:
     return tile_rows(source, block, rows)
 
 
-#: Values per slice of the float64 error sums.
+#: Values per slice of the unquantised error (a multiple of :data:`_PARTIAL`).
 _SUM_SLICE = 1 << 20
+#: Squares per float32 partial sum.
+_PARTIAL = 4096
 
 
 def _sum_squares_(diff: torch.Tensor) -> float:
-    """``sum(diff^2)`` in float64, squaring ``diff`` in place; float64 in slices of
-    :data:`_SUM_SLICE` values (``sum(dtype=torch.float64)`` of a whole block first makes
-    a float64 copy of it)."""
+    """``sum(diff^2)``, squaring ``diff`` in place: float32 partial sums of
+    :data:`_PARTIAL` squares (torch sums pairwise), added in float64. As exact as a
+    float64 sum here, ~20x faster than ``sum(dtype=torch.float64)`` (which first makes a
+    float64 copy), and the same whatever the thread count (one row per thread)."""
     sq = diff.square_().reshape(-1)
-    return float(sum(float(part.sum(dtype=torch.float64)) for part in sq.split(_SUM_SLICE)))
+    cut = sq.numel() - sq.numel() % _PARTIAL
+    return float(sq[:cut].view(-1, _PARTIAL).sum(1).double().sum() + sq[cut:].double().sum())
 
 
 class _Unquantised:
@@ -384,14 +408,16 @@ class _Unquantised:
         self.fit_sse = self.stored_sse = 0.0
         self.count = 0
         self.spatial_mse = 0.0
+        self._scratch: torch.Tensor | None = None
 
     def add(self, pipe: _Pipeline, values: torch.Tensor, planes: torch.Tensor) -> None:
         """``values``: a block as :meth:`_Pipeline.blocks` reads it (already in the fitting
         domain when ``pipe.reads_stored``).
 
         The differences are formed and summed a slice of :data:`_SUM_SLICE` values at a
-        time (the same float64 partial sums as one pass), so the streaming encode holds
-        the block and its reconstruction, not a third block of differences.
+        time in one reused buffer (and the reconstruction itself), so the streaming encode
+        holds the block and its reconstruction, not a third block of differences, and
+        allocates no new pages per slice.
         """
         p, h, w = planes.shape
         rec = pipe.model.decode_planes(planes.reshape(p, h * w), pipe.dirs)
@@ -400,13 +426,18 @@ class _Unquantised:
         source = pipe.source
         integer = source.bit_depth in (8, 16)
         kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+        need = min(_SUM_SLICE, rec.numel())
+        if self._scratch is None or self._scratch.numel() < need:
+            self._scratch = torch.empty(need, dtype=rec.dtype)
         for s0 in range(0, rec.numel(), _SUM_SLICE):
             r, v = rec[s0 : s0 + _SUM_SLICE], vals[s0 : s0 + _SUM_SLICE]
+            scratch = self._scratch[: r.numel()]
             fitted = v if pipe.reads_stored else pipe.transfer.forward(v)
-            self.fit_sse += _sum_squares_(r - fitted)
+            self.fit_sse += _sum_squares_(torch.sub(r, fitted, out=scratch))
             if pipe.reads_stored:  # the stored scale is the fitting domain (see stored_error)
-                out = r.clamp(0.0, 1.0) if integer else r.clamp(min=0.0)
-                diff = out.sub_(v.clamp(0.0, 1.0) if integer else v)
+                # rec is this pass's own reconstruction: clipped in place
+                out = r.clamp_(0.0, 1.0) if integer else r.clamp_(min=0.0)
+                diff = out.sub_(torch.clamp(v, 0.0, 1.0, out=scratch) if integer else v)
             else:
                 diff = stored_scale(pipe.transfer.inverse(r), **kw) - stored_scale(v, **kw)
             self.stored_sse += _sum_squares_(diff)

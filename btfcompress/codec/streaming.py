@@ -21,7 +21,14 @@ from ..fit import check_finite
 from ..io.source import StackSource
 from .stages import Colour, Transfer
 
-__all__ = ["BLOCK_BYTES", "LEARN_ALL_BYTES", "MAX_TILE_ROWS", "as_source"]
+__all__ = [
+    "BLOCK_BYTES",
+    "KEEP_BLOCKS_BYTES",
+    "LEARN_ALL_BYTES",
+    "MAX_TILE_ROWS",
+    "as_source",
+    "source_bytes",
+]
 
 #: Input bytes per row block when the tile height is chosen automatically.
 BLOCK_BYTES = 32 * 2**20
@@ -29,8 +36,16 @@ BLOCK_BYTES = 32 * 2**20
 MAX_TILE_ROWS = 64
 #: Data-driven models learn on every texel when the values fit in this many bytes.
 LEARN_ALL_BYTES = 2 << 30
+#: With ``--quant``, the projection pass's row blocks are kept for the write pass's
+#: error (instead of reading the input again) when the float32 stack fits in this.
+KEEP_BLOCKS_BYTES = 256 * 2**20
 #: Bytes per float32 sample.
 _F32 = 4
+
+
+def source_bytes(source: StackSource) -> int:
+    """Bytes of the whole stack as float32 values."""
+    return source.num_lights * source.height * source.width * source.channels * _F32
 
 
 class _MemorySource(StackSource):
@@ -105,15 +120,20 @@ def sample_texels(
     else:
         num_rows = min(source.height, max(1, math.ceil(count / source.width) * 4))
         wanted = set(np.linspace(0, source.height - 1, num_rows).round().astype(int).tolist())
-    parts = []
     stored = transfer.name == "srgb"  # the stored samples are the fitting domain
+    w, c, n = source.width, source.channels, source.num_lights
+    # every kept row copied once, straight into its place: (texel, channel, light)
+    texels, filled = None, 0
     for y0, y1, block in source.iter_row_blocks(tile_rows(source, 1, None), stored=stored):
         release(source, y0, y1)
         keep = [y - y0 for y in range(y0, y1) if y in wanted]
         if keep:
-            rows = block[:, keep]  # (L, R, W, C)
-            parts.append(rows.permute(1, 2, 3, 0).reshape(-1, source.channels, source.num_lights))
-    texels = torch.cat(parts)
+            rows = block if len(keep) == y1 - y0 else block[:, keep]  # (L, R, W, C)
+            if texels is None:
+                texels = torch.empty(len(wanted) * w, c, n, dtype=rows.dtype)
+            dest = texels[filled : filled + len(keep) * w]
+            dest.view(len(keep), w, c, n).copy_(rows.permute(1, 2, 3, 0))
+            filled += len(keep) * w
     if texels.shape[0] > count:
         texels = texels[torch.randperm(texels.shape[0], generator=gen)[:count]]
     check_finite(texels, "input values")
