@@ -8,7 +8,9 @@ float32 ``torch.matmul`` ``(151, 49) @ (49, 480000)``, the same multiply-adds.
 ``speedup`` = matmul time / decode time (best of ``--repeats``; 1.0 would be
 the ceiling). ``max_abs_err`` is against the same decode in float64.
 ``file_decode_seconds`` adds reading, dequantising (u8) and decompressing a
-``.btfc`` of those coefficients (:meth:`CompressedStack.decode`).
+``.btfc`` of those coefficients (:meth:`CompressedStack.decode`);
+``file_planes_seconds`` is that part alone (:meth:`CompressedStack.planes`: tiles
+read, checked, decompressed and dequantised on ``file_threads`` threads).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> dict:
     from btfcompress.codec import reconstruct_planes
+    from btfcompress.threads import get_threads
 
     gen, dirs, basis, model = lf_setup(args)
     size, num_lights, k = args.size, args.lights, basis.num_coeffs
@@ -71,6 +74,9 @@ def run(args) -> dict:
             encode(btf, path, basis="legendre-fourier", order=args.order, quant="u8", quiet=True)
             stack = open_compressed(path)
             t_file = best_time(lambda: stack.decode(dirs), max(1, args.repeats // 2))
+            t_planes = best_time(stack.planes, max(1, args.repeats // 2))
         result["file_decode_seconds"] = t_file
         result["file_speedup"] = t_matmul / t_file
+        result["file_planes_seconds"] = t_planes  # read, check, decompress, dequantise
+        result["file_threads"] = get_threads()
     return result

@@ -29,7 +29,9 @@ def test_profile_stages_add_up(tmp_path):
     run = profile(str(tmp_path / "s.btfd"), basis="pca", coeffs=3, quant="u8")
     stages = run["stages"]
     assert set(stages) == set(STAGES)
-    assert stages["read"]["calls"] >= 3  # sample, project and PSNR passes
+    # sample and project passes; the PSNR pass reuses a small input's projection blocks
+    assert stages["read"]["calls"] >= 2
+    assert stages["sample"]["calls"] == 1 and stages["unquant"]["calls"] >= 1
     assert stages["learn"]["calls"] == 1 and stages["project"]["calls"] >= 1
     total = sum(s["seconds"] for s in stages.values())
     assert total == pytest.approx(run["total_seconds"], rel=1e-9)
