@@ -186,9 +186,10 @@ class BasisModel(LightModel):
         after tile at the same lights evaluates the basis once."""
         dirs = dirs.detach().to(torch.float64)
         key = dirs.contiguous().numpy().tobytes() + repr(tuple(dirs.shape)).encode()
-        if self._design is None or self._design[0] != key:
-            self._design = key, self.basis.evaluate(dirs).to(torch.float32)
-        return self._design[1]
+        kept = getattr(self, "_design", None)  # one read: another thread may replace it
+        if kept is None or kept[0] != key:
+            kept = self._design = key, self.basis.evaluate(dirs).to(torch.float32)
+        return kept[1]
 
     def error_bound(self, dirs: torch.Tensor, latent_error: torch.Tensor) -> torch.Tensor:
         """``sum_k |A[l, k]| e_(c, k)`` per light and channel, ``A`` the design matrix."""
