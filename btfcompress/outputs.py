@@ -34,6 +34,7 @@ __all__ = [
     "FILE_KINDS",
     "check_dir",
     "check_file",
+    "check_writable",
     "input_paths",
     "is_empty_dir",
     "marker_name",
@@ -55,6 +56,24 @@ def _is_btfc(path: Path) -> bool:
 #: Output file kinds, each with the test that an existing file is a previous output of it.
 #: An image cannot be told from a user's own, so replacing one always takes --overwrite.
 FILE_KINDS: dict[str, Callable[[Path], bool]] = {"btfc": _is_btfc, "image": lambda path: False}
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Refuse, before any work, a file path whose folder is missing or not writable
+    (an encode fails at once, not after minutes of work)."""
+    import tempfile
+
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise BtfError(f"{path}: cannot write, directory {parent} does not exist")
+    if path.is_dir():
+        raise BtfError(f"{path}: is a directory, expected a .btfc file path")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise BtfError(f"{path}: cannot write in {parent} ({exc.strerror})") from None
 
 
 def input_paths(*paths: str | os.PathLike | None) -> list[Path]:

@@ -33,11 +33,14 @@ def bars_wanted() -> bool:
 def progress(
     iterable: Iterable[T], *, desc: str, total: int | None = None, quiet: bool | None = None
 ) -> Iterable[T]:
-    """Wrap ``iterable`` in a progress bar on stderr, only when :func:`bars_wanted`."""
-    from tqdm.auto import tqdm
-
+    """Wrap ``iterable`` in a progress bar on stderr, only when :func:`bars_wanted`
+    (tqdm is imported only then: a quiet run does not pay for it)."""
     silent = QUIET if quiet is None else quiet
     disable = silent or not bars_wanted()
+    if disable:
+        return iterable
+    from tqdm.auto import tqdm
+
     return tqdm(
         iterable,
         desc=desc,

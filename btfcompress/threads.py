@@ -1,4 +1,5 @@
-"""The thread budget of the process: torch's intra-op threads and the image-decoding pool.
+"""The thread budget of the process: torch's intra-op threads (or NumPy's BLAS in the NumPy
+engine) and the image-decoding pool.
 
 One number, ``N`` (``--threads N`` on every command): torch runs its kernels on
 ``N`` threads, and :mod:`btfcompress.io` decodes images on a pool of ``N``
@@ -24,14 +25,20 @@ __all__ = ["get_threads", "set_threads"]
 _threads: int | None = None
 
 
-def set_threads(n: int) -> None:
-    """Use ``n >= 1`` threads for torch and for image decoding."""
+def set_threads(n: int, *, torch: bool = True) -> None:
+    """Use ``n >= 1`` threads for torch and for image decoding.
+
+    ``torch=False`` (a command that runs without torch, e.g. the NumPy engine) records
+    the budget without importing torch (torch, if already imported, still gets it);
+    NumPy's BLAS is held to it where that engine calls BLAS (threadpoolctl).
+    """
     global _threads
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise BtfError(f"--threads: expected an integer >= 1, got {n!r}")
-    import torch
+    if torch or "torch" in sys.modules:
+        import torch as _torch
 
-    torch.set_num_threads(n)
+        _torch.set_num_threads(n)
     _threads = n
 
 

@@ -157,7 +157,9 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "threads", None) is not None:
             from ..threads import set_threads
 
-            set_threads(args.threads)
+            # a command may run without torch (encode's NumPy engine): it says so first
+            torch_free = getattr(args, "torch_free", None)
+            set_threads(args.threads, torch=not (torch_free is not None and torch_free(args)))
         with terminate_on_sigterm(), warnings.catch_warnings():
             warnings.simplefilter("default")
             warnings.showwarning = _show_warning

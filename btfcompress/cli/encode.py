@@ -174,23 +174,106 @@ def register(subparsers) -> None:
         help="with --scene: drop functions below this fraction of the largest scene energy "
         "(default 0.001)",
     )
+    p.add_argument(
+        "--engine",
+        default="auto",
+        choices=["auto", "torch", "numpy"],
+        help="auto: the NumPy engine (no torch: starts ~2 s sooner) for the requests it "
+        "supports (--basis pca --coeffs K --quant u8 on a single-view stack in memory, "
+        "default options), else torch; numpy: refuse what it does not support (default auto)",
+    )
     linear_option(p)
     overwrite_option(p)
     common_options(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, torch_free=_may_run_numpy)
+
+
+def numpy_refusal(args, model_options: dict | None = None) -> str | None:
+    """The option that keeps this request from the NumPy engine, or None (before any input
+    is opened; :func:`btfcompress.codec.numpy_engine.source_refusal` checks the input)."""
+    from ..codec.numpy_engine import refusal
+    from .multiview import wants_all_views
+
+    if model_options is None:
+        model_options = parse_options(args.option)
+    if args.constant:
+        model_options = {**model_options, "constant": True}
+    return refusal(
+        basis=args.basis,
+        coeffs=args.coeffs,
+        order=args.order,
+        quant=args.quant,
+        color=args.color,
+        domain=args.domain,
+        ridge=args.ridge,
+        chroma_coeffs=args.chroma_coeffs,
+        model_options=model_options,
+        spatial=args.spatial_rank is not None or args.spatial_energy is not None,
+        tile_rows=args.tile_rows,
+        texel_orders=args.texel_orders,
+        scene=args.scene is not None,
+        remote=args.dask is not None or args.workers is not None,
+        all_views=wants_all_views(args),
+        target=args.target_psnr is not None or args.max_bytes is not None or args.lossless,
+    )
+
+
+def _may_run_numpy(args) -> bool:
+    """Whether the NumPy engine may run (so ``--threads`` need not import torch)."""
+    if args.engine == "torch":
+        return False
+    try:
+        return numpy_refusal(args) is None
+    except BtfError:
+        return False
+
+
+def _run_numpy(args, model_options) -> dict | None:
+    """The NumPy engine's report, or None when the request goes to torch."""
+    if args.engine == "torch":
+        return None
+    why = numpy_refusal(args, model_options)
+    if why is not None:
+        if args.engine == "numpy":
+            raise BtfError(f"--engine numpy: does not support {why}; use --engine auto or torch")
+        return None
+    from ..codec.numpy_engine import encode_numpy, source_refusal
+    from ..io import open_stack
+
+    source = open_stack(args.input, **({"assume_linear": True} if args.assume_linear else {}))
+    why = source_refusal(source)
+    if why is not None:
+        if args.engine == "numpy":
+            raise BtfError(f"--engine numpy: does not support {why}; use --engine auto or torch")
+        if args.threads is not None:  # the budget was recorded without torch: give it now
+            from ..threads import set_threads
+
+            set_threads(args.threads)
+        return None
+    return encode_numpy(source, args.output, coeffs=args.coeffs, quiet=args.quiet or None)
 
 
 def run(args) -> dict:
-    from ..codec import encode
-    from ..errors import BtfError
-    from ..io import open_stack
     from ..outputs import check_file, input_paths
 
     check_file(args.output, kind="btfc", inputs=input_paths(args.input), overwrite=args.overwrite)
+    model_options = parse_options(args.option)
+    report = _run_numpy(args, model_options)
+    if report is not None:
+        return report
+    report = _run_torch(args, model_options)
+    if isinstance(report, dict) and "engine" not in report:
+        report["engine"] = "torch"
+    return report
+
+
+def _run_torch(args, model_options) -> dict:
+    from ..codec import encode
+    from ..errors import BtfError
+    from ..io import open_stack
     from .bases import check_options
 
     options = {"assume_linear": True} if args.assume_linear else {}
-    model_options = parse_options(args.option)
     if args.basis != "auto":
         check_options(args.basis, model_options)
     if args.constant:

@@ -32,10 +32,11 @@ from ..progress import progress
 from ..protocol import compression_ratio, psnr_from_mse, stored_scale
 from .decode import reconstruct_planes
 from .header import HEADER_VERSION, HEADER_VERSION_GROUPS, FileHeader, SourceInfo
+from .loss import QUIET_ABOVE_DB, WARN_LOSS_DB, warn_loss
 from .stages import Colour, Quantizer, RangeMeter, SpatialPCA, Transfer, check_quant, to_patches
 from .streaming import Spill, as_source, release, sample_texels, tile_rows
 
-__all__ = ["encode", "project"]
+__all__ = ["QUIET_ABOVE_DB", "WARN_LOSS_DB", "encode", "project"]
 
 #: Patches sampled to learn the spatial PCA, by default.
 SPATIAL_SAMPLES = 20000
@@ -44,10 +45,6 @@ SPATIAL_SAMPLES = 20000
 CODING_TILE_ROWS = 256
 #: Default coding loss: the PSNR the coding may cost against the unquantised model.
 CODING_LOSS_DB = 0.2
-#: Coding that costs more than this (dB, against the unquantised model) warns...
-WARN_LOSS_DB = 0.5
-#: ... unless the file still scores this PSNR (errors below 1/1000 of the peak).
-QUIET_ABOVE_DB = 60.0
 
 
 def project(
@@ -353,7 +350,7 @@ def encode(
             "psnr_db",
         )
         report["training"] = {k: training[k] for k in keep if k in training}
-    _warn_loss(path, report, shares, pipe.model)
+    warn_loss(path, report, shares)
     return report
 
 
@@ -711,33 +708,6 @@ def _quant_shares(setup, quantizer, pca) -> list[float]:
     return list(step * gains)
 
 
-def _warn_loss(path, report, shares, model) -> None:
-    """Warn, naming the planes that cost the most, when the loss exceeds WARN_LOSS_DB."""
-    loss = report.get("coding_loss_db")
-    if loss is None or loss <= WARN_LOSS_DB or report["psnr_db"] >= QUIET_ABOVE_DB:
-        return
-    import numpy as np
-
-    shares = np.asarray(shares, dtype=np.float64)
-    order = np.argsort(-shares)
-    total = float(shares.sum()) or 1.0
-    named, acc = [], 0.0
-    for i in order:
-        named.append(int(i))
-        acc += float(shares[i])
-        if acc >= 0.8 * total or len(named) >= 8:
-            break
-    how = "--quant " + report["quant"] if report.get("quant") else "the coding"
-    warnings.warn(
-        f"{path}: {how} costs {loss:.2f} dB against the unquantised model "
-        f"({report['psnr_unquantised_db']:.2f} dB), most of it in planes "
-        f"{', '.join(map(str, named))}; use a smaller --coding-loss, --target-psnr, "
-        f"--lossless{'' if report.get('coding') else ' or the default coding'}",
-        CodingLossWarning,
-        stacklevel=3,
-    )
-
-
 def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
     """Write the container: model, spatial tensors, quantised tiles, header.
 
@@ -865,13 +835,6 @@ def _check_coding(quant, codec, coding_loss, target_psnr, max_bytes, lossless, e
 
 
 def _check_output(path: Path) -> None:
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise BtfError(f"{path}: cannot write, directory {parent} does not exist")
-    if path.is_dir():
-        raise BtfError(f"{path}: is a directory, expected a .btfc file path")
-    try:  # fail before any work, not after minutes of encoding
-        with tempfile.TemporaryFile(dir=parent):
-            pass
-    except OSError as exc:
-        raise BtfError(f"{path}: cannot write in {parent} ({exc.strerror})") from None
+    from ..outputs import check_writable
+
+    check_writable(path)

@@ -215,6 +215,16 @@ class ImageStackSource(StackSource):
 
         return torch.from_numpy(out)
 
+    def for_each_image(self, consume, *, desc: str = "decoding images") -> None:
+        """Decode every image once on the pool and call ``consume(index, samples)`` there.
+
+        ``samples`` are the stored ``(H, W, C)`` samples (checked against the header's
+        size); ``consume`` runs on the pool's threads, one call per image, and must only
+        write its own part of any shared output. The cache is not filled (the caller
+        keeps what it needs, e.g. the NumPy engine's planar stack).
+        """
+        self._run(lambda i: consume(i, self._decode_checked(i)), desc=desc)
+
     def _run(self, work, *, desc: str) -> None:
         indices = range(self.num_lights)
         n = self._pool_size()

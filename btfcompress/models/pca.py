@@ -53,6 +53,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 
 from ..bases.base import basis_from_config, check_dirs
@@ -60,7 +61,7 @@ from ..bases.legendre_fourier import LegendreFourier
 from ..directions import unit
 from ..errors import BtfError
 from ..fit import FitOperator, check_finite
-from ..principal import fix_signs, principal_axes
+from ..principal import fix_signs, gram_pca, principal_axes
 from ..progress import progress
 from .base import LightModel, register_model
 
@@ -135,14 +136,11 @@ def pca_fit(
             shift = shift.to(torch.float32).to(torch.float64)
         dtype = torch.float32 if method == "gram32" else torch.float64
         gram, total_sum = _shifted_gram(x.detach(), shift, dtype)
-        offset = total_sum / t
-        mean = shift + offset
-        gram -= t * torch.outer(offset, offset)
-        gram = 0.5 * (gram + gram.T)
-        eig, vec = torch.linalg.eigh(gram)  # ascending
-        eig, vec = eig.flip(0).clamp(min=0.0), vec.flip(1)
-        vecs = vec[:, :num_coeffs].T
-        total = torch.diagonal(gram).sum().clamp(min=0.0)
+        # the centring, eigendecomposition and signs: the NumPy core the NumPy engine uses
+        mean, vecs, eig, total = (
+            torch.from_numpy(np.asarray(v))
+            for v in gram_pca(gram.numpy(), total_sum.numpy(), shift.numpy(), t, num_coeffs)
+        )
     vecs = fix_signs(vecs)
     return mean, vecs.contiguous(), eig[:num_coeffs] / (t - 1), total / (t - 1)
 

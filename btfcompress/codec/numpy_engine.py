@@ -1,0 +1,489 @@
+"""The NumPy engine: ``encode --basis pca --coeffs K --quant u8`` without torch.
+
+The same ``.btfc`` as :func:`btfcompress.codec.encode` writes for that request
+(container, :class:`~btfcompress.codec.header.FileHeader` keys, the ``pca``
+model's kind, config and tensors, u8 tiles coded with zstd), so every reader
+(``decode``, ``info``, ``eval``, ``export``, :func:`~btfcompress.codec.open_compressed`)
+reads it unchanged; a process that runs it never imports torch (about 1.6 s of
+the 2-core machine's start-up).
+
+What it supports (:func:`refusal` names the first thing that stops it): a
+single-view image stack (``.lp`` folder, generic or DiLiGenT stack without
+per-light intensities, 8- or 16-bit, not EXR) or a ``.btfd``; ``--basis pca
+--coeffs K`` with no ``--option``/``--chroma-coeffs``/``--ridge``;
+``--quant u8``; the default colour (rgb) and fitting domain (stored; for an sRGB
+capture that is its stored values, otherwise linear); no spatial PCA, no
+``--scene``, ``--texel-orders``, ``--dask``/``--workers``; and a stack whose
+stored samples fit in :data:`MEMORY_BYTES` (the stack is read once, whole, into a
+planar copy). Anything else goes to the torch encoder.
+
+The passes, on the planar stack ``(C L, T)`` (row ``c L + l``: the ``pca`` model's
+channel-major texel vector):
+
+1. the Gram matrix of ``x - shift`` in float64: for 8-bit samples exactly, from
+   float32 products of the integers ``q - 128`` over 1024 texels at a time (every
+   partial sum an integer below ``2^24``) summed in float64; otherwise float64
+   chunks shifted by the first texels' mean, as :func:`btfcompress.models.pca.pca_fit`
+   does. Then :func:`btfcompress.principal.gram_pca`, the eigendecomposition and
+   sign convention the torch model uses (its SVD path when ``T < 4 D``, likewise);
+2. the projection (float32, as the torch model's ``encode_planes``), the planes'
+   range, the u8 quantisation (:class:`~btfcompress.codec.stages.Quantizer`'s
+   formula) and the zstd tiles (coded on the thread budget, written in order);
+3. the PSNR of what the file decodes to and of the unquantised model, on the
+   stored scale (clipped to [0, 1] for integer samples), as the encode report
+   gives them.
+
+BLAS runs on the thread budget (:func:`btfcompress.threads.get_threads`, set by
+``--threads``) through threadpoolctl; images are decoded on the source's pool.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..container import ContainerWriter, encoded_tensor
+from ..errors import BtfError
+from ..principal import gram_pca, principal_axes
+from ..protocol import compression_ratio, psnr_from_mse
+from ..threads import get_threads
+from .header import FileHeader, SourceInfo
+
+__all__ = ["MEMORY_BYTES", "encode_numpy", "refusal", "source_refusal"]
+
+#: The planar stack (stored samples) must fit in this many bytes; larger stacks stream
+#: through the torch encoder.
+MEMORY_BYTES = 512 * 2**20
+#: Texels per float32 Gram chunk of 8-bit samples: 1024 * 128^2 = 2^24, so exact.
+EXACT_CHUNK = 1024
+#: Texels per chunk of the other passes.
+CHUNK = 8192
+#: Same as the torch encoder's tiles: about this much float32 input per tile, at most 64 rows.
+_BLOCK_BYTES, _MAX_TILE_ROWS = 32 * 2**20, 64
+#: The ``pca`` model's defaults, as :class:`btfcompress.models.pca.PCAModel` stores them
+#: (tests check the config equals the torch model's).
+_PCA_DEFAULTS = {
+    "joint": True,
+    "clusters": 1,
+    "method": "auto",
+    "extension_ridge": 1e-3,
+    "kmeans_iters": 20,
+    "seed": 0,
+}
+_MAX_EXTENSION_ORDER = 8
+
+
+def refusal(
+    *,
+    basis: str,
+    coeffs: int | None,
+    order: int | None = None,
+    quant: str | None,
+    color: str = "rgb",
+    domain: str = "stored",
+    ridge: float = 0.0,
+    chroma_coeffs: int | None = None,
+    model_options: dict | None = None,
+    spatial: bool = False,
+    tile_rows: int | None = None,
+    texel_orders: str = "off",
+    scene: bool = False,
+    remote: bool = False,
+    all_views: bool = False,
+    target: bool = False,
+) -> str | None:
+    """Why the request is not one the NumPy engine runs (the option to blame), or None."""
+    checks = [
+        (basis != "pca", f"--basis {basis} (only pca)"),
+        (coeffs is None or order is not None, "--order (pca takes --coeffs K)"),
+        (quant != "u8", f"--quant {quant or '(image coding)'} (only u8)"),
+        (color != "rgb", f"--color {color} (only rgb)"),
+        (domain != "stored", f"--domain {domain} (only stored)"),
+        (ridge != 0.0, "--ridge"),
+        (chroma_coeffs is not None, "--chroma-coeffs"),
+        (bool(model_options), "--option/--constant"),
+        (spatial, "--spatial-rank/--spatial-energy"),
+        (tile_rows is not None, "--tile-rows"),
+        (texel_orders != "off", f"--texel-orders {texel_orders}"),
+        (scene, "--scene"),
+        (remote, "--dask/--workers"),
+        (all_views, "--all-views (a multi-view input)"),
+        (target, "--target-psnr/--max-bytes/--lossless"),
+    ]
+    for bad, what in checks:
+        if bad:
+            return what
+    return None
+
+
+def source_refusal(source) -> str | None:
+    """Why the opened ``source`` is not one the NumPy engine reads, or None."""
+    from ..io.native import NativeSource
+    from ..io.stack import ImageStackSource
+
+    if isinstance(source, ImageStackSource):
+        if source.divisors is not None:
+            return f"input {source.path}: per-light intensities"
+        if any(ref.suffix == ".exr" for ref in source.images) or source.bit_depth not in (8, 16):
+            return f"input {source.path}: float images"
+        itemsize = 1 if source.bit_depth == 8 else 2
+    elif isinstance(source, NativeSource):
+        itemsize = 4
+    else:
+        return f"input {source.path}: format {source.format}"
+    size = source.num_lights * source.height * source.width * source.channels * itemsize
+    if size > MEMORY_BYTES:
+        return f"input {source.path}: {size} bytes of samples (more than {MEMORY_BYTES} in memory)"
+    return None
+
+
+# --------------------------------------------------------------------------- reading
+
+
+class _Planar:
+    """The stack as ``(C L, T)`` stored samples and how they map to the fitting domain.
+
+    ``value = unit * (raw - centre)`` + ``centre * unit``: chunks are handed out as
+    ``raw - centre`` (``centre`` (D,) in raw units), and ``unit`` scales them to the
+    stored scale (1/255, 1/65535 or 1).
+    """
+
+    def __init__(self, source):
+        from ..io.native import NativeSource
+
+        n, h, w, c = source.num_lights, source.height, source.width, source.channels
+        self.lights, self.channels, self.texels = n, c, h * w
+        if isinstance(source, NativeSource):
+            values = source._values  # (L, H, W, C) float32, memory-mapped
+            self.raw = np.ascontiguousarray(
+                np.moveaxis(np.asarray(values, dtype=np.float32).reshape(n, h * w, c), 2, 0)
+            ).reshape(c * n, h * w)
+            self.integer = False
+        else:
+            dtype = np.uint8 if source.bit_depth == 8 else np.uint16
+            self.raw = np.empty((c * n, h * w), dtype)
+            planes = self.raw.reshape(c, n, h * w)
+
+            def consume(i: int, samples: np.ndarray) -> None:
+                if samples.dtype != dtype:
+                    name = source.images[i].name
+                    raise BtfError(
+                        f"{name}: {samples.dtype} samples, expected {np.dtype(dtype)} "
+                        "like the header (mixed bit depths)"
+                    )
+                planes[:, i, :] = samples.reshape(h * w, c).T
+
+            source.for_each_image(consume)
+            self.integer = True
+        self.exact = self.raw.dtype == np.uint8
+        if self.integer:
+            full = 255.0 if self.exact else 65535.0
+            self.unit = 1.0 / full
+            self.centre = np.full(c * n, 128.0 if self.exact else 32768.0)
+        else:
+            if not np.isfinite(self.raw).all():
+                raise BtfError(f"{source.path}: input values are not finite (NaN or Inf)")
+            self.unit = 1.0
+            self.centre = self.raw[:, : min(self.texels, 1024)].astype(np.float64).mean(axis=1)
+        self._centre32 = self.centre.astype(np.float32)[:, None]
+
+    def chunk(self, t0: int, t1: int, out: np.ndarray) -> np.ndarray:
+        """``raw[:, t0:t1] - centre`` in ``out``'s dtype (float32: exact for 8-bit)."""
+        view = out[:, : t1 - t0]
+        centre = self._centre32 if view.dtype == np.float32 else self.centre[:, None]
+        np.subtract(self.raw[:, t0:t1], centre, out=view)
+        return view
+
+
+# --------------------------------------------------------------------------- learning
+
+
+def _parallel(fn, total: int, step: int, threads: int) -> list:
+    """``fn(t0, t1)`` over ``threads`` contiguous parts of ``[0, total)`` (cut at multiples
+    of ``step``), on a pool of that many threads (numpy and BLAS release the GIL)."""
+    chunks = -(-total // step)
+    n = max(1, min(threads, chunks))
+    cuts = [min(total, (chunks * i // n) * step) for i in range(n + 1)]
+    spans = [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    if len(spans) == 1:
+        return [fn(*spans[0])]
+    with ThreadPoolExecutor(max_workers=len(spans)) as pool:
+        return list(pool.map(lambda ab: fn(*ab), spans))
+
+
+def _learn(
+    planar: _Planar, k: int, threads: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Mean, components ``(k, D)``, eigenvalues (of the centred Gram) and their total,
+    all float64 on the stored scale."""
+    d, t = planar.raw.shape
+    if t < 2:
+        raise BtfError(f"pca: needs at least 2 texels, got {t}")
+    if not 1 <= k <= d:
+        raise BtfError(f"pca: num_coeffs must be in 1..{d} (the vector length), got {k}")
+    u = planar.unit
+    if t < 4 * d:  # the torch model's "auto" method: a thin SVD of the centred matrix
+        x = planar.raw.T.astype(np.float64) * u
+        mean = x.mean(axis=0)
+        s, vt = principal_axes(x - mean)
+        eig = s**2
+        return mean, np.ascontiguousarray(vt[:k]), eig, float(eig.sum())
+    step, dtype = (EXACT_CHUNK, np.float32) if planar.exact else (CHUNK, np.float64)
+
+    def part(p0: int, p1: int) -> tuple[np.ndarray, np.ndarray]:
+        gram, col_sum = np.zeros((d, d)), np.zeros(d)
+        buf = np.empty((d, step), dtype)
+        for t0 in range(p0, p1, step):
+            b = planar.chunk(t0, min(p1, t0 + step), buf)
+            gram += b @ b.T
+            col_sum += b.sum(axis=1, dtype=np.float64)
+        return gram, col_sum
+
+    parts = _parallel(part, t, step, threads)
+    gram, col_sum = sum(g for g, _ in parts), sum(c for _, c in parts)
+    shift = planar.centre * u
+    return gram_pca(gram * (u * u), col_sum * u, shift, t, k)
+
+
+# --------------------------------------------------------------------------- the encode
+
+
+def _tile_rows(source) -> int:
+    row_bytes = source.num_lights * source.width * source.channels * 4
+    return max(1, min(_MAX_TILE_ROWS, _BLOCK_BYTES // max(1, row_bytes)))
+
+
+def _extension(num_lights: int) -> dict[str, Any]:
+    """:func:`btfcompress.models.pca.auto_extension` (legendre-fourier with the constant has
+    ``(K + 1)^2 + 1`` functions; a test checks the two agree)."""
+    order = 0
+    while order < _MAX_EXTENSION_ORDER and (order + 2) ** 2 + 1 <= num_lights / 2:
+        order += 1
+    return {"name": "legendre-fourier", "order": order, "constant": True, "even": False}
+
+
+def encode_numpy(source, path: str | Path, *, coeffs: int, quiet: bool | None = None) -> dict:
+    """Encode ``source`` (a :class:`~btfcompress.io.source.StackSource` that
+    :func:`source_refusal` accepts) as ``encode(source, path, basis="pca", coeffs=coeffs,
+    quant="u8")`` would; returns the same report (plus ``"engine": "numpy"``)."""
+    start = time.perf_counter()
+    from threadpoolctl import threadpool_limits
+
+    from ..outputs import check_writable
+
+    path = Path(path)
+    why = source_refusal(source)
+    if why is not None:
+        raise BtfError(f"--engine numpy: {why}")
+    if source.height * source.width * source.num_lights == 0:
+        raise BtfError(
+            f"{source.path}: empty stack ({source.num_lights} lights of "
+            f"{source.height}x{source.width} texels)"
+        )
+    if not isinstance(coeffs, int) or isinstance(coeffs, bool) or coeffs < 1:
+        raise BtfError(f"pca: num_coeffs must be an integer >= 1, got {coeffs!r}")
+    check_writable(path)
+    threads = get_threads()
+    # BLAS on one thread per worker of our own pool: OpenBLAS's own threads spin, and on
+    # a loaded machine they ran the Gram 10x slower than one thread (measured)
+    with threadpool_limits(limits=1, user_api="blas"):
+        planar = _Planar(source)
+        mean, comps, eig, total = _learn(planar, coeffs, threads)
+        report = _encode_learned(source, path, planar, mean, comps, eig, total, threads)
+    report["encode_seconds"] = time.perf_counter() - start
+    return report
+
+
+def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> dict:  # noqa: PLR0915
+    d, t = planar.raw.shape
+    k = comps.shape[0]
+    u = planar.unit
+    # planes (k, T): comps @ (x - mean) = (u comps) @ (raw - centre) + comps @ (shift - mean)
+    weights = (comps * u).astype(np.float32)
+    bias = (comps @ (planar.centre * u - mean)).astype(np.float32)[:, None]
+    planes = np.empty((k, t), np.float32)
+
+    def project(p0: int, p1: int) -> None:
+        buf = np.empty((d, CHUNK), np.float32)
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            np.matmul(weights, planar.chunk(t0, t1, buf), out=planes[:, t0:t1])
+            planes[:, t0:t1] += bias
+
+    _parallel(project, t, CHUNK, threads)
+    low = planes.min(axis=1).astype(np.float64)
+    high = planes.max(axis=1).astype(np.float64)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise BtfError("input values: the projection is not finite (overflowed float32)")
+    span = high - low
+    scale = np.where(span > 0, span / 255, 1.0)
+    codes = np.clip(np.round((planes - low[:, None]) / scale[:, None]), 0, 255).astype(np.uint8)
+    sse, unq_sse = _errors(planar, mean, comps, planes, codes, low, scale, threads)
+    rows = _tile_rows(source)
+    h, w = source.height, source.width
+    tiles = [[y0, min(h, y0 + rows)] for y0 in range(0, h, rows)]
+    num_lights = source.num_lights
+    dirs = np.asarray(source.light_dirs_array, dtype=np.float64)
+    tensors = {
+        "light_dirs": dirs / np.linalg.norm(dirs, axis=-1, keepdims=True),
+        "mean": mean.reshape(1, 1, d),
+        "components": comps.reshape(1, 1, k, d),
+        "explained_variance": (eig[:k] / (t - 1)).reshape(1, 1, k),
+        "total_variance": np.array([[total / (t - 1)]]),
+    }
+    config = {
+        "kind": "pca",
+        "channels": source.channels,
+        "num_coeffs": k,
+        "joint": _PCA_DEFAULTS["joint"],
+        "clusters": _PCA_DEFAULTS["clusters"],
+        "method": _PCA_DEFAULTS["method"],
+        "extension": _extension(num_lights),
+        "extension_ridge": _PCA_DEFAULTS["extension_ridge"],
+        "kmeans_iters": _PCA_DEFAULTS["kmeans_iters"],
+        "seed": _PCA_DEFAULTS["seed"],
+    }
+    grid = codes.reshape(k, h, w)
+    with ContainerWriter(path) as writer:
+        for name, array in tensors.items():
+            writer.add(f"model/{name}", array)
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:  # zstd frees the GIL
+            coded = pool.map(lambda y: encoded_tensor(grid[:, y[0] : y[1]]), tiles)
+            for i, enc in enumerate(coded):
+                writer.add_encoded(f"tile/{i:06d}", enc)
+        header = FileHeader(
+            source=SourceInfo(
+                height=h,
+                width=w,
+                channels=source.channels,
+                num_lights=num_lights,
+                light_dirs=dirs.tolist(),
+                color_space=source.color_space,
+                bit_depth=source.bit_depth,
+                raw_bytes=source.raw_bytes(),
+                format=source.format,
+                name=Path(source.path).name,
+                files_bytes=source.files_bytes(),
+            ),
+            color="rgb",
+            transfer="srgb" if source.color_space == "srgb" else "linear",
+            model={"config": config, "tensors": sorted(tensors)},
+            num_latents=k,
+            quant={
+                "dtype": "u8",
+                "scale": scale.tolist(),
+                "offset": low.tolist(),
+                "low": low.tolist(),
+                "high": high.tolist(),
+            },
+            spatial={"kind": "none", "block": 1, "rank": None},
+            tile_rows=rows,
+            tiles=tiles,
+            coefficients={"per_channel": None, "texel_groups": None},
+            encoder={
+                "btfcompress": __version__,
+                "basis": "pca",
+                "order": None,
+                "coeffs": k,
+                "chroma_coeffs": None,
+                "ridge": 0.0,
+            },
+        )
+        writer.meta.update(header.to_json())
+    count = d * t
+    mse, unq_mse = sse / count, unq_sse / count
+    size = path.stat().st_size
+    raw, files = source.raw_bytes(), source.files_bytes()
+    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(unq_mse)
+    report = {
+        "basis": "pca",
+        "num_coeffs": k,
+        "counts": None,
+        "bytes": size,
+        "raw_bytes": raw,
+        "ratio": compression_ratio(raw, size),
+        "files_bytes": files,
+        "ratio_vs_files": compression_ratio(files, size) if files else None,
+        "psnr_db": psnr,
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": None,
+        "quant": "u8",
+        "codec": None,
+        "color": "rgb",
+        "spatial_rank": None,
+        "spatial_energy": None,
+        "tiles": len(tiles),
+        "path": str(path),
+        "psnr_unquantised_db": psnr_unq,
+        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
+        "texel_orders": None,
+        "coding": None,
+        "engine": "numpy",
+    }
+    _warn_loss(path, report, scale)
+    return report
+
+
+def _errors(planar, mean, comps, planes, codes, low, scale, threads) -> tuple[float, float]:
+    """Squared errors (stored scale) of the decoded file and of the unquantised planes.
+
+    The reconstruction is formed in the chunk's own units (``raw - centre``), where the
+    stored range [0, 1] of integer samples is ``[-centre, full - centre]``. Squares are
+    summed in float32 over runs of 4096 values, the runs in float64 (as the torch encoder).
+    """
+    d, t = planar.raw.shape
+    u = planar.unit
+    back = (comps.T / u).astype(np.float32)  # (D, k)
+    offset = ((mean - planar.centre * u) / u).astype(np.float32)[:, None]
+    # the decoder's values: float64 offset + code * scale, rounded to float32
+    table = (low[:, None] + np.arange(256)[None, :] * scale[:, None]).astype(np.float32)
+    rows = np.arange(comps.shape[0])[:, None]
+    lo = float(-planar.centre[0])
+    hi = float(1.0 / u - planar.centre[0])
+
+    def part(p0: int, p1: int) -> tuple[float, float]:
+        ref = np.empty((d, CHUNK), np.float32)
+        rec = np.empty((d, CHUNK), np.float32)
+        sums = [0.0, 0.0]
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = planar.chunk(t0, t1, ref)
+            for j, lat in enumerate((table[rows, codes[:, t0:t1]], planes[:, t0:t1])):
+                r = rec[:, : t1 - t0]
+                np.matmul(back, lat, out=r)
+                r += offset
+                if planar.integer:  # one centre for every row (integer samples)
+                    np.clip(r, np.float32(lo), np.float32(hi), out=r)
+                r -= x
+                sums[j] += _sum_squares(r)
+        return sums[0], sums[1]
+
+    parts = _parallel(part, t, CHUNK, threads)
+    u2 = u * u
+    return sum(a for a, _ in parts) * u2, sum(b for _, b in parts) * u2
+
+
+def _sum_squares(r: np.ndarray) -> float:
+    """``sum(r^2)``: float32 runs of 4096 values (C order), added in float64."""
+    flat = r.reshape(-1) if r.flags.c_contiguous else np.ascontiguousarray(r).reshape(-1)
+    cut = flat.size - flat.size % 4096
+    runs = flat[:cut].reshape(-1, 4096)
+    head = np.einsum("ij,ij->i", runs, runs).sum(dtype=np.float64)
+    tail = flat[cut:].astype(np.float64)
+    return float(head + tail @ tail)
+
+
+def _warn_loss(path, report, scale) -> None:
+    """The torch encoder's warning when ``--quant u8`` costs more than
+    :data:`~btfcompress.codec.loss.WARN_LOSS_DB`, the planes named by their step error
+    ``scale^2 / 12`` (orthonormal components: every plane has the same gain)."""
+    from .loss import warn_loss
+
+    warn_loss(path, report, list((scale**2) / 12))
