@@ -14,7 +14,10 @@ In the same run, alternately (so load drift hits both alike), best of
 * relight: ``relight-cli -b rbf -p 9 -q 75 -I srgb INPUT OUT/`` (9 RBF-PCA
   planes, JPEG quality 75);
 * ours: ``python -m btfcompress encode INPUT -o X.btfc --basis pca --coeffs 9
-  --quant u8 --json`` (9 joint-RGB PCA latents per texel, 8 bits each).
+  --quant u8 --json`` (9 joint-RGB PCA latents per texel, 8 bits each), which
+  takes the NumPy engine (no torch import; ``engine`` says which ran);
+* ours with ``--engine torch``: the same file from the torch encoder, the
+  before of the NumPy engine (``torch_engine_*``).
 
 Reported: both wall times and ``speedup`` = relight wall / ours (the target
 is ``>= 0.5``: within 2x), our ``encode_seconds`` (inside the process), both
@@ -79,6 +82,7 @@ def run(args) -> dict:
     ours_cmd = [sys.executable, "-m", "btfcompress", "encode", args.input]
     model = ["--basis", "pca", "--coeffs", str(args.coeffs), "--quant", "u8", "--json", "--quiet"]
     relight_times, ours_times, encode_seconds = [], [], []
+    torch_times, torch_encode_seconds = [], []
     with tempfile.TemporaryDirectory(prefix="btfc-peer-") as tmp:
         tmp = Path(tmp)
         for k in range(args.repeats):
@@ -95,6 +99,15 @@ def run(args) -> dict:
             ours_times.append(seconds)
             report = json.loads(done.stdout)
             encode_seconds.append(report["encode_seconds"])
+            torch_file = tmp / f"torch{k}.btfc"
+            seconds, done = _timed(
+                [*ours_cmd, "-o", str(torch_file), *model, "--engine", "torch"], env=env, cwd=REPO
+            )
+            if done.returncode != 0:
+                raise RuntimeError(f"btfcompress encode --engine torch failed: {done.stderr}")
+            torch_times.append(seconds)
+            torch_report = json.loads(done.stdout)
+            torch_encode_seconds.append(torch_report["encode_seconds"])
         relight_score = score(tmp / "relight0", images)
     best_relight, best_ours = min(relight_times), min(ours_times)
     return {
@@ -106,6 +119,13 @@ def run(args) -> dict:
         "encode_seconds_below_relight_wall": min(encode_seconds) < best_relight,
         "relight_seconds_all": relight_times,
         "ours_seconds_all": ours_times,
+        "engine": report.get("engine", "torch"),
+        "torch_engine_speedup": best_relight / min(torch_times),
+        "torch_engine_seconds": min(torch_times),
+        "torch_engine_encode_seconds": min(torch_encode_seconds),
+        "torch_engine_seconds_all": torch_times,
+        "torch_engine_bytes": torch_report["bytes"],
+        "torch_engine_psnr_db": torch_report["psnr_db"],
         "relight_bytes": relight_score["bytes"],
         "ours_bytes": report["bytes"],
         "relight_psnr_db": relight_score["psnr_db"],
@@ -118,5 +138,6 @@ def run(args) -> dict:
         "ours_args": ["--basis", "pca", "--coeffs", str(args.coeffs), "--quant", "u8"],
         "input": args.input,
         "repeats": args.repeats,
-        "timing": "whole processes, wall clock, alternating, best of repeats",
+        "timing": "whole processes, wall clock, alternating (relight, ours, ours --engine "
+        "torch), best of repeats",
     }
