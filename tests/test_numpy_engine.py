@@ -285,3 +285,17 @@ def test_realrti_item3_matches_the_torch_encoder(shared_data, tmp_path):
     rn, rt, ours, theirs = _both(src, tmp_path, coeffs=9)
     _compare_files(rn, rt, ours, theirs)
     assert rn["psnr_db"] > 35.0
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_the_thread_pool_writes_the_same_bytes(tmp_path, monkeypatch, threads):
+    """8-bit Gram sums are exact and the chunks are cut alike: any pool size, one file."""
+    import btfcompress.codec.numpy_engine as engine
+
+    src = _stack(tmp_path, "png8", lights=12, h=64, w=200)  # 12,800 texels: several chunks
+    monkeypatch.setattr(engine, "get_threads", lambda: 1)
+    one = encode_numpy(open_stack(src), tmp_path / "one.btfc", coeffs=4, quiet=True)
+    monkeypatch.setattr(engine, "get_threads", lambda: threads)
+    many = encode_numpy(open_stack(src), tmp_path / "many.btfc", coeffs=4, quiet=True)
+    assert (tmp_path / "one.btfc").read_bytes() == (tmp_path / "many.btfc").read_bytes()
+    assert many["psnr_db"] == pytest.approx(one["psnr_db"], abs=1e-9)

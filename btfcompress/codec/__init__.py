@@ -8,6 +8,8 @@
 * :mod:`~btfcompress.codec.decode`: :func:`open_compressed`, :func:`decode`,
   :func:`quantization_bound`.
 * :mod:`~btfcompress.codec.streaming`: row-block tiles, texel samples, spills.
+* :mod:`~btfcompress.codec.numpy_engine`: :func:`encode_numpy`, ``--basis pca
+  --quant u8`` without torch (the same file as :func:`encode`).
 
 Entropy coding: each row-block tile of quantised planes is one zstd tensor
 of :mod:`btfcompress.container` (lossless), so a region decodes from the
@@ -33,6 +35,7 @@ _LAZY = {
     "quantization_bound": ".decode",
     "reconstruct_planes": ".decode",
     "encode": ".encode",
+    "encode_numpy": ".numpy_engine",
     "project": ".encode",
     "HEADER_VERSION": ".header",
     "FileHeader": ".header",
@@ -73,6 +76,7 @@ __all__ = [
     "decode",
     "describe",
     "encode",
+    "encode_numpy",
     "open_compressed",
     "project",
     "quantization_bound",

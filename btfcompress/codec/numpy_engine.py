@@ -149,16 +149,16 @@ def source_refusal(source) -> str | None:
 class _Planar:
     """The stack as ``(C L, T)`` stored samples and how they map to the fitting domain.
 
-    ``value = unit * (raw - centre)`` + ``centre * unit``: chunks are handed out as
-    ``raw - centre`` (``centre`` (D,) in raw units), and ``unit`` scales them to the
-    stored scale (1/255, 1/65535 or 1).
+    The fitting-domain value of a sample is ``unit * raw`` (``unit`` 1/255, 1/65535 or
+    1); chunks are handed out as ``raw - centre`` (``centre`` (D,) in raw units: 128 or
+    32768 for integer samples, the first 1024 texels' mean for float ones).
     """
 
     def __init__(self, source):
         from ..io.native import NativeSource
 
         n, h, w, c = source.num_lights, source.height, source.width, source.channels
-        self.lights, self.channels, self.texels = n, c, h * w
+        self.texels = h * w
         if isinstance(source, NativeSource):
             values = source._values  # (L, H, W, C) float32, memory-mapped
             self.raw = np.ascontiguousarray(
@@ -271,7 +271,11 @@ def _extension(num_lights: int) -> dict[str, Any]:
 def encode_numpy(source, path: str | Path, *, coeffs: int, quiet: bool | None = None) -> dict:
     """Encode ``source`` (a :class:`~btfcompress.io.source.StackSource` that
     :func:`source_refusal` accepts) as ``encode(source, path, basis="pca", coeffs=coeffs,
-    quant="u8")`` would; returns the same report (plus ``"engine": "numpy"``)."""
+    quant="u8")`` would; returns the same report (plus ``"engine": "numpy"``).
+
+    ``quiet`` is taken for the same signature: the engine draws no bars of its own (the
+    image pool's follows :data:`btfcompress.progress.QUIET`, as in the torch encoder).
+    """
     start = time.perf_counter()
     from threadpoolctl import threadpool_limits
 
