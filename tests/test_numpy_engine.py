@@ -299,3 +299,21 @@ def test_the_thread_pool_writes_the_same_bytes(tmp_path, monkeypatch, threads):
     many = encode_numpy(open_stack(src), tmp_path / "many.btfc", coeffs=4, quiet=True)
     assert (tmp_path / "one.btfc").read_bytes() == (tmp_path / "many.btfc").read_bytes()
     assert many["psnr_db"] == pytest.approx(one["psnr_db"], abs=1e-9)
+
+
+def test_quantise_is_the_torch_quantizer():
+    """The engine's u8 formula against :class:`codec.stages.Quantizer` on the same planes,
+    a flat plane and exact halves included."""
+    from btfcompress.codec.numpy_engine import _quantise
+    from btfcompress.codec.stages import Quantizer
+
+    gen = np.random.default_rng(3)
+    planes = gen.standard_normal((5, 4000)).astype(np.float32) * [[1], [10], [0.01], [3], [0]]
+    planes[3] = gen.uniform(0, 255, 4000)
+    planes[3, :4] = [0.0, 255.0, 0.5, 1.5]  # scale 1: codes on exact halves, to even
+    codes, low, high, scale = _quantise(planes)
+    q = Quantizer.fit("u8", torch.from_numpy(low), torch.from_numpy(high))
+    np.testing.assert_array_equal(codes, q.forward(torch.from_numpy(planes)))
+    np.testing.assert_array_equal(scale, q.scale.numpy())
+    np.testing.assert_array_equal(low, q.offset.numpy())
+    assert scale[3] == 1.0 and codes[3, 2:4].tolist() == [0, 2] and scale[4] == 1.0

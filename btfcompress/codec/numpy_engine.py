@@ -304,23 +304,71 @@ def encode_numpy(source, path: str | Path, *, coeffs: int, quiet: bool | None = 
     return report
 
 
-def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> dict:  # noqa: PLR0915
+def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> dict:
     d, t = planar.raw.shape
-    k = comps.shape[0]
+    planes = _project(planar, mean, comps, threads)
+    codes, low, high, scale = _quantise(planes)
+    sse, unq_sse = _errors(planar, mean, comps, planes, codes, low, scale, threads)
+    tiles = _write(source, path, codes, (mean, comps, eig, total, t), (low, high, scale), threads)
+    count = d * t
+    mse, unq_mse = sse / count, unq_sse / count
+    size = path.stat().st_size
+    raw, files = source.raw_bytes(), source.files_bytes()
+    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(unq_mse)
+    report = {
+        "basis": "pca",
+        "num_coeffs": comps.shape[0],
+        "counts": None,
+        "bytes": size,
+        "raw_bytes": raw,
+        "ratio": compression_ratio(raw, size),
+        "files_bytes": files,
+        "ratio_vs_files": compression_ratio(files, size) if files else None,
+        "psnr_db": psnr,
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": None,
+        "quant": "u8",
+        "codec": None,
+        "color": "rgb",
+        "spatial_rank": None,
+        "spatial_energy": None,
+        "tiles": len(tiles),
+        "path": str(path),
+        "psnr_unquantised_db": psnr_unq,
+        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
+        "texel_orders": None,
+        "coding": None,
+        "engine": "numpy",
+    }
+    _warn_loss(path, report, scale)
+    return report
+
+
+def _project(planar: _Planar, mean, comps, threads: int) -> np.ndarray:
+    """Planes ``(k, T)`` float32: ``comps @ (x - mean)``, computed as
+    ``(unit comps) @ (raw - centre) + comps @ (unit centre - mean)``."""
+    d, t = planar.raw.shape
     u = planar.unit
-    # planes (k, T): comps @ (x - mean) = (u comps) @ (raw - centre) + comps @ (shift - mean)
     weights = (comps * u).astype(np.float32)
     bias = (comps @ (planar.centre * u - mean)).astype(np.float32)[:, None]
-    planes = np.empty((k, t), np.float32)
+    planes = np.empty((comps.shape[0], t), np.float32)
 
-    def project(p0: int, p1: int) -> None:
+    def part(p0: int, p1: int) -> None:
         buf = np.empty((d, CHUNK), np.float32)
         for t0 in range(p0, p1, CHUNK):
             t1 = min(p1, t0 + CHUNK)
             np.matmul(weights, planar.chunk(t0, t1, buf), out=planes[:, t0:t1])
             planes[:, t0:t1] += bias
 
-    _parallel(project, t, CHUNK, threads)
+    _parallel(part, t, CHUNK, threads)
+    return planes
+
+
+def _quantise(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """u8 codes, range and scale of the planes: the formula of
+    :class:`~btfcompress.codec.stages.Quantizer` (``scale = (high - low) / 255``, or 1 for
+    a flat plane; ``q = round((x - low) / scale)``, halves to even, in float64)."""
     low = planes.min(axis=1).astype(np.float64)
     high = planes.max(axis=1).astype(np.float64)
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
@@ -328,11 +376,19 @@ def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> d
     span = high - low
     scale = np.where(span > 0, span / 255, 1.0)
     codes = np.clip(np.round((planes - low[:, None]) / scale[:, None]), 0, 255).astype(np.uint8)
-    sse, unq_sse = _errors(planar, mean, comps, planes, codes, low, scale, threads)
+    return codes, low, high, scale
+
+
+def _write(source, path: Path, codes, model, quant, threads: int) -> list[list[int]]:
+    """Write the ``.btfc`` (atomically, through the container): the ``pca`` model's
+    tensors, the zstd tiles (coded on ``threads`` threads, written in order), the header.
+    Returns the tiles."""
+    mean, comps, eig, total, t = model
+    low, high, scale = quant
+    k, d = comps.shape
     rows = _tile_rows(source)
     h, w = source.height, source.width
     tiles = [[y0, min(h, y0 + rows)] for y0 in range(0, h, rows)]
-    num_lights = source.num_lights
     dirs = np.asarray(source.light_dirs_array, dtype=np.float64)
     tensors = {
         "light_dirs": dirs / np.linalg.norm(dirs, axis=-1, keepdims=True),
@@ -348,7 +404,7 @@ def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> d
         "joint": _PCA_DEFAULTS["joint"],
         "clusters": _PCA_DEFAULTS["clusters"],
         "method": _PCA_DEFAULTS["method"],
-        "extension": _extension(num_lights),
+        "extension": _extension(source.num_lights),
         "extension_ridge": _PCA_DEFAULTS["extension_ridge"],
         "kmeans_iters": _PCA_DEFAULTS["kmeans_iters"],
         "seed": _PCA_DEFAULTS["seed"],
@@ -366,7 +422,7 @@ def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> d
                 height=h,
                 width=w,
                 channels=source.channels,
-                num_lights=num_lights,
+                num_lights=source.num_lights,
                 light_dirs=dirs.tolist(),
                 color_space=source.color_space,
                 bit_depth=source.bit_depth,
@@ -400,39 +456,7 @@ def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> d
             },
         )
         writer.meta.update(header.to_json())
-    count = d * t
-    mse, unq_mse = sse / count, unq_sse / count
-    size = path.stat().st_size
-    raw, files = source.raw_bytes(), source.files_bytes()
-    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(unq_mse)
-    report = {
-        "basis": "pca",
-        "num_coeffs": k,
-        "counts": None,
-        "bytes": size,
-        "raw_bytes": raw,
-        "ratio": compression_ratio(raw, size),
-        "files_bytes": files,
-        "ratio_vs_files": compression_ratio(files, size) if files else None,
-        "psnr_db": psnr,
-        "rmse": math.sqrt(mse),
-        "lights": "fitted",
-        "encode_seconds": None,
-        "quant": "u8",
-        "codec": None,
-        "color": "rgb",
-        "spatial_rank": None,
-        "spatial_energy": None,
-        "tiles": len(tiles),
-        "path": str(path),
-        "psnr_unquantised_db": psnr_unq,
-        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
-        "texel_orders": None,
-        "coding": None,
-        "engine": "numpy",
-    }
-    _warn_loss(path, report, scale)
-    return report
+    return tiles
 
 
 def _errors(planar, mean, comps, planes, codes, low, scale, threads) -> tuple[float, float]:
