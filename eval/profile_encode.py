@@ -1,4 +1,5 @@
-"""Where an encode's time goes: ``python -m eval.profile_encode [INPUT] [--basis pca --coeffs 9]``.
+"""Where an encode's time goes: ``python -m eval.profile_encode [INPUT] [--basis pca --coeffs 9]
+[--engine torch|numpy]``.
 
 Runs one :func:`btfcompress.codec.encode` in this process with timers wrapped
 around the functions of each stage and prints a table (and ``--json``):
@@ -53,6 +54,13 @@ TARGETS = [
     ("psnr", "btfcompress.codec.encode", "reconstruct_planes"),
     ("psnr", "btfcompress.codec.encode", "stored_scale"),
     ("psnr", "btfcompress.codec.encode", "_stored_error"),
+    # the NumPy engine (--engine numpy): its stages are functions of their own
+    ("read", "btfcompress.codec.numpy_engine", "_Planar.__init__"),
+    ("learn", "btfcompress.codec.numpy_engine", "_learn"),
+    ("project", "btfcompress.codec.numpy_engine", "_project"),
+    ("code", "btfcompress.codec.numpy_engine", "_quantise"),
+    ("code", "btfcompress.codec.numpy_engine", "_write"),
+    ("psnr", "btfcompress.codec.numpy_engine", "_errors"),
 ]
 STAGES = ["open", "read", "colour", "learn", "project", "code", "psnr", "other"]
 
@@ -112,22 +120,44 @@ def _instrumented(clock: _Clock):
             setattr(holder, name, original)
 
 
-def import_seconds(repeats: int = 3) -> float:
-    """Best wall time of a fresh interpreter importing the CLI and torch."""
+def import_seconds(repeats: int = 3, engine: str = "torch") -> float:
+    """Best wall time of a fresh interpreter importing the CLI and torch (the NumPy
+    engine: the CLI, the engine and the readers, no torch)."""
+    code = (
+        "import btfcompress.cli, btfcompress.codec, torch"
+        if engine == "torch"
+        else "import btfcompress.cli, btfcompress.codec.numpy_engine, btfcompress.io"
+    )
     best = float("inf")
     for _ in range(repeats):
         t = time.perf_counter()
-        subprocess.run(
-            [sys.executable, "-c", "import btfcompress.cli, btfcompress.codec, torch"], check=True
-        )
+        subprocess.run([sys.executable, "-c", code], check=True)
         best = min(best, time.perf_counter() - t)
     return best
 
 
-def profile(input_path: str, *, repeats: int = 1, **encode_args) -> dict:
-    """One profiled encode per repeat; the fastest run's stage table."""
+def profile(input_path: str, *, repeats: int = 1, engine: str = "torch", **encode_args) -> dict:
+    """One profiled encode per repeat; the fastest run's stage table.
+
+    ``engine="numpy"``: :func:`btfcompress.codec.numpy_engine.encode_numpy` (``basis`` pca,
+    ``quant`` u8 only).
+    """
     from btfcompress import codec
     from btfcompress.io import open_stack
+
+    if engine == "numpy":
+        from btfcompress.codec.numpy_engine import encode_numpy
+
+        coeffs = encode_args["coeffs"]
+        if encode_args.get("basis") != "pca" or encode_args.get("quant") != "u8":
+            raise SystemExit("--engine numpy: only --basis pca --quant u8")
+
+        def run_encode(source, path, quiet):
+            return encode_numpy(source, path, coeffs=coeffs, quiet=quiet)
+    else:
+
+        def run_encode(source, path, quiet):
+            return codec.encode(source, path, quiet=quiet, **encode_args)
 
     best = None
     for _ in range(repeats):
@@ -136,7 +166,7 @@ def profile(input_path: str, *, repeats: int = 1, **encode_args) -> dict:
             t0 = time.perf_counter()
             source = open_stack(input_path)
             t1 = time.perf_counter()
-            report = codec.encode(source, Path(tmp) / "x.btfc", quiet=True, **encode_args)
+            report = run_encode(source, Path(tmp) / "x.btfc", True)
             total = time.perf_counter() - t0
         clock.totals["open"] = t1 - t0
         clock.totals["other"] = total - sum(v for k, v in clock.totals.items() if k != "other")
@@ -155,15 +185,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--coeffs", type=int, default=9)
     parser.add_argument("--quant", default="u8")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--threads", type=int, default=None, help="the thread budget")
+    parser.add_argument("--engine", default="torch", choices=["torch", "numpy"])
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    import torch
+    from btfcompress.threads import get_threads, set_threads
 
     if args.threads:
-        torch.set_num_threads(args.threads)
+        set_threads(args.threads, torch=args.engine == "torch")
     result = profile(
-        args.input, repeats=args.repeats, basis=args.basis, coeffs=args.coeffs, quant=args.quant
+        args.input,
+        repeats=args.repeats,
+        engine=args.engine,
+        basis=args.basis,
+        coeffs=args.coeffs,
+        quant=args.quant,
     )
     result.update(
         {
@@ -171,8 +207,10 @@ def main(argv: list[str] | None = None) -> int:
             "basis": args.basis,
             "coeffs": args.coeffs,
             "quant": args.quant,
-            "torch_threads": torch.get_num_threads(),
-            "import_seconds": import_seconds(),
+            "engine": args.engine,
+            "threads": get_threads(),
+            "torch_threads": get_threads() if args.engine == "torch" else None,
+            "import_seconds": import_seconds(engine=args.engine),
         }
     )
     if args.json:

@@ -317,3 +317,16 @@ def test_quantise_is_the_torch_quantizer():
     np.testing.assert_array_equal(scale, q.scale.numpy())
     np.testing.assert_array_equal(low, q.offset.numpy())
     assert scale[3] == 1.0 and codes[3, 2:4].tolist() == [0, 2] and scale[4] == 1.0
+
+
+def test_profile_encode_times_the_numpy_engines_stages(tmp_path):
+    from eval.profile_encode import STAGES, profile
+
+    run = profile(str(_stack(tmp_path, "png8")), engine="numpy", basis="pca", coeffs=3, quant="u8")
+    stages = run["stages"]
+    assert set(stages) == set(STAGES)
+    for name in ("read", "learn", "project", "psnr"):
+        assert stages[name]["calls"] == 1, name
+    assert stages["code"]["calls"] >= 2
+    total = sum(s["seconds"] for s in stages.values())
+    assert total == pytest.approx(run["total_seconds"], rel=1e-9)
