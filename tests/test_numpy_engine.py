@@ -330,3 +330,15 @@ def test_profile_encode_times_the_numpy_engines_stages(tmp_path):
     assert stages["code"]["calls"] >= 2
     total = sum(s["seconds"] for s in stages.values())
     assert total == pytest.approx(run["total_seconds"], rel=1e-9)
+
+
+def test_a_broken_image_is_one_line_and_no_output(tmp_path, capsys):
+    src = _stack(tmp_path, "png8")
+    victim = sorted(src.glob("*.png"))[5]
+    victim.write_bytes(victim.read_bytes()[:200])  # truncated: the header still probes
+    out = tmp_path / "e.btfc"
+    args = ["encode", str(src), "-o", str(out), "--basis", "pca", "--coeffs", "3"]
+    assert main([*args, "--quant", "u8", "--engine", "numpy", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and victim.name in err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["png8"]
