@@ -155,26 +155,36 @@ def block_lanczos(
     tol: float = 5e-5,
     max_dim: int | None = None,
     seed: int = 0,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    vectors: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Top singular values and right vectors by block Lanczos on ``A^T A``.
 
-    Products with ``A`` run in float32; the Krylov basis and the Ritz step in
+    Products with ``A`` run in float32 (one ``op.gram(x)`` when the operator has
+    it, else ``op.tmm(op.mm(x))``); the Krylov basis and the Ritz step in
     float64. Each new block is orthogonalised by the block three-term recurrence
     and then once more against the whole basis (full re-orthogonalisation). Stops when the
-    top ``top`` Ritz values move by less than ``tol`` (relative) in one step,
-    or at ``max_dim`` (default ``min(L, 3 * top + block)``). The Ritz values
+    top ``top`` Ritz values move by less than ``tol`` (relative) since the last
+    check, or at ``max_dim`` (default ``min(L, 3 * top + block)``). The Ritz values
     come from the block-tridiagonal matrix in band storage (LAPACK's banded
     symmetric solvers for the top ``top`` only, ``O(dim^2 block)`` per check).
+    Ritz values only grow with the basis (interlacing), so far from convergence
+    the checks are spread out (after a change ``c``, the next comes
+    ``log10(c / tol) - 1`` steps later, at least 1): a change since an earlier
+    check bounds each step's change, and the rule stops no earlier than checking
+    every step would.
 
     Parameters
     ----------
     matrix : (R, L) torch.Tensor, or an operator (see :class:`DenseOperator`)
     top : int
+    vectors : bool
+        False: only the values (``right`` is None), which skips the eigenvectors
+        of the small matrix and their product with the basis.
 
     Returns
     -------
     sigma : (top,) torch.Tensor, float64, largest first
-    right : (L, top) torch.Tensor, float64
+    right : (L, top) torch.Tensor, float64 (None without ``vectors``)
 
     >>> a = torch.randn(300, 80, dtype=torch.float64)
     >>> s, _ = block_lanczos(a, 5, block=8, max_dim=80)
@@ -185,47 +195,60 @@ def block_lanczos(
     rows, cols = op.shape
     top = min(top, cols)
     max_dim = min(cols, 3 * top + block) if max_dim is None else min(max_dim, cols)
+    gram = getattr(op, "gram", None)
 
     def gram_times(x: torch.Tensor) -> torch.Tensor:
-        return op.tmm(op.mm(x.to(torch.float32))).to(torch.float64)
+        x = x.to(torch.float32)
+        return (gram(x) if gram is not None else op.tmm(op.mm(x))).to(torch.float64)
 
     gen = torch.Generator().manual_seed(int(seed))
     q, _ = torch.linalg.qr(torch.randn(cols, block, generator=gen, dtype=torch.float64))
-    # the Krylov basis, filled block by block (no concatenation per step)
-    store = torch.empty(cols, max_dim + block, dtype=torch.float64)
-    store[:, : q.shape[1]] = q
+    # the Krylov basis as rows, filled block by block: every prefix is contiguous
+    store = torch.empty(max_dim + block, cols, dtype=torch.float64)
+    store[: q.shape[1]] = q.T
     dim = q.shape[1]
-    before = store[:, :0]  # the block before the last
+    before = store[:0]  # the block before the last, (b, L)
     diag: list[torch.Tensor] = []
     off: list[torch.Tensor] = []
-    previous = None
+    previous = current = None
+    wait = 0  # steps until the next convergence check
     while True:
-        last = store[:, dim - q.shape[1] : dim]
-        w = gram_times(last)
-        a_j = last.T @ w
+        last = store[dim - q.shape[1] : dim]  # (b, L)
+        w = gram_times(last.T)  # (L, b)
+        a_j = last @ w
         diag.append(0.5 * (a_j + a_j.T))
         # the block three-term recurrence, then one pass against the whole basis
-        w = w - last @ diag[-1]
+        w = w - last.T @ diag[-1]
         if off:
-            w = w - before @ off[-1].T
-        full = store[:, :dim]
-        w = w - full @ (full.T @ w)
+            w = w - before.T @ off[-1].T
+        full = store[:dim]
+        w = w - full.T @ (full @ w)
+        current = None
         if dim >= top + block:
-            current = _ritz(diag, off, top)
-            if previous is not None:
-                change = ((current - previous).abs() / current.abs().clamp(min=1e-300)).max()
-                if float(change) < tol:
-                    break
-            previous = current
+            wait -= 1
+            if wait <= 0 or dim + block > max_dim:
+                current = _ritz(diag, off, top)
+                if previous is not None:
+                    change = float(
+                        ((current - previous).abs() / current.abs().clamp(min=1e-300)).max()
+                    )
+                    if change < tol:
+                        break
+                    wait = max(1, int(math.log10(change / tol)) - 1)
+                previous = current
         if dim + block > max_dim:
             break
         q, b_j = torch.linalg.qr(w)
         off.append(b_j)
         before = last
-        store[:, dim : dim + q.shape[1]] = q
+        store[dim : dim + q.shape[1]] = q.T
         dim += q.shape[1]
+    if not vectors:
+        if current is None:
+            current = _ritz(diag, off, top)
+        return current.clamp(min=0).sqrt(), None
     evals, evecs = _banded_eigh(diag, off[: len(diag) - 1], top, vectors=True)
-    right = store[:, :dim] @ evecs
+    right = store[:dim].T @ evecs
     return evals.clamp(min=0).sqrt(), _fix_signs(right)
 
 

@@ -120,15 +120,23 @@ class VGrooveOperator:
     matrix of ones (a cumulative sum) and ``E_i`` a ``P x L`` matrix with at most
     one nonzero per column (``sqrt(w_l)`` in row ``first[i, l]``). A product
     costs one sparse product with ``N * L`` nonzeros and a cumulative sum, not
-    ``N * P * L`` multiply-adds. Products take and return float32, as
-    :class:`~btfcompress.spectrum.DenseOperator` (the operator protocol of
-    :func:`~btfcompress.spectrum.block_lanczos`).
+    ``N * P * L`` multiply-adds. Products take float32 (or float64) and return the
+    same dtype, as :class:`~btfcompress.spectrum.DenseOperator` (the operator
+    protocol of :func:`~btfcompress.spectrum.block_lanczos`), plus :meth:`gram`
+    (``A^T A x`` in one pass).
+
+    The grooves are split into ``threads`` contiguous parts (default
+    :func:`~btfcompress.threads.get_threads`), one sparse matrix each; a product
+    runs the parts on that many threads (SciPy's sparse products release the
+    GIL) and adds their results in a fixed order, so a given ``threads`` gives
+    the same bits every run.
 
     Attributes
     ----------
     shape : (N * P, L)
     first : (N, L) torch.Tensor of int64
         The first point of each groove that sees each light (``P``: none does).
+    threads : int
 
     >>> from btfcompress.directions import fibonacci_hemisphere
     >>> o, t = groove_parameters(3, seed=1)
@@ -147,9 +155,15 @@ class VGrooveOperator:
         points: int = 40,
         weights: torch.Tensor | None = None,
         chunk: int = 64,
+        threads: int | None = None,
     ):
+        from ..threads import get_threads
+
         if points < 1:
             raise BtfError(f"points: expected at least 1, got {points}")
+        threads = get_threads() if threads is None else threads
+        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+            raise BtfError(f"threads: expected an integer >= 1, got {threads!r}")
         n, num_lights = orientation.shape[0], torch.as_tensor(dirs).shape[0]
         scale = torch.ones(num_lights) if weights is None else torch.as_tensor(weights)
         if scale.shape != (num_lights,):
@@ -162,30 +176,110 @@ class VGrooveOperator:
             first[start : start + w.shape[0]] = torch.where(own, j0, points)
         self.first, self.points, self.scale = first, points, scale
         self.shape = (n * points, num_lights)
-        self._e = _nested_csr(first.numpy(), points, scale.numpy())
+        self.threads = threads
+        cuts = np.linspace(0, n, min(threads, n) + 1).round().astype(int)
+        f, sc = first.numpy(), scale.numpy()
+        spans = list(zip(cuts, cuts[1:]))
+        mats = _pool(len(spans)).map(lambda s: _nested_csr(f[s[0] : s[1]], points, sc), spans)
+        # (first groove, end groove, E of the part) per part
+        self._parts = [(a, b, e) for (a, b), e in zip(spans, mats)]
+        self._parts64 = None
 
     @property
     def nnz(self) -> int:
         """Stored nonzeros of ``E`` (at most ``N * L``)."""
-        return int(self._e.nnz)
+        return int(sum(e.nnz for _, _, e in self._parts))
+
+    def _run(self, fn, x: torch.Tensor) -> list:
+        """``fn(start, end, E_part, x)`` on every part (threads), in part order."""
+        if x.dtype == torch.float64:
+            if self._parts64 is None:
+                self._parts64 = [(a, b, e.astype(np.float64)) for a, b, e in self._parts]
+            parts, dtype = self._parts64, np.float64
+        else:
+            parts, dtype = self._parts, np.float32
+        xs = np.ascontiguousarray(x.detach().to(torch.float32 if dtype == np.float32 else x.dtype))
+        if len(parts) == 1:
+            return [fn(*parts[0], xs)]
+        return list(_pool(len(parts)).map(lambda part: fn(*part, xs), parts))
 
     def mm(self, x: torch.Tensor) -> torch.Tensor:
-        """``A @ x``, ``x`` ``(L, b)`` float32 -> ``(N * P, b)``."""
-        n, p = self.shape[0] // self.points, self.points
-        bins = torch.from_numpy(self._e @ np.ascontiguousarray(x.to(torch.float32).numpy()))
-        return torch.cumsum(bins.view(n, p, -1), dim=1).view(n * p, -1)
+        """``A @ x``, ``x`` ``(L, b)`` float32 (or float64) -> ``(N * P, b)``, same dtype."""
+        p = self.points
+        out = torch.empty(self.shape[0], x.shape[1], dtype=_dtype_of(x))
+        arr = out.numpy()
+
+        def part(a, b, e, xs):
+            bins = e @ xs
+            _cumsum_points(bins.reshape(b - a, p, -1))
+            arr[a * p : b * p] = bins
+
+        self._run(part, x)
+        return out
 
     def tmm(self, y: torch.Tensor) -> torch.Tensor:
-        """``A^T @ y``, ``y`` ``(N * P, b)`` float32 -> ``(L, b)``."""
-        n, p = self.shape[0] // self.points, self.points
-        tail = y.to(torch.float32).reshape(n, p, -1).flip(1).cumsum(1).flip(1)  # j' >= j
-        return torch.from_numpy(self._e.T @ tail.reshape(n * p, -1).numpy())
+        """``A^T @ y``, ``y`` ``(N * P, b)`` float32 (or float64) -> ``(L, b)``, same dtype."""
+        p = self.points
+
+        def part(a, b, e, ys):
+            tail = ys[a * p : b * p].copy()
+            _cumsum_points(tail.reshape(b - a, p, -1), reverse=True)  # j' >= j
+            return e.T @ tail
+
+        return torch.from_numpy(_add_all(self._run(part, y)))
+
+    def gram(self, x: torch.Tensor) -> torch.Tensor:
+        """``A^T A x``, ``x`` ``(L, b)`` float32 (or float64) -> ``(L, b)``: each part's
+        sparse product, both cumulative sums and the transposed product in one pass."""
+        p = self.points
+
+        def part(a, b, e, xs):
+            bins = e @ xs
+            view = bins.reshape(b - a, p, -1)
+            _cumsum_points(view)
+            _cumsum_points(view, reverse=True)
+            return e.T @ bins
+
+        return torch.from_numpy(_add_all(self._run(part, x)))
 
     def dense(self) -> torch.Tensor:
         """The matrix itself, float32 (for checks; ``N * P * L`` floats)."""
         j = torch.arange(self.points)
         vis = j[None, :, None] >= self.first[:, None, :]  # (N, P, L)
         return (vis.to(torch.float32) * self.scale).reshape(self.shape)
+
+
+def _dtype_of(x: torch.Tensor) -> torch.dtype:
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
+
+
+def _cumsum_points(view: np.ndarray, *, reverse: bool = False) -> None:
+    """In place along axis 1 of ``(n, P, b)``: running sums over the points (from the
+    rim down with ``reverse``), one vectorised add per point."""
+    p = view.shape[1]
+    steps = range(p - 2, -1, -1) if reverse else range(1, p)
+    for j in steps:
+        np.add(view[:, j], view[:, j + 1 if reverse else j - 1], out=view[:, j])
+
+
+def _add_all(parts: list) -> np.ndarray:
+    """The parts' results added in order (the same bits for the same parts)."""
+    total = parts[0]
+    for other in parts[1:]:
+        total += other
+    return total
+
+
+_POOLS: dict = {}
+
+
+def _pool(threads: int):
+    """A process-wide thread pool of ``threads`` workers (made once per size)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="vgroove")
+    return _POOLS[threads]
 
 
 def vgroove_btf(dirs: torch.Tensor, *, grooves: int = 1000, points: int = 40, seed: int = 0) -> BTF:
@@ -227,7 +321,10 @@ def _nested_csr(first: np.ndarray, points: int, scale: np.ndarray):
     cols = order[keep].astype(np.int32)
     key = (np.arange(n, dtype=np.int64)[:, None] * (points + 1) + first).ravel()
     counts = np.bincount(key, minlength=n * (points + 1)).reshape(n, points + 1)[:, :points]
-    indptr = np.zeros(n * points + 1, dtype=np.int64)
+    index = np.int32 if n * num_lights < 2**31 else np.int64  # SciPy upcasts to the wider
+    indptr = np.zeros(n * points + 1, dtype=index)
     np.cumsum(counts.ravel(), out=indptr[1:])
     data = scale.astype(np.float32)[cols]
-    return sparse.csr_matrix((data, cols, indptr), shape=(n * points, num_lights))
+    return sparse.csr_matrix(
+        (data, cols.astype(index, copy=False), indptr), shape=(n * points, num_lights)
+    )
