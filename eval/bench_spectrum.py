@@ -11,7 +11,10 @@ sparse matrix with at most ``grooves x lights`` nonzeros) and
 :func:`~btfcompress.spectrum.block_lanczos` on it. ``speedup_dense`` is the
 same Lanczos on the dense float32 matrix (the general path of
 ``btfcompress spectrum``; the dense matrix given, not timed). Each is the best
-of ``--repeats``; the two alternate.
+of ``--repeats``; the two alternate. Like the baseline (``compute_uv=False``),
+both compute the values only (``vectors=False``). The operator's products run
+on :func:`~btfcompress.threads.get_threads` threads (here torch's thread
+count, ``OMP_NUM_THREADS``; ``ours_threads`` in the output).
 
 Run: ``python -m eval.bench spectrum --json`` (slow by design: the full numpy
 SVD takes minutes); ``--grooves 100`` for a quick run, ``--no-dense`` to skip
@@ -41,6 +44,7 @@ def run(args) -> dict:
     from btfcompress.simulate import groove_parameters, vgroove_visibility
     from btfcompress.simulate.ensemble import VGrooveOperator
     from btfcompress.spectrum import block_lanczos
+    from btfcompress.threads import get_threads
 
     orientation, tilt = groove_parameters(args.grooves, seed=args.seed)
     dirs, weights = paper_grid(), paper_grid_weights()
@@ -50,7 +54,7 @@ def run(args) -> dict:
 
     def structured():
         op = VGrooveOperator(orientation, tilt, dirs, points=args.points, weights=weights)
-        return block_lanczos(op, args.top)[0]
+        return block_lanczos(op, args.top, vectors=False)[0]
 
     ours_times, dense_times = [], []
     sigma = sigma_dense = None
@@ -60,7 +64,7 @@ def run(args) -> dict:
         ours_times.append(time.perf_counter() - t0)
         if not args.no_dense:
             t0 = time.perf_counter()
-            sigma_dense, _ = block_lanczos(matrix, args.top)
+            sigma_dense, _ = block_lanczos(matrix, args.top, vectors=False)
             dense_times.append(time.perf_counter() - t0)
     ours = float(min(ours_times))
 
@@ -76,7 +80,9 @@ def run(args) -> dict:
         "max_rel_err": float(rel.max()),
         "ours_seconds": ours,
         "ours_seconds_all": ours_times,
-        "ours": "VGrooveOperator (built from the groove parameters, timed) + block_lanczos",
+        "ours": "VGrooveOperator (built from the groove parameters, timed) + block_lanczos "
+        "(values only)",
+        "ours_threads": get_threads(),
         "numpy_seconds": numpy_time,
         "numpy_call": "numpy.linalg.svd(A, full_matrices=False, compute_uv=False), float64",
         "shape": list(dense.shape),

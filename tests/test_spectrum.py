@@ -183,3 +183,95 @@ def test_cli_simulate_spectrum_round_trip(tmp_path, capsys):
     assert res["energy_first"] >= 0.999
     assert len(res["singular_values"]) == 40
     assert math.isfinite(res["slope"])
+
+
+@pytest.mark.parametrize(
+    ("grooves", "points", "lights", "threads"),
+    [(1, 1, 1, 1), (1, 5, 37, 2), (6, 1, 50, 2), (13, 7, 101, 3), (3, 4, 64, 8), (20, 9, 200, 2)],
+)
+def test_operator_products_equal_the_dense_products(grooves, points, lights, threads):
+    # float64 in -> float64 out, equal to the dense float64 products to 1e-12 (only the
+    # order of the sums differs); float32 in -> float32 out; any thread count
+    from btfcompress.directions import fibonacci_hemisphere
+
+    o, t = groove_parameters(grooves, seed=grooves)
+    d = fibonacci_hemisphere(lights)
+    w = torch.rand(lights, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    op = VGrooveOperator(o, t, d, points=points, weights=w + 0.1, threads=threads)
+    assert op.threads == threads and op.shape == (grooves * points, lights)
+    dense = op.dense().double()
+    assert torch.equal(op.dense(), vgroove_visibility(o, t, d, points=points) * op.scale)
+    gen = torch.Generator().manual_seed(4)
+    for cols in (1, 3, 32):
+        x = torch.randn(lights, cols, generator=gen, dtype=torch.float64)
+        y = torch.randn(grooves * points, cols, generator=gen, dtype=torch.float64)
+        for got, ref in (
+            (op.mm(x), dense @ x),
+            (op.tmm(y), dense.T @ y),
+            (op.gram(x), dense.T @ (dense @ x)),
+        ):
+            assert got.dtype == torch.float64 and got.shape == ref.shape
+            scale = float(ref.abs().max()) or 1.0
+            np.testing.assert_allclose(got.numpy(), ref.numpy(), rtol=1e-12, atol=1e-12 * scale)
+        got32 = op.gram(x.float())
+        assert got32.dtype == torch.float32
+        ref = dense.T @ (dense @ x)
+        np.testing.assert_allclose(
+            got32.double().numpy(), ref.numpy(), rtol=1e-4, atol=1e-5 * float(ref.abs().max())
+        )
+        # one thread count gives the same bits every call; other counts agree to rounding
+        assert torch.equal(op.gram(x.float()), got32)
+        one = VGrooveOperator(o, t, d, points=points, weights=w + 0.1, threads=1)
+        np.testing.assert_allclose(
+            one.gram(x).numpy(), op.gram(x).numpy(), rtol=1e-12, atol=1e-12 * scale
+        )
+
+
+def test_operator_threads_setting(monkeypatch):
+    import btfcompress.simulate.ensemble as ens
+    import btfcompress.threads as thr
+    from btfcompress.errors import BtfError
+
+    o, t = groove_parameters(10, seed=0)
+    d = paper_grid()[_IDX]
+    sizes = []
+    real = ens._pool
+    monkeypatch.setattr(ens, "_pool", lambda n: sizes.append(n) or real(n))
+    x = torch.randn(d.shape[0], 4)
+    op = VGrooveOperator(o, t, d, points=3, threads=3)
+    sizes.clear()
+    op.gram(x), op.mm(x), op.tmm(torch.randn(30, 2))
+    assert sizes == [3, 3, 3]
+    op1 = VGrooveOperator(o, t, d, points=3, threads=1)
+    sizes.clear()
+    op1.gram(x)
+    assert sizes == []  # one part: on the calling thread
+    assert (
+        VGrooveOperator(o, t, d, points=3, threads=50).threads == 50
+    )  # at most one part per groove
+    monkeypatch.setattr(thr, "_threads", 2)  # what --threads 2 sets
+    assert VGrooveOperator(o, t, d, points=3).threads == 2
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(BtfError, match="threads"):
+            VGrooveOperator(o, t, d, points=3, threads=bad)
+
+
+@pytest.mark.parametrize(("block", "threads"), [(7, 2), (16, 1), (12, 3)])
+def test_block_lanczos_values_only_match_numpy(block, threads):
+    # block sizes not dividing the light count (855) or the rank; values without vectors
+    idx = torch.arange(6840).reshape(38, 180)[::2, ::4].reshape(-1)  # 19 x 45 lights
+    dirs, w = paper_grid()[idx], paper_grid_weights()[idx] * 8
+    o, t = groove_parameters(50, seed=7)
+    op = VGrooveOperator(o, t, dirs, points=6, weights=w, threads=threads)
+    ref = np.linalg.svd(op.dense().double().numpy(), compute_uv=False)[:40]
+    s, none = block_lanczos(op, 40, block=block, vectors=False)
+    assert none is None and s.shape == (40,)
+    np.testing.assert_allclose(s.numpy(), ref, rtol=1e-4)
+    s_vec, right = block_lanczos(op, 40, block=block)
+    assert right.shape == (dirs.shape[0], 40)
+    np.testing.assert_allclose(s_vec.numpy(), s.numpy(), rtol=1e-10)
+    # one groove and one point: rank at most one light set, a 1 x L matrix
+    one = VGrooveOperator(o[:1], t[:1], dirs, points=1, weights=w, threads=threads)
+    ref1 = np.linalg.svd(one.dense().double().numpy(), compute_uv=False)
+    s1, _ = block_lanczos(one, 1, block=block, vectors=False, max_dim=dirs.shape[0])
+    np.testing.assert_allclose(s1.numpy(), ref1[:1], rtol=1e-6)
