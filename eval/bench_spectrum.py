@@ -34,6 +34,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--top", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=3, help="repeats of the fast paths (best)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--tol", type=float, default=5e-5, help="block_lanczos's stopping tolerance (its default)"
+    )
     parser.add_argument("--no-dense", action="store_true", help="skip the dense-matrix Lanczos")
 
 
@@ -54,7 +57,7 @@ def run(args) -> dict:
 
     def structured():
         op = VGrooveOperator(orientation, tilt, dirs, points=args.points, weights=weights)
-        return block_lanczos(op, args.top, vectors=False)[0]
+        return block_lanczos(op, args.top, tol=args.tol, vectors=False)[0]
 
     ours_times, dense_times = [], []
     sigma = sigma_dense = None
@@ -64,7 +67,7 @@ def run(args) -> dict:
         ours_times.append(time.perf_counter() - t0)
         if not args.no_dense:
             t0 = time.perf_counter()
-            sigma_dense, _ = block_lanczos(matrix, args.top, vectors=False)
+            sigma_dense, _ = block_lanczos(matrix, args.top, tol=args.tol, vectors=False)
             dense_times.append(time.perf_counter() - t0)
     ours = float(min(ours_times))
 
@@ -87,6 +90,7 @@ def run(args) -> dict:
         "numpy_call": "numpy.linalg.svd(A, full_matrices=False, compute_uv=False), float64",
         "shape": list(dense.shape),
         "top": args.top,
+        "tol": args.tol,
         "grooves": args.grooves,
         "points": args.points,
     }
