@@ -274,12 +274,15 @@ _POOLS: dict = {}
 
 
 def _pool(threads: int):
-    """A process-wide thread pool of ``threads`` workers (made once per size)."""
+    """A thread pool of ``threads`` workers, made once per size and process (a forked
+    child makes its own: the parent's workers do not exist there)."""
+    import os
     from concurrent.futures import ThreadPoolExecutor
 
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="vgroove")
-    return _POOLS[threads]
+    key = (os.getpid(), threads)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(threads, thread_name_prefix="vgroove")
+    return _POOLS[key]
 
 
 def vgroove_btf(dirs: torch.Tensor, *, grooves: int = 1000, points: int = 40, seed: int = 0) -> BTF:
