@@ -177,7 +177,7 @@ class VGrooveOperator:
         self.first, self.points, self.scale = first, points, scale
         self.shape = (n * points, num_lights)
         self.threads = threads
-        cuts = np.linspace(0, n, min(threads, n) + 1).round().astype(int)
+        cuts = np.linspace(0, n, max(1, min(threads, n)) + 1).round().astype(int)
         f, sc = first.numpy(), scale.numpy()
         spans = list(zip(cuts, cuts[1:]))
         mats = _pool(len(spans)).map(lambda s: _nested_csr(f[s[0] : s[1]], points, sc), spans)
@@ -211,7 +211,7 @@ class VGrooveOperator:
 
         def part(a, b, e, xs):
             bins = e @ xs
-            _cumsum_points(bins.reshape(b - a, p, -1))
+            _cumsum_points(bins.reshape(b - a, p, xs.shape[1]))
             arr[a * p : b * p] = bins
 
         self._run(part, x)
@@ -223,7 +223,7 @@ class VGrooveOperator:
 
         def part(a, b, e, ys):
             tail = ys[a * p : b * p].copy()
-            _cumsum_points(tail.reshape(b - a, p, -1), reverse=True)  # j' >= j
+            _cumsum_points(tail.reshape(b - a, p, ys.shape[1]), reverse=True)  # j' >= j
             return e.T @ tail
 
         return torch.from_numpy(_add_all(self._run(part, y)))
@@ -235,7 +235,7 @@ class VGrooveOperator:
 
         def part(a, b, e, xs):
             bins = e @ xs
-            view = bins.reshape(b - a, p, -1)
+            view = bins.reshape(b - a, p, xs.shape[1])
             _cumsum_points(view)
             _cumsum_points(view, reverse=True)
             return e.T @ bins
