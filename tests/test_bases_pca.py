@@ -85,6 +85,35 @@ def test_pca_float32_input_gives_float64_accurate_components():
     torch.testing.assert_close(mean32, mean64, rtol=0, atol=1e-13)
 
 
+@pytest.mark.parametrize("blocks", [1, 2, 3, 5])
+def test_shifted_gram_upper_triangle_is_the_float64_gram(monkeypatch, blocks):
+    """The blocked upper-triangle product, mirrored, over several row chunks: the float64
+    Gram of numpy to rounding, exactly symmetric, on data with a large mean."""
+    from btfcompress.models import pca as pca_module
+
+    monkeypatch.setattr(pca_module, "CHUNK_ROWS", 700)  # 3 chunks, the last one short
+    monkeypatch.setattr(pca_module, "GRAM_BLOCKS", blocks)
+    gen = torch.Generator().manual_seed(3)
+    x32 = (1000.0 + torch.randn(1900, 160, generator=gen)).float()  # mean 1000, std 1
+    shift = x32[:1024].double().mean(dim=0)
+    gram, sums = pca_module._shifted_gram(x32, shift)
+    c = x32.double().numpy() - shift.numpy()
+    ref = c.T @ c
+    assert torch.equal(gram, gram.T)
+    np.testing.assert_allclose(gram.numpy(), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(sums.numpy(), c.sum(0), rtol=0, atol=1e-9)
+    # the centred PCA against float64 numpy: the mean of 1000 cancels without loss
+    mean, comps, var, total = pca_fit(x32, 5, method="gram")
+    xd = x32.double().numpy()
+    cov = np.cov(xd, rowvar=False)
+    w, vec = np.linalg.eigh(cov)
+    np.testing.assert_allclose(mean.numpy(), xd.mean(0), rtol=1e-15, atol=0)
+    np.testing.assert_allclose(var.numpy(), w[::-1][:5], rtol=1e-11)
+    np.testing.assert_allclose(float(total), np.trace(cov), rtol=1e-12)
+    dots = np.abs(np.sum(comps.numpy() * vec[:, ::-1][:, :5].T, axis=1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-9)
+
+
 def test_pca_gram32_is_float32_accurate_with_the_same_error():
     _, v = low_rank_values(texels=3000)
     x32 = (v.reshape(v.shape[0], -1) + 0.4).float()  # an offset: the centring matters

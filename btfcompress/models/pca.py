@@ -69,6 +69,9 @@ __all__ = ["PCAModel", "kmeans", "pca_fit"]
 #: Rows per float64 chunk of the Gram accumulation (16384 x 216 doubles: 28 MB).
 CHUNK_ROWS = 16384
 
+#: Column blocks of the upper-triangle Gram product (:func:`_shifted_gram`).
+GRAM_BLOCKS = 3
+
 #: The ``method`` values of :func:`pca_fit` and :class:`PCAModel`.
 METHODS = ("auto", "gram", "gram32", "svd")
 
@@ -137,8 +140,7 @@ def pca_fit(
         gram, total_sum = _shifted_gram(x.detach(), shift, dtype)
         offset = total_sum / t
         mean = shift + offset
-        gram -= t * torch.outer(offset, offset)
-        gram = 0.5 * (gram + gram.T)
+        gram -= t * torch.outer(offset, offset)  # symmetric: exactly so stays
         eig, vec = torch.linalg.eigh(gram)  # ascending
         eig, vec = eig.flip(0).clamp(min=0.0), vec.flip(1)
         vecs = vec[:, :num_coeffs].T
@@ -153,26 +155,40 @@ def _shifted_gram(
     """``(x - shift)^T (x - shift)`` and the column sums of ``x - shift``, float64 results.
 
     Row chunks are shifted into one reused buffer of ``dtype`` (no temporaries, no
-    fresh pages per chunk) and multiplied into the float64 Gram matrix. With float64
-    each chunk is float64 arithmetic on the input values, as before. (numpy's
-    ``b.T @ b`` would take half the multiply-adds as ``syrk``, but its BLAS threads
-    beside torch's stalled it 5-10x on a loaded 2-core machine.)
+    fresh pages per chunk): a plain copy (the exact conversion to ``dtype``) and
+    an in-place subtraction in ``dtype``, which rounds like ``torch.sub`` of the
+    mixed dtypes but runs several times faster. The product is symmetric, so only
+    its upper triangle is multiplied, as :data:`GRAM_BLOCKS` column blocks
+    (``G[a:b, a:] += B[:, a:b]^T B[:, a:]``: two thirds of the multiply-adds
+    for 3 blocks; a ``syrk`` in torch's own BLAS, on torch's threads), and then
+    mirrored: the result is exactly symmetric. With float64 each chunk is float64
+    arithmetic on the input values, as before. (numpy's ``b.T @ b`` would be a
+    ``syrk``, but its BLAS threads beside torch's stalled it 5-10x on a loaded
+    2-core machine.)
     """
     t, d = x.shape
     gram = torch.zeros(d, d, dtype=torch.float64)
     total = torch.zeros(d, dtype=torch.float64)
     buf = torch.empty(min(t, CHUNK_ROWS), d, dtype=dtype)
     s = shift.to(dtype)
+    blocks = max(1, min(GRAM_BLOCKS, d // 32))  # narrow blocks lose BLAS efficiency
+    edges = [round(i * d / blocks) for i in range(blocks + 1)]
     for start in range(0, t, CHUNK_ROWS):
         chunk = x[start : start + CHUNK_ROWS]
         b = buf[: chunk.shape[0]]
-        torch.sub(chunk, s, out=b)  # promoted, rounded into b
-        if dtype == torch.float64:
-            gram.addmm_(b.T, b)
+        if chunk.dtype.itemsize > b.dtype.itemsize:  # float64 into gram32: one rounding
+            torch.sub(chunk, s, out=b)
         else:
-            gram += (b.T @ b).to(torch.float64)
+            b.copy_(chunk)  # exact
+            b.sub_(s)
+        for a0, a1 in zip(edges[:-1], edges[1:]):
+            if dtype == torch.float64:
+                gram[a0:a1, a0:].addmm_(b[:, a0:a1].T, b[:, a0:])
+            else:
+                gram[a0:a1, a0:] += (b[:, a0:a1].T @ b[:, a0:]).to(torch.float64)
         total += b.sum(dim=0, dtype=torch.float64)
-    return gram, total
+    upper = torch.triu(gram)
+    return upper + torch.triu(gram, diagonal=1).T, total
 
 
 def kmeans(
