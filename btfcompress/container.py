@@ -61,6 +61,19 @@ FORMAT = "btfc"
 ZSTD_LEVEL = 9
 
 
+def zstd_compressor(level: int = ZSTD_LEVEL) -> zstandard.ZstdCompressor:
+    """A compressor on the process's thread budget (:func:`btfcompress.threads.get_threads`).
+
+    Always zstd's multi-threaded mode (``threads >= 1``), whose output does not
+    depend on the thread count, so files are byte-identical for every
+    ``--threads``; for a tensor of at most one zstd job (several MB at level 9,
+    every codec tile) it is also the single-threaded output.
+    """
+    from .threads import get_threads
+
+    return zstandard.ZstdCompressor(level=level, threads=get_threads())
+
+
 def _digest(data: bytes) -> str:
     return hashlib.blake2b(data, digest_size=16).hexdigest()
 
@@ -72,7 +85,7 @@ def encoded_tensor(
     array = np.ascontiguousarray(array)
     if data is None:
         raw = array.tobytes()
-        data = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(raw) if compress else raw
+        data = zstd_compressor(ZSTD_LEVEL).compress(raw) if compress else raw
     return array.dtype.str, list(array.shape), "zstd" if compress else "raw", data
 
 
@@ -96,7 +109,7 @@ class ContainerWriter:
         self.path = Path(path)
         self.meta: dict[str, Any] = {}
         self.tensors: dict[str, dict[str, Any]] = {}
-        self._compressor = zstandard.ZstdCompressor(level=level)
+        self._compressor = zstd_compressor(level)
         self._atomic = None
         self._file = None
 

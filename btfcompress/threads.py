@@ -1,10 +1,13 @@
-"""The thread budget of the process: torch's intra-op threads and the image-decoding pool.
+"""The thread budget of the process: torch's intra-op threads, the pools and zstd.
 
 One number, ``N`` (``--threads N`` on every command): torch runs its kernels on
-``N`` threads, and :mod:`btfcompress.io` decodes images on a pool of ``N``
-threads. The two never run at the same time (a read finishes before the
-projection that uses it starts), so the process keeps at most ``N`` busy
-threads. zstd codes each tile on the calling thread. By default ``N`` is
+``N`` threads, :mod:`btfcompress.io` decodes images on a pool of ``N``
+threads, :mod:`btfcompress.planecoding` codes planes on ``min(N, 8)``, and
+the container's zstd compresses on ``N`` (:func:`btfcompress.container.zstd_compressor`).
+None of them runs at the same time as another (a read finishes before the
+projection that uses it starts), and no pool worker runs a torch kernel that
+would start torch's own ``N`` threads (tests/test_threads.py checks it), so the
+process keeps at most ``N`` busy threads. By default ``N`` is
 torch's own default (the cores it may use, or ``OMP_NUM_THREADS``). torch is
 imported only when torch is in use already, so header-only commands stay quick.
 

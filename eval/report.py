@@ -635,6 +635,13 @@ def _parse(argv):
         help="skip the 'what auto chose' section (eval.auto_check: minutes per dataset)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="threads for torch, image decoding and zstd, as on every btfcompress command "
+        "(default: torch's, the usable cores)",
+    )
     remote = p.add_mutually_exclusive_group()
     remote.add_argument(
         "--dask",
@@ -708,6 +715,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     torch.manual_seed(0)
     try:
+        if args.threads is not None:
+            from btfcompress.threads import set_threads
+
+            set_threads(args.threads)
         spec = build_spec(args)
         out_dir = check_dir(Path(args.output), command="report")  # before minutes of work
         with tempfile.TemporaryDirectory(prefix="btfc-report-") as work:

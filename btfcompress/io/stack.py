@@ -137,10 +137,13 @@ class ImageStackSource(StackSource):
         out: np.ndarray,
         *,
         keep_srgb: bool = False,
-    ) -> None:
+    ) -> bool:
         """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``.
 
         ``keep_srgb``: integer samples scaled to [0, 1] without sRGB decoding.
+        Returns False when ``out`` still needs the sRGB decoding of float samples and
+        then the divisors (a torch kernel, which a pool thread must not start, since
+        torch would start its own threads beside the pool's).
         """
         rows = stored[y0:y1]
         srgb = self.color_space == "srgb" and not keep_srgb
@@ -154,14 +157,11 @@ class ImageStackSource(StackSource):
                 np.multiply(rows, np.float32(1.0 / 65535.0), out=out)
         else:
             out[...] = rows
-            if srgb:
-                import torch
-
-                from ..color import srgb_to_linear
-
-                out[...] = srgb_to_linear(torch.from_numpy(out)).numpy()
+            if srgb:  # a torch kernel: run on the calling thread by _read, not in the pool
+                return False
         if self.divisors is not None:
             out /= self.divisors[index]
+        return True
 
     def _decode_checked(self, index: int, out: np.ndarray | None = None) -> np.ndarray:
         ref = self.images[index]
@@ -206,14 +206,25 @@ class ImageStackSource(StackSource):
             _ = self._table  # build once, before the threads start
         cache = self._cache()
 
+        pending: set[int] = set()  # images whose sRGB decoding needs torch
+
         def work(i: int) -> None:
             image = self._stored_image(i, cache)
-            self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb)
+            if not self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb):
+                pending.add(i)
 
         self._run(work, desc="decoding images")
         import torch
 
-        return torch.from_numpy(out)
+        values = torch.from_numpy(out)
+        if pending:  # float samples stored sRGB-encoded: decoded here, on torch's threads
+            from ..color import srgb_to_linear
+
+            for i in sorted(pending):
+                values[i] = srgb_to_linear(values[i])
+                if self.divisors is not None:
+                    out[i] /= self.divisors[i]
+        return values
 
     def _run(self, work, *, desc: str) -> None:
         indices = range(self.num_lights)
