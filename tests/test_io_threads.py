@@ -124,3 +124,90 @@ def test_threads_option(tmp_path):
             threads.set_threads(0)
     finally:
         threads.set_threads(before)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_whole_read_skips_the_cache_with_the_same_values(shared_data, workers):
+    """``read()`` decodes into per-thread buffers without filling the cache: equal to the
+    cached row reads, bit for bit (RGB JPEGs, the decoder's in-place path)."""
+    folder = shared_data / "realrti" / "item1"
+    if not folder.is_dir():
+        pytest.skip("no realrti/item1")
+    one_shot = open_stack(folder)
+    one_shot.workers = workers
+    whole = one_shot.read().values
+    assert not hasattr(one_shot, "_stored")  # no cache made
+    cached = open_stack(folder)
+    cached.workers = workers
+    top = cached.read_rows(0, 100)  # fills the cache
+    assert cached._decoded.all()
+    torch.testing.assert_close(top, whole[:, :100], rtol=0, atol=0)
+    torch.testing.assert_close(cached.read().values, whole, rtol=0, atol=0)  # from the cache
+
+
+def _pillow_probe(ref, monkeypatch):
+    with monkeypatch.context() as m:
+        m.setattr(images_mod, "_probe_jpeg", lambda head: None)
+        return images_mod.probe(ref)
+
+
+def _exif(orientation: int, order: str) -> bytes:
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    exif[0x010F] = "camera"
+    return exif.tobytes() if order == "<" else _big_endian(exif)
+
+
+def _big_endian(exif) -> bytes:
+    """A one-IFD EXIF block in Motorola byte order (Pillow writes Intel order)."""
+    import struct as st
+
+    entries = [(0x010F, 2, 7, b"camera\x00"), (0x0112, 3, 1, None)]
+    out = b"Exif\x00\x00MM\x00\x2a" + st.pack(">I", 8) + st.pack(">H", len(entries))
+    tail_at = 8 + 2 + 12 * len(entries) + 4
+    tail = b""
+    for tag, typ, count, data in entries:
+        if data is None:
+            out += st.pack(">HHIHH", tag, typ, count, exif[0x0112], 0)
+        else:
+            out += st.pack(">HHII", tag, typ, count, tail_at + len(tail))
+            tail += data
+    return out + b"\x00\x00\x00\x00" + tail
+
+
+def test_jpeg_header_probe_equals_pillow(tmp_path, shared_data, monkeypatch):
+    """The segment walk reports what Pillow reports (size, channels, depth, orientation),
+    on shared JPEGs and on grey, CMYK, progressive and EXIF-rotated files in both byte
+    orders; files it does not handle (XMP, 12 components...) fall back to Pillow."""
+    rng = np.random.default_rng(5)
+    made = []
+    for name, mode, kw in [
+        ("rgb.jpg", "RGB", {}),
+        ("grey.jpg", "L", {}),
+        ("cmyk.jpg", "CMYK", {}),
+        ("prog.jpg", "RGB", {"progressive": True}),
+        ("rot6.jpg", "RGB", {"exif": _exif(6, "<")}),
+        ("rot8mm.jpg", "RGB", {"exif": _exif(8, ">")}),
+        ("rot3.jpg", "L", {"exif": _exif(3, "<")}),
+    ]:
+        bands = {"RGB": 3, "L": 1, "CMYK": 4}[mode]
+        arr = rng.integers(0, 256, (13, 17, bands), dtype=np.uint8)
+        Image.fromarray(arr[..., 0] if bands == 1 else arr, mode).save(tmp_path / name, **kw)
+        made.append(tmp_path / name)
+    shared = sorted((shared_data / "loewenkopf_rti" / "jpg").glob("*.jpg"))[:3]
+    shared += sorted((shared_data / "realrti" / "item1").glob("*.jpg"))[:3]
+    for path in made + shared:
+        head = path.read_bytes()[: images_mod._JPEG_HEAD]
+        fast = images_mod._probe_jpeg(head)
+        assert fast is not None, path
+        ref = _pillow_probe(ImageRef(path), monkeypatch)
+        assert (fast, fast.orientation, fast.alpha) == (ref, ref.orientation, ref.alpha), path
+    assert images_mod._probe_jpeg(made[4].read_bytes()[:40]) is None  # cut before the frame
+    rot = images_mod.probe(ImageRef(made[5]))
+    assert rot.orientation == 8 and (rot.width, rot.height, rot.channels) == (17, 13, 3)
+    with Image.open(made[0]) as im:
+        im.save(tmp_path / "xmp.jpg", xmp=b"<x:xmpmeta>tiff:Orientation>6<</x:xmpmeta>")
+    assert images_mod._probe_jpeg((tmp_path / "xmp.jpg").read_bytes()) is None
+    assert images_mod.probe(ImageRef(tmp_path / "xmp.jpg")) == _pillow_probe(
+        ImageRef(tmp_path / "xmp.jpg"), monkeypatch
+    )

@@ -164,6 +164,8 @@ def probe(ref: ImageRef, data: bytes | None = None) -> ImageInfo:
         if data is None and ref.member is None:
             with open(ref.path, "rb") as f:
                 head = f.read(64)
+                if head.startswith(b"\xff\xd8"):  # the frame header follows the APP segments
+                    head += f.read(_JPEG_HEAD - 64)
         else:
             data = ref.read_bytes() if data is None else data
             head = data[:64]
@@ -177,6 +179,10 @@ def probe(ref: ImageRef, data: bytes | None = None) -> ImageInfo:
         return ImageInfo(w, h, channels, 16 if depth == 16 else 8, alpha=alpha)
     if head[:4] in _TIFF_MAGIC:
         return _tiff(ref, data, header_only=True)
+    if head.startswith(b"\xff\xd8"):
+        info = _probe_jpeg(head if data is None else data[:_JPEG_HEAD])
+        if info is not None:
+            return info
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -197,6 +203,83 @@ def probe(ref: ImageRef, data: bytes | None = None) -> ImageInfo:
 
 
 _TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
+
+#: Bytes of a JPEG that :func:`_probe_jpeg` reads for the frame header (an EXIF block,
+#: thumbnail included, is at most 64 KB).
+_JPEG_HEAD = 131072
+
+#: Start-of-frame markers (baseline, extended, progressive, lossless; Huffman or arithmetic).
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def _probe_jpeg(head: bytes) -> ImageInfo | None:
+    """A JPEG's size, channels and EXIF orientation from its segments, as Pillow reports them.
+
+    Walks the marker segments up to the frame header (no Pillow import, no Python image
+    object: a tenth of Pillow's time, which a stack of hundreds of images pays once per
+    image). Anything unusual (no frame header in ``head``, not 8-bit, not 1, 3 or 4
+    components, two EXIF blocks, an EXIF block it cannot parse) returns None: Pillow
+    probes it then, with its own messages.
+    """
+    pos, exif, xmp = 2, None, False
+    n = len(head)
+    while pos + 4 <= n:
+        if head[pos] != 0xFF:
+            return None
+        marker = head[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # stand-alone markers
+            pos += 2
+            continue
+        length = int.from_bytes(head[pos + 2 : pos + 4], "big")
+        if length < 2 or pos + 2 + length > n:
+            return None
+        body = head[pos + 4 : pos + 2 + length]
+        if marker == 0xE1 and body.startswith(b"http://ns.adobe.com/xap/"):
+            xmp = True  # Pillow reads an orientation here when EXIF has none
+        elif marker == 0xE1 and body.startswith(b"Exif\x00\x00"):
+            if exif is not None:
+                return None
+            exif = body[6:]
+        elif marker in _SOF_MARKERS:
+            if len(body) < 6 or body[0] != 8 or body[5] not in (1, 3, 4):
+                return None
+            height = int.from_bytes(body[1:3], "big")
+            width = int.from_bytes(body[3:5], "big")
+            if width == 0 or height == 0:
+                return None
+            orientation = -1 if exif is None else _exif_orientation(exif)
+            if orientation is None or (orientation < 0 and xmp):
+                return None
+            channels = 1 if body[5] == 1 else 3
+            return ImageInfo(width, height, channels, 8, orientation=max(orientation, 0) or 1)
+        elif marker in (0xD9, 0xDA):  # end of image or scan before a frame header
+            return None
+        pos += 2 + length
+    return None
+
+
+def _exif_orientation(tiff: bytes) -> int | None:
+    """The orientation tag (0x0112) of an EXIF block's first IFD: -1 when absent, None when
+    the block cannot be read (Pillow decides then)."""
+    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
+        return None
+    order = "little" if tiff[:2] == b"II" else "big"
+    ifd = int.from_bytes(tiff[4:8], order)
+    if ifd + 2 > len(tiff):
+        return None
+    count = int.from_bytes(tiff[ifd : ifd + 2], order)
+    if ifd + 2 + 12 * count > len(tiff):
+        return None
+    for k in range(count):
+        entry = tiff[ifd + 2 + 12 * k : ifd + 14 + 12 * k]
+        if int.from_bytes(entry[:2], order) == 0x0112:
+            if int.from_bytes(entry[2:4], order) != 3 or int.from_bytes(entry[4:8], order) != 1:
+                return None  # not one SHORT
+            return int.from_bytes(entry[8:10], order)
+    return -1
 
 
 def _tiff(ref: ImageRef, data: bytes | None, *, header_only: bool):

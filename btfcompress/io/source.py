@@ -96,11 +96,15 @@ class StackSource:
             y1 = min(self.height, y0 + rows)
             yield y0, y1, read(y0, y1)
 
+    def read_whole(self) -> torch.Tensor:
+        """All rows, read once (a source may skip caching for later reads)."""
+        return self.read_rows(0, self.height)
+
     def read(self) -> BTF:
         """The whole stack as a :class:`~btfcompress.btf.BTF`."""
         from ..btf import BTF
 
-        values = self.read_rows(0, self.height)
+        values = self.read_whole()
         return BTF(
             values=values,
             light_dirs=self.light_dirs,

@@ -25,6 +25,7 @@ only the requested rows are kept. Images are decoded on a pool of
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -198,20 +199,36 @@ class ImageStackSource(StackSource):
             return super().read_stored_rows(y0, y1)
         return self._read(y0, y1, keep_srgb=True)
 
-    def _read(self, y0: int, y1: int, *, keep_srgb: bool) -> torch.Tensor:
+    def read_whole(self) -> torch.Tensor:
+        """The whole stack once (:meth:`StackSource.read`): the stored-sample cache is
+        not filled, since no later read will use it; each thread decodes into one reused
+        buffer instead, so a load touches no fresh memory beyond its float32 result."""
+        return self._read(0, self.height, keep_srgb=False, fill_cache=False)
+
+    def _read(self, y0: int, y1: int, *, keep_srgb: bool, fill_cache: bool = True) -> torch.Tensor:
         if not 0 <= y0 <= y1 <= self.height:
             raise BtfError(f"{self.path}: rows [{y0}, {y1}) outside [0, {self.height})")
         out = np.empty((self.num_lights, y1 - y0, self.width, self.channels), np.float32)
         if self.color_space == "srgb" and not keep_srgb:
             _ = self._table  # build once, before the threads start
-        cache = self._cache()
-
-        pending: set[int] = set()  # images whose sRGB decoding needs torch
+        cache = self._cache() if fill_cache or hasattr(self, "_stored") else None
+        if cache is not None and not fill_cache and not self._decoded.all():
+            cache = None  # partly filled: decode the rest without filling it
+        scratch = threading.local()  # per thread: one RGB buffer that JPEGs decode into
+        rgb8 = cache is None and self.channels == 3 and self.bit_depth == 8
 
         def work(i: int) -> None:
-            image = self._stored_image(i, cache)
+            if cache is None and rgb8:
+                buf = getattr(scratch, "buf", None)
+                if buf is None:
+                    buf = scratch.buf = np.empty((self.height, self.width, 3), np.uint8)
+                image = self._decode_checked(i, out=buf)
+            else:
+                image = self._stored_image(i, cache)
             if not self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb):
                 pending.add(i)
+
+        pending: set[int] = set()  # images whose sRGB decoding needs torch
 
         self._run(work, desc="decoding images")
         import torch
