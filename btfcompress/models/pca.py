@@ -157,7 +157,7 @@ def _shifted_gram(
     Row chunks are shifted into one reused buffer of ``dtype`` (no temporaries, no
     fresh pages per chunk): a plain copy (the exact conversion to ``dtype``) and
     an in-place subtraction in ``dtype``, which rounds like ``torch.sub`` of the
-    mixed dtypes but runs several times faster. The product is symmetric, so only
+    mixed dtypes (bit for bit) but about 1.2x faster. The product is symmetric, so only
     its upper triangle is multiplied, as :data:`GRAM_BLOCKS` column blocks
     (``G[a:b, a:] += B[:, a:b]^T B[:, a:]``: two thirds of the multiply-adds
     for 3 blocks; a ``syrk`` in torch's own BLAS, on torch's threads), and then
