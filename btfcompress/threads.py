@@ -1,15 +1,16 @@
-"""The thread budget of the process: torch's intra-op threads, the pools and zstd.
+"""The thread budget of the process: torch's intra-op threads, BLAS, the pools and zstd.
 
 One number, ``N`` (``--threads N`` on every command): torch runs its kernels on
-``N`` threads, :mod:`btfcompress.io` decodes images on a pool of ``N``
-threads, :mod:`btfcompress.planecoding` codes planes on ``min(N, 8)``, and
-the container's zstd compresses on ``N`` (:func:`btfcompress.container.zstd_compressor`).
-None of them runs at the same time as another (a read finishes before the
-projection that uses it starts), and no pool worker runs a torch kernel that
-would start torch's own ``N`` threads (tests/test_threads.py checks it), so the
-process keeps at most ``N`` busy threads. By default ``N`` is
-torch's own default (the cores it may use, or ``OMP_NUM_THREADS``). torch is
-imported only when torch is in use already, so header-only commands stay quick.
+``N`` threads, so do numpy's and SciPy's OpenBLAS (through threadpoolctl),
+:mod:`btfcompress.io` decodes images on a pool of ``N`` threads,
+:mod:`btfcompress.planecoding` codes planes on ``min(N, 8)``, and the container's
+zstd compresses on ``N`` (:func:`btfcompress.container.zstd_compressor`). None of
+them runs at the same time as another (a read finishes before the projection that
+uses it starts), and no pool worker runs a torch kernel that would start torch's
+own ``N`` threads (tests/test_threads.py checks it), so the process keeps at most
+``N`` busy threads. By default ``N`` is torch's own default (the cores it may use,
+or ``OMP_NUM_THREADS``). torch is imported only when torch is in use already, so
+header-only commands stay quick.
 
 >>> set_threads(1); get_threads()
 1
@@ -28,13 +29,19 @@ _threads: int | None = None
 
 
 def set_threads(n: int) -> None:
-    """Use ``n >= 1`` threads for torch and for image decoding."""
+    """Use ``n >= 1`` threads for torch, numpy's BLAS, image decoding and zstd."""
     global _threads
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise BtfError(f"--threads: expected an integer >= 1, got {n!r}")
+    import numpy  # noqa: F401 - loads numpy's BLAS, so that the limit below reaches it
     import torch
+    from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(n)
+    # numpy's and SciPy's OpenBLAS run their own pools (the cores by default): the loaded
+    # ones are limited now, the ones loaded later (SciPy's) read the variable
+    threadpool_limits(n, user_api="blas")
+    os.environ["OPENBLAS_NUM_THREADS"] = str(n)
     _threads = n
 
 

@@ -1,4 +1,4 @@
-"""``--threads N`` on every command: one budget for torch, the pools and zstd, never nested.
+"""``--threads N`` on every command: one budget for torch, BLAS, the pools and zstd, never nested.
 
 Each command runs in this process through :func:`btfcompress.cli.main` (``report``
 through :func:`eval.report.main`) with a probe that records
@@ -97,10 +97,14 @@ def probe(monkeypatch):
     monkeypatch.setattr(concurrent.futures, "ThreadPoolExecutor", RecordingPool)
     monkeypatch.setattr(stack_mod, "ThreadPoolExecutor", RecordingPool)
     monkeypatch.setattr(zstandard, "ZstdCompressor", recording_zstd)
-    before = torch.get_num_threads()
+    from threadpoolctl import threadpool_limits
+
+    before, blas_before = torch.get_num_threads(), max(_blas_threads() or [1])
     monkeypatch.setattr(threads, "_threads", None)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", str(blas_before))  # restored afterwards
     yield p
     torch.set_num_threads(before)
+    threadpool_limits(blas_before, user_api="blas")
 
 
 def _png_stack(folder, n=12, h=96, w=128):
@@ -121,8 +125,15 @@ def _png_stack(folder, n=12, h=96, w=128):
     return folder
 
 
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+
+
 def _check(p: Probe, n: int, what: str, *, image_pool: bool = False):
     assert torch.get_num_threads() == n and threads.get_threads() == n, what
+    assert _blas_threads() and all(b == n for b in _blas_threads()), (what, _blas_threads())
     for workers, torch_threads in p.pools:
         assert workers is not None and 1 <= workers <= n, (what, p.pools)
         assert torch_threads == n, (what, p.pools)
@@ -134,6 +145,8 @@ def _check(p: Probe, n: int, what: str, *, image_pool: bool = False):
 
 @pytest.mark.parametrize("n", [1, 2])
 def test_every_command_uses_the_budget(tmp_path, probe, capsys, n):
+    from threadpoolctl import threadpool_limits
+
     stack = _png_stack(tmp_path / "stack")
     t = ["--threads", str(n), "--quiet"]
     btfc = tmp_path / "a.btfc"
@@ -156,6 +169,7 @@ def test_every_command_uses_the_budget(tmp_path, probe, capsys, n):
     for name, argv, image_pool in runs:
         probe.reset()
         torch.set_num_threads(3 - n)  # the other count: --threads must change it
+        threadpool_limits(3 - n, user_api="blas")
         code = main([*argv, *t])
         err = capsys.readouterr().err
         assert code == 0, (name, err)
