@@ -1,13 +1,16 @@
-"""The thread budget of the process: torch's intra-op threads (or NumPy's BLAS in the NumPy
-engine) and the image-decoding pool.
+"""The thread budget of the process: torch's intra-op threads, BLAS, the pools and zstd.
 
 One number, ``N`` (``--threads N`` on every command): torch runs its kernels on
-``N`` threads, and :mod:`btfcompress.io` decodes images on a pool of ``N``
-threads. The two never run at the same time (a read finishes before the
-projection that uses it starts), so the process keeps at most ``N`` busy
-threads. zstd codes each tile on the calling thread. By default ``N`` is
-torch's own default (the cores it may use, or ``OMP_NUM_THREADS``). torch is
-imported only when torch is in use already, so header-only commands stay quick.
+``N`` threads, so do numpy's and SciPy's OpenBLAS (through threadpoolctl),
+:mod:`btfcompress.io` decodes images on a pool of ``N`` threads,
+:mod:`btfcompress.planecoding` codes planes on ``min(N, 8)``, and the container's
+zstd compresses on ``N`` (:func:`btfcompress.container.zstd_compressor`). None of
+them runs at the same time as another (a read finishes before the projection that
+uses it starts), and no pool worker runs a torch kernel that would start torch's
+own ``N`` threads (tests/test_threads.py checks it), so the process keeps at most
+``N`` busy threads. By default ``N`` is torch's own default (the cores it may use,
+or ``OMP_NUM_THREADS``). torch is imported only when torch is in use already, so
+header-only commands stay quick.
 
 >>> set_threads(1); get_threads()
 1
@@ -26,19 +29,25 @@ _threads: int | None = None
 
 
 def set_threads(n: int, *, torch: bool = True) -> None:
-    """Use ``n >= 1`` threads for torch and for image decoding.
+    """Use ``n >= 1`` threads for torch, numpy's BLAS, image decoding and zstd.
 
     ``torch=False`` (a command that runs without torch, e.g. the NumPy engine) records
-    the budget without importing torch (torch, if already imported, still gets it);
-    NumPy's BLAS is held to it where that engine calls BLAS (threadpoolctl).
+    the budget without importing torch (torch, if already imported, still gets it).
     """
     global _threads
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise BtfError(f"--threads: expected an integer >= 1, got {n!r}")
+    import numpy  # noqa: F401 - loads numpy's BLAS, so that the limit below reaches it
+    from threadpoolctl import threadpool_limits
+
     if torch or "torch" in sys.modules:
         import torch as _torch
 
         _torch.set_num_threads(n)
+    # numpy's and SciPy's OpenBLAS run their own pools (the cores by default): the loaded
+    # ones are limited now, the ones loaded later (SciPy's) read the variable
+    threadpool_limits(n, user_api="blas")
+    os.environ["OPENBLAS_NUM_THREADS"] = str(n)
     _threads = n
 
 

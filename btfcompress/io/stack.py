@@ -25,6 +25,7 @@ only the requested rows are kept. Images are decoded on a pool of
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -137,10 +138,13 @@ class ImageStackSource(StackSource):
         out: np.ndarray,
         *,
         keep_srgb: bool = False,
-    ) -> None:
+    ) -> bool:
         """Write rows ``[y0, y1)`` of one decoded image into ``out`` ``(y1-y0, W, C)``.
 
         ``keep_srgb``: integer samples scaled to [0, 1] without sRGB decoding.
+        Returns False when ``out`` still needs the sRGB decoding of float samples and
+        then the divisors (a torch kernel, which a pool thread must not start, since
+        torch would start its own threads beside the pool's).
         """
         rows = stored[y0:y1]
         srgb = self.color_space == "srgb" and not keep_srgb
@@ -154,14 +158,11 @@ class ImageStackSource(StackSource):
                 np.multiply(rows, np.float32(1.0 / 65535.0), out=out)
         else:
             out[...] = rows
-            if srgb:
-                import torch
-
-                from ..color import srgb_to_linear
-
-                out[...] = srgb_to_linear(torch.from_numpy(out)).numpy()
+            if srgb:  # a torch kernel: run on the calling thread by _read, not in the pool
+                return False
         if self.divisors is not None:
             out /= self.divisors[index]
+        return True
 
     def _decode_checked(self, index: int, out: np.ndarray | None = None) -> np.ndarray:
         ref = self.images[index]
@@ -198,22 +199,49 @@ class ImageStackSource(StackSource):
             return super().read_stored_rows(y0, y1)
         return self._read(y0, y1, keep_srgb=True)
 
-    def _read(self, y0: int, y1: int, *, keep_srgb: bool) -> torch.Tensor:
+    def read_whole(self) -> torch.Tensor:
+        """The whole stack once (:meth:`StackSource.read`): the stored-sample cache is
+        not filled, since no later read will use it; each thread decodes into one reused
+        buffer instead, so a load touches no fresh memory beyond its float32 result."""
+        return self._read(0, self.height, keep_srgb=False, fill_cache=False)
+
+    def _read(self, y0: int, y1: int, *, keep_srgb: bool, fill_cache: bool = True) -> torch.Tensor:
         if not 0 <= y0 <= y1 <= self.height:
             raise BtfError(f"{self.path}: rows [{y0}, {y1}) outside [0, {self.height})")
         out = np.empty((self.num_lights, y1 - y0, self.width, self.channels), np.float32)
         if self.color_space == "srgb" and not keep_srgb:
             _ = self._table  # build once, before the threads start
-        cache = self._cache()
+        cache = self._cache() if fill_cache or hasattr(self, "_stored") else None
+        if cache is not None and not fill_cache and not self._decoded.all():
+            cache = None  # partly filled: decode the rest without filling it
+        scratch = threading.local()  # per thread: one RGB buffer that JPEGs decode into
+        rgb8 = cache is None and self.channels == 3 and self.bit_depth == 8
 
         def work(i: int) -> None:
-            image = self._stored_image(i, cache)
-            self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb)
+            if cache is None and rgb8:
+                buf = getattr(scratch, "buf", None)
+                if buf is None:
+                    buf = scratch.buf = np.empty((self.height, self.width, 3), np.uint8)
+                image = self._decode_checked(i, out=buf)
+            else:
+                image = self._stored_image(i, cache)
+            if not self._to_linear(image, i, y0, y1, out[i], keep_srgb=keep_srgb):
+                pending.add(i)
+
+        pending: set[int] = set()  # images whose sRGB decoding needs torch
 
         self._run(work, desc="decoding images")
         import torch
 
-        return torch.from_numpy(out)
+        values = torch.from_numpy(out)
+        if pending:  # float samples stored sRGB-encoded: decoded here, on torch's threads
+            from ..color import srgb_to_linear
+
+            for i in sorted(pending):
+                values[i] = srgb_to_linear(values[i])
+                if self.divisors is not None:
+                    out[i] /= self.divisors[i]
+        return values
 
     def for_each_image(self, consume, *, desc: str = "decoding images") -> None:
         """Decode every image once on the pool and call ``consume(index, samples)`` there.
