@@ -682,7 +682,7 @@ def _write_coded(path, pipe, plan, tiles, pca, encoder):
                 f"tile/{i:06d}", np.frombuffer(b"".join(blobs), dtype=np.uint8), compress=False
             )
         header = FileHeader(
-            source=_source_info(source, pipe.dirs),
+            source=SourceInfo.of(source, pipe.dirs),
             color=pipe.colour.state(),
             transfer=pipe.transfer.state(),
             model={"config": config, "tensors": sorted(tensors)},
@@ -760,7 +760,7 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
             count += tile_count
             del rec
         header = FileHeader(
-            source=_source_info(source, pipe.dirs),
+            source=SourceInfo.of(source, pipe.dirs),
             color=pipe.colour.state(),
             transfer=pipe.transfer.state(),
             model={"config": config, "tensors": sorted(tensors)},
@@ -774,22 +774,6 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
         )
         writer.meta.update(header.to_json())
     return sse, count
-
-
-def _source_info(source: StackSource, dirs: torch.Tensor) -> SourceInfo:
-    return SourceInfo(
-        height=source.height,
-        width=source.width,
-        channels=source.channels,
-        num_lights=source.num_lights,
-        light_dirs=dirs.tolist(),
-        color_space=source.color_space,
-        bit_depth=source.bit_depth,
-        raw_bytes=source.raw_bytes(),
-        format=source.format,
-        name=Path(source.path).name,
-        files_bytes=source.files_bytes(),
-    )
 
 
 def _report(pipe, path, basis, quant, pca, sse, count, seconds) -> dict[str, Any]:

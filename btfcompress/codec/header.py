@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ..container import FORMAT, ContainerReader
@@ -65,6 +66,24 @@ class SourceInfo:
     name: str
     #: Bytes on disk of the input files (None: unknown, e.g. an in-memory stack).
     files_bytes: int | None = None
+
+    @classmethod
+    def of(cls, source, light_dirs) -> SourceInfo:
+        """What a stack source (``io.StackSource``) says of itself, with its unit light
+        directions (an ``(L, 3)`` array or tensor: whatever has ``tolist``)."""
+        return cls(
+            height=source.height,
+            width=source.width,
+            channels=source.channels,
+            num_lights=source.num_lights,
+            light_dirs=light_dirs.tolist(),
+            color_space=source.color_space,
+            bit_depth=source.bit_depth,
+            raw_bytes=source.raw_bytes(),
+            format=source.format,
+            name=Path(source.path).name,
+            files_bytes=source.files_bytes(),
+        )
 
 
 @dataclass

@@ -418,19 +418,7 @@ def _write(source, path: Path, codes, model, quant, threads: int) -> list[list[i
             for i, enc in enumerate(coded):
                 writer.add_encoded(f"tile/{i:06d}", enc)
         header = FileHeader(
-            source=SourceInfo(
-                height=h,
-                width=w,
-                channels=source.channels,
-                num_lights=source.num_lights,
-                light_dirs=dirs.tolist(),
-                color_space=source.color_space,
-                bit_depth=source.bit_depth,
-                raw_bytes=source.raw_bytes(),
-                format=source.format,
-                name=Path(source.path).name,
-                files_bytes=source.files_bytes(),
-            ),
+            source=SourceInfo.of(source, dirs),
             color="rgb",
             transfer="srgb" if source.color_space == "srgb" else "linear",
             model={"config": config, "tensors": sorted(tensors)},
