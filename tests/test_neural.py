@@ -67,6 +67,7 @@ def test_untrained_decoder_is_pca_at_training_lights():
         quantized_steps=0,
         quiet=True,
         rbf_ridge=1e-12,
+        rbf_select=False,
     )
     mean, vecs, z = joint_pca(linear_to_domain(values), 5)
     pca = (mean + z @ vecs.T).reshape(values.shape)
@@ -285,6 +286,7 @@ def _pca_exact_stack(num_texels: int = 96, num_lights: int = 30):
 def test_early_stopping_on_a_trivially_learnable_stack(tmp_path):
     dirs, values = _pca_exact_stack()
     long = {"residual_steps": 60, "joint_steps": 60, "quantized_steps": 60, "max_epochs": 1e3}
+    long["rbf_select"] = False  # the exact interpolant: the PCA start is already exact
     a = train_neural(dirs, values, num_latents=2, **TINY, **long, patience=10)
     report = a.report
     assert report["planned_steps"] == 180 and report["stopped_early"] is True
@@ -333,14 +335,17 @@ def _rank3_stack(num_texels: int = 300, num_lights: int = 20):
 def test_more_latents_than_the_data_rank_never_ends_below_pca():
     """k = 9 on rank-3 data used to collapse (6 dB against PCA's 65 dB)."""
     dirs, values = _rank3_stack()
-    model = NeuralModel(channels=3, num_coeffs=9, **TINY)
+    exact = {"rbf_select": False}  # random tables across lights: keep the exact interpolant
+    model = NeuralModel(channels=3, num_coeffs=9, **TINY, **exact)
     model.learn(dirs, values)
     report = model.report
     assert report["psnr_db"] >= report["pca_psnr_db"] > 60.0
     decoded = model.decode(model.encode(dirs, values), dirs)
     assert _psnr(decoded.clamp(0, 1), values) >= report["pca_psnr_db"] - 1e-6
     # a longer run on the same data ends no worse either
-    longer = train_neural(dirs, values, num_latents=9, **TINY, joint_steps=40, max_epochs=1e3)
+    longer = train_neural(
+        dirs, values, num_latents=9, **TINY, **exact, joint_steps=40, max_epochs=1e3
+    )
     assert longer.report["psnr_db"] >= longer.report["pca_psnr_db"]
     assert bool((longer.latents >= longer.latent_lo - 1e-6).all())
     assert bool((longer.latents <= longer.latent_hi + 1e-6).all())
@@ -391,3 +396,45 @@ def test_file_written_by_the_previous_version_decodes_the_same():
         [0.324873149394989, 0.31705597043037415, 0.3486576974391937],
     ]
     assert torch.equal(w[:, 3, 6], torch.tensor(expected_new, dtype=torch.float64))
+
+
+def test_leave_one_out_error_matches_refitting_without_each_light():
+    """The closed form equals L explicit kernel ridge refits, each without one light."""
+    from btfcompress.training.rbf_select import loo_error
+
+    dirs = directions.fibonacci_hemisphere(12).to(torch.float64)
+    width = rbf_width(dirs.float(), 1.0)
+    kernel = torch.exp(-torch.cdist(dirs, dirs).square() / (2 * width**2))
+    gen = torch.Generator().manual_seed(3)
+    y = torch.randn(12, 4, generator=gen, dtype=torch.float64)
+    weights = torch.tensor([1.0, 0.5, 2.0, 0.1], dtype=torch.float64)
+    ridge = 0.03
+    brute = 0.0
+    for i in range(12):
+        keep = [j for j in range(12) if j != i]
+        k_in = kernel[keep][:, keep]
+        alpha = torch.linalg.solve(k_in + ridge * torch.eye(11, dtype=torch.float64), y[keep])
+        err = y[i] - kernel[i, keep] @ alpha
+        brute += float((err.square() * weights).sum())
+    assert loo_error(kernel, y, weights, ridge) == pytest.approx(brute / 12, rel=1e-9)
+
+
+def test_rbf_selection_smooths_noisy_tables_and_is_recorded():
+    """Smooth tables plus light-to-light noise: the chosen ridge is above the smallest
+    candidate, the choice is in the report and the decoder's width follows it."""
+    from btfcompress.training.rbf_select import select_rbf
+
+    dirs = directions.fibonacci_hemisphere(40).to(torch.float32)
+    gen = torch.Generator().manual_seed(1)
+    smooth = torch.stack([dirs[:, 2], dirs[:, 0] * dirs[:, 2], dirs[:, 1]], dim=1).double()
+    noisy = smooth + 0.05 * torch.randn(40, 3, generator=gen, dtype=torch.float64)
+    ridges = (1e-6, 1e-2, 1e-1, 1.0)
+    _, r_noisy = select_rbf(dirs, noisy, torch.ones(3), order=1, scales=(1.0,), ridges=ridges)
+    _, r_clean = select_rbf(dirs, smooth, torch.ones(3), order=1, scales=(1.0,), ridges=ridges)
+    assert r_noisy > r_clean
+    dirs_s, values = _stack()
+    result = train_neural(dirs_s, values, num_latents=3, **TINY)
+    scale, ridge = result.report["rbf_scale"], result.report["rbf_ridge"]
+    cfg = get_config("tiny")
+    assert scale in cfg.rbf_scales and ridge in cfg.rbf_ridges
+    assert result.decoder.width == pytest.approx(rbf_width(dirs_s, scale))

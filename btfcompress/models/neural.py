@@ -60,10 +60,8 @@ def storage_dtype(name: str, weights_dtype: torch.dtype) -> torch.dtype:
     return torch.float32 if name in FLOAT32_TENSORS else weights_dtype
 
 
-def rbf_width(centres: torch.Tensor) -> float:
-    """Gaussian RBF width: 0.75 x the median nearest-neighbour chord between ``centres``.
-
-    Chosen on RealRTI item3's held-out lights (0.375x, 0.75x, 1.5x and 3x compared).
+def rbf_width(centres: torch.Tensor, scale: float = 0.75) -> float:
+    """Gaussian RBF width: ``scale`` x the median nearest-neighbour chord between ``centres``.
 
     >>> rbf_width(torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))  # doctest: +ELLIPSIS
     1.06...
@@ -72,7 +70,7 @@ def rbf_width(centres: torch.Tensor) -> float:
         return 1.0
     dist = torch.cdist(centres.double(), centres.double())
     dist.fill_diagonal_(math.inf)
-    return float(0.75 * dist.min(dim=1).values.median())
+    return float(scale * dist.min(dim=1).values.median())
 
 
 class NeuralDecoder(nn.Module):

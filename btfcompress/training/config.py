@@ -42,6 +42,10 @@ class NeuralTrainConfig:
     order: int = 1
     rbf: bool = True
     rbf_ridge: float = 1e-4
+    rbf_scale: float = 0.75
+    rbf_select: bool = True
+    rbf_scales: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
+    rbf_ridges: tuple[float, ...] = (1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3)
     batch_texels: int = 256
     residual_steps: int = 600
     joint_steps: int = 3000

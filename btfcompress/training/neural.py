@@ -25,6 +25,7 @@ from ..progress import progress
 from ..protocol import psnr_from_mse
 from .config import NeuralTrainConfig, get_config
 from .pca_init import joint_pca
+from .rbf_select import select_rbf
 
 __all__ = [
     "TrainResult",
@@ -234,6 +235,33 @@ class _Run:
     #: the current phase's batch losses (the last ``patience`` of them)
     recent: list[float] = field(default_factory=list)
     stopped_early: bool = False
+    #: the RBF (scale, ridge) the tables were fitted with
+    rbf: tuple[float, float] = (0.0, 0.0)
+
+
+def _select_rbf(
+    dirs: torch.Tensor,
+    mean: torch.Tensor,
+    eigvecs: torch.Tensor,
+    pca_latents: torch.Tensor,
+    channels: int,
+    cfg: NeuralTrainConfig,
+) -> tuple[float, float]:
+    """RBF ``(scale, ridge)`` by leave-one-light-out error of PCA's tables (training lights)."""
+    lights, k = dirs.shape[0], eigvecs.shape[1]
+    table = torch.cat(
+        [mean.reshape(channels, lights, 1), eigvecs.reshape(channels, lights, k)], dim=2
+    ).permute(1, 0, 2)  # (L, C, k+1), the layout of fit_tables
+    var = pca_latents.var(dim=0) if pca_latents.shape[0] > 1 else torch.ones(k)
+    weights = torch.cat([torch.ones(1, dtype=torch.float64), var.to(torch.float64)])
+    return select_rbf(
+        dirs,
+        table.reshape(lights, -1),
+        weights.repeat(channels),
+        order=cfg.order,
+        scales=tuple(cfg.rbf_scales),
+        ridges=tuple(cfg.rbf_ridges),
+    )
 
 
 def _initial_run(
@@ -244,20 +272,23 @@ def _initial_run(
     num_texels, channels, _ = values.shape
     mean, eigvecs, pca_latents = joint_pca(values, k)
     centres = dirs if cfg.rbf else torch.zeros(0, 3)
+    scale, ridge = cfg.rbf_scale, cfg.rbf_ridge
+    if cfg.rbf and cfg.rbf_select and dirs.shape[0] > 1:
+        scale, ridge = _select_rbf(dirs, mean, eigvecs, pca_latents, channels, cfg)
     decoder = NeuralDecoder(
         channels=channels,
         num_latents=k,
         centres=centres,
         order=cfg.order,
         hidden=cfg.hidden,
-        width=rbf_width(dirs),
+        width=rbf_width(dirs, scale),
     )
     std = pca_latents.std(dim=0) if num_texels > 1 else torch.ones(k, dtype=torch.float64)
     # latents beyond the data's rank have (near) zero spread: a floor relative to the
     # largest keeps their MLP inputs bounded
     floor = max(float(std.max()) * 1e-3, 1e-6)
     decoder.latent_scale.copy_(std.clamp(min=floor).to(torch.float32))
-    fit_tables(decoder, dirs, mean, eigvecs, ridge=cfg.rbf_ridge)
+    fit_tables(decoder, dirs, mean, eigvecs, ridge=ridge)
     init_lo = pca_latents.min(dim=0).values.to(torch.float32)
     init_hi = pca_latents.max(dim=0).values.to(torch.float32)
     latents = torch.nn.Embedding(num_texels, k, sparse=True)
@@ -275,6 +306,7 @@ def _initial_run(
     )
     opt_latents = torch.optim.SparseAdam(list(latents.parameters()), lr=cfg.lr_latents)
     run = _Run(decoder, latents, opt, opt_latents, init_lo.clone(), init_hi.clone())
+    run.rbf = (scale, ridge)
     r, j, q = cfg.budget(num_texels)
     run.ends = [r, r + j, r + j + q]
     return run, pca_mse
@@ -466,6 +498,8 @@ def _train(
         "kept_pca_start": kept_start,
         "resumed_from_step": run.resumed_from,
         "config": cfg.identity(),
+        "rbf_scale": run.rbf[0],
+        "rbf_ridge": run.rbf[1],
     }
     if ckpt_dir is not None:
         with atomic_file(ckpt_dir / "report.json") as tmp:
