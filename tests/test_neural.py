@@ -232,6 +232,10 @@ def test_errors():
         NeuralModel(channels=3, num_coeffs=4, **TINY, epochs=3).learn(dirs, values)
     with pytest.raises(BtfError, match="config"):
         get_config("nope")
+    with pytest.raises(BtfError, match="rbf_ridges"):
+        get_config("tiny", rbf_ridges=())
+    with pytest.raises(BtfError, match="rbf_scales"):
+        get_config("tiny", rbf_scales=(1.0, -0.5))
 
 
 def test_config_options_make_a_new_config():

@@ -30,6 +30,13 @@ class NeuralTrainConfig:
     of its last ``patience // 2`` steps is not ``tolerance`` (relative) below the mean
     of the ``patience // 2`` steps before (``patience = 0``: never early).
 
+    The RBF part of the extended eigenvectors has Gaussians ``rbf_scale`` x the median
+    nearest-neighbour chord wide and a ``rbf_ridge`` smoothing weight; with
+    ``rbf_select`` (the default) both are instead chosen from ``rbf_scales`` x
+    ``rbf_ridges`` by the closed-form leave-one-light-out error of PCA's tables on the
+    training lights (:mod:`training.rbf_select`): on RealRTI item3 it picks 1.0 and
+    0.03 and raises the held-out PSNR by about 0.6 dB (eval/README, "Issue 15, held-out").
+
     The defaults (4,500 steps) are sized for RealRTI item3 (158,790 texels) in about
     5 minutes on an idle 2-core CPU (README, "Measured").
 
@@ -66,6 +73,15 @@ class NeuralTrainConfig:
     def __post_init__(self) -> None:
         if not self.max_epochs > 0:
             raise BtfError(f"neural option max_epochs: expected > 0, got {self.max_epochs}")
+        if (
+            not self.rbf_scales
+            or not self.rbf_ridges
+            or not all(x > 0 for x in (*self.rbf_scales, *self.rbf_ridges, self.rbf_scale))
+        ):
+            raise BtfError(
+                "neural options rbf_scale, rbf_scales, rbf_ridges: expected non-empty "
+                f"positive values, got {self.rbf_scale}, {self.rbf_scales}, {self.rbf_ridges}"
+            )
         if self.patience < 0 or not self.tolerance >= 0:
             raise BtfError(
                 f"neural options patience, tolerance: expected >= 0, "
