@@ -27,6 +27,7 @@ import torch
 
 from btfcompress import io
 from btfcompress.btf import heldout_indices
+from btfcompress.cli.encode import parse_options
 from btfcompress.io.neuralrti_peer import load_neuralrti_peer
 from btfcompress.models import get_model
 from btfcompress.models.neural import NeuralModel  # noqa: F401  (registers "neural")
@@ -115,6 +116,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="resumable training checkpoints (a subfolder per part)",
     )
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a training option, as for encode --option (e.g. rbf_select=false)",
+    )
     parser.add_argument("--json", action="store_true")
 
 
@@ -133,7 +141,7 @@ def run(args: argparse.Namespace) -> dict:
     fit_idx, held_idx = heldout_indices(btf.num_lights)
     for name, (fi, ei) in {"fitted": (all_idx, all_idx), "heldout": (fit_idx, held_idx)}.items():
         if name in parts:
-            options = {"seed": args.seed, "config": args.config}
+            options = {"seed": args.seed, "config": args.config, **parse_options(args.option)}
             if args.checkpoint_dir is not None:
                 options["checkpoint_dir"] = str(args.checkpoint_dir / name)
             out[name] = run_neural(btf, fi, ei, options)
