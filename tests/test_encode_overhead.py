@@ -102,3 +102,38 @@ def test_sum_squares_against_float64():
     diff = torch.randn(3 * enc._PARTIAL + 17, generator=gen)
     ref = float(diff.double().square().sum())
     assert enc._sum_squares_(diff.clone()) == pytest.approx(ref, rel=1e-6)
+
+
+def test_the_projection_pass_holds_one_block_at_a_time(tmp_path, monkeypatch):
+    """A streaming encode reads the next row block only after the previous one is freed
+    (the 4 GB ``bench stream`` peak is about one block per block held)."""
+    import gc
+    import weakref
+
+    monkeypatch.setattr(enc, "KEEP_BLOCKS_BYTES", 0)  # a large input: no kept blocks
+
+    btf = _stack()
+    src = as_source(btf)
+    original = src.read_rows
+    earlier: list = []
+    alive_at_read: list[int] = []
+
+    def tracked(y0, y1):
+        gc.collect()
+        alive_at_read.append(sum(ref() is not None for ref in earlier))
+        block = original(y0, y1).clone()  # a fresh block per read, as from a file
+        earlier.append(weakref.ref(block))
+        return block
+
+    src.read_rows = tracked
+    encode(
+        src,
+        tmp_path / "x.btfc",
+        basis="legendre-fourier",
+        order=2,
+        quant="u8",
+        tile_rows=4,
+        quiet=True,
+    )
+    assert len(alive_at_read) >= 2 * math.ceil(19 / 4)  # projection and error passes
+    assert max(alive_at_read) == 0, alive_at_read

@@ -117,6 +117,8 @@ class _Pipeline:
             if self.keep_blocks:
                 self._kept[y0, y1] = values
             yield y0, y1, values
+            # dropped before the next block is read: one block in memory at a time
+            del values
 
     def _rows_again(self, y0: int, y1: int, stored: bool) -> torch.Tensor:
         """Rows ``[y0, y1)`` as :meth:`blocks` read them: the kept block (dropped now), or
