@@ -115,6 +115,7 @@ def run(args) -> dict:
             del block
             source.release_rows(y0, y1)
         read_seconds = time.perf_counter() - t
+        rss_before = _status("VmRSS")
         reset = _reset_peak()
         t = time.perf_counter()
         report = encode(
@@ -131,6 +132,7 @@ def run(args) -> dict:
         "input_gb": source.raw_bytes() / 1e9,
         "shape": [args.lights, side, side, channels],
         "peak_rss_gb": peak,
+        "rss_before_encode_gb": rss_before,
         "peak_rss_scope": "encode only (VmHWM reset before it)"
         if reset
         else "whole process (VmHWM could not be reset)",
