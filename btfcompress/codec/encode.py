@@ -26,6 +26,7 @@ from .. import planecoding as pc
 from ..btf import BTF
 from ..container import ContainerWriter
 from ..errors import BtfError, CodingLossWarning
+from ..heap import return_large_blocks
 from ..io.source import StackSource
 from ..models import LightModel, build_light_model
 from ..progress import progress
@@ -297,6 +298,8 @@ def encode(
     # a small input's blocks are kept from the projection pass for the write pass's error
     # (the same values; read once less); image-coded files check what the file decodes to
     pipe.keep_blocks = quant is not None and source_bytes(source) <= KEEP_BLOCKS_BYTES
+    if source_bytes(source) > KEEP_BLOCKS_BYTES:  # streamed: freed blocks leave the process
+        return_large_blocks()
     setup = pc.setup_for_model(model, dirs, color_matrix=pc.color_matrix(colour.mode))
     spill_dir = str(path.parent) if str(path.parent) else "."
     spills: list[Spill] = []
