@@ -21,12 +21,17 @@ def rss():
 if sys.argv[1] == "on":
     from btfcompress.heap import return_large_blocks
     assert return_large_blocks()
+n = 30 * 2**20 // 8  # a row block's size
+first = np.ones(n)
+del first  # glibc by default: the mmap threshold rises to this size
 base = rss()
-grown = []
-for _ in range(4):  # a row block's size, allocated, filled and freed again and again
-    block = np.ones(30 * 2**20 // 8)
+grown, held = [], []
+for _ in range(4):
+    block = np.ones(n)  # by default now from the heap
+    keep = np.ones(1000)  # a small buffer above it: the heap's top cannot shrink
     del block
     grown.append(rss() - base)
+    held.append(keep)
 print(json.dumps(grown))
 """
 
@@ -40,10 +45,10 @@ def _grown(mode: str) -> list[int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt (Linux)")
 def test_freed_blocks_leave_the_process():
-    off, on = _grown("off"), _grown("on")
-    # glibc by default: after the first free the threshold rises, the next block comes
-    # from the heap and stays resident when freed
-    assert max(off) > 20 * 2**20, off
+    off = _grown("off")
+    if max(off) < 20 * 2**20:  # glibc by default: the freed blocks stay resident
+        pytest.skip(f"this allocator returned the freed blocks without the call ({off})")
+    on = _grown("on")
     assert max(on) < 8 * 2**20, on
 
 
