@@ -228,14 +228,19 @@ def _may_run_numpy(args) -> bool:
         return False
 
 
+def _refuse_numpy(args, why: str) -> None:
+    """``--engine numpy`` on a request it does not support: the one-line error."""
+    if args.engine == "numpy":
+        raise BtfError(f"--engine numpy: does not support {why}; use --engine auto or torch")
+
+
 def _run_numpy(args, model_options) -> dict | None:
     """The NumPy engine's report, or None when the request goes to torch."""
     if args.engine == "torch":
         return None
     why = numpy_refusal(args, model_options)
     if why is not None:
-        if args.engine == "numpy":
-            raise BtfError(f"--engine numpy: does not support {why}; use --engine auto or torch")
+        _refuse_numpy(args, why)
         return None
     from ..codec.numpy_engine import encode_numpy, source_refusal
     from ..io import open_stack
@@ -243,8 +248,7 @@ def _run_numpy(args, model_options) -> dict | None:
     source = open_stack(args.input, **({"assume_linear": True} if args.assume_linear else {}))
     why = source_refusal(source)
     if why is not None:
-        if args.engine == "numpy":
-            raise BtfError(f"--engine numpy: does not support {why}; use --engine auto or torch")
+        _refuse_numpy(args, why)
         if args.threads is not None:  # the budget was recorded without torch: give it now
             from ..threads import set_threads
 
