@@ -1,7 +1,7 @@
 """Byte-identical files across a refactoring: ``python -m eval.identical_files record|check FILE``.
 
-Encodes a fixed set of configurations (a simulated gravel texture, 32 x 32, and
-the shared loewenkopf capture when present) through the CLI in this process and
+Encodes a fixed set of configurations (a simulated gravel texture, 32 x 32, a
+simulated 3-view gravel ``.btfm``, 16 x 16, and the shared loewenkopf capture when present) through the CLI in this process and
 writes the sha256 of every ``.btfc`` to ``FILE`` (``record``), or compares them
 with ``FILE`` (``check``: prints each configuration, ``same`` or ``DIFFERENT``,
 and exits 1 if any differs). Run ``record`` on the code before a change and
@@ -43,6 +43,29 @@ CONFIGS: list[tuple[str, str, list[str]]] = [
     ("lion-pca9", "lion", ["--basis", "pca", "--coeffs", "9"]),
     ("lion-orders", "lion", ["--basis", "hsh", "--order", "4", "--texel-orders", "always"]),
     ("lion-ycocg", "lion", ["--basis", "pca", "--coeffs", "6", "--color", "ycocg"]),
+    # multi-view (3 views x 40 lights, 16 x 16): image-coded, quantised, the targets
+    ("mv-hsh3", "mview", ["--basis", "hsh", "--order", "3"]),
+    ("mv-u8", "mview", ["--basis", "hsh", "--order", "3", "--quant", "u8"]),
+    ("mv-f16", "mview", ["--basis", "legendre-fourier", "--order", "2", "--quant", "f16"]),
+    ("mv-pca", "mview", ["--basis", "pca", "--coeffs", "6"]),
+    ("mv-zstd", "mview", ["--basis", "hsh", "--order", "2", "--codec", "zstd"]),
+    ("mv-lossless", "mview", ["--basis", "hsh", "--order", "2", "--lossless"]),
+    ("mv-rank1", "mview", ["--basis", "hsh", "--order", "2", "--view-rank", "1"]),
+    ("mv-energy", "mview", ["--basis", "hsh", "--order", "2", "--view-energy", "0.9"]),
+    (
+        "mv-ycbcr",
+        "mview",
+        ["--basis", "hsh", "--order", "3", "--color", "ycbcr", "--chroma-coeffs", "4"],
+    ),
+    ("mv-maxbytes", "mview", ["--basis", "hsh", "--order", "3", "--max-bytes", "18000"]),
+    ("mv-psnr", "mview", ["--basis", "hsh", "--order", "3", "--target-psnr", "40"]),
+    ("mv-auto", "mview", []),
+    ("mv-workers", "mview", ["--basis", "hsh", "--order", "3", "--workers", "2"]),
+    (
+        "mv-u8-workers",
+        "mview",
+        ["--basis", "hsh", "--order", "3", "--quant", "u8", "--workers", "2"],
+    ),
 ]
 
 
@@ -51,7 +74,12 @@ def _inputs(tmp: Path, data: Path | None) -> dict[str, str]:
 
     gravel = tmp / "gravel.btfd"
     main(["simulate", "gravel", "--size", "32", "-o", str(gravel), "--quiet"])
-    out = {"gravel": str(gravel)}
+    mview = tmp / "mview.btfm"
+    main(
+        ["simulate", "gravel", "--views", "3", "--size", "16", "--lights", "40"]
+        + ["-o", str(mview), "--quiet"]
+    )
+    out = {"gravel": str(gravel), "mview": str(mview)}
     lion = (data or shared_data_dir()) / "loewenkopf_rti" / "dirs.lp"
     if lion.exists():
         out["lion"] = str(lion)
