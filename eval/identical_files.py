@@ -1,11 +1,11 @@
 """Byte-identical files across a refactoring: ``python -m eval.identical_files record|check FILE``.
 
 Encodes a fixed set of configurations (a simulated gravel texture, 32 x 32, a
-simulated 3-view gravel ``.btfm``, 16 x 16, and the shared loewenkopf capture when present) through the CLI in this process and
-writes the sha256 of every ``.btfc`` to ``FILE`` (``record``), or compares them
-with ``FILE`` (``check``: prints each configuration, ``same`` or ``DIFFERENT``,
-and exits 1 if any differs). Run ``record`` on the code before a change and
-``check`` after it.
+simulated 3-view gravel ``.btfm``, 16 x 16, and the shared loewenkopf capture when
+present) through the CLI in this process and writes the sha256 of every ``.btfc``
+to ``FILE`` (``record``), or compares them with ``FILE`` (``check``: prints each
+configuration, ``same`` or ``DIFFERENT``, and exits 1 if any differs). Run
+``record`` on the code before a change and ``check`` after it.
 """
 
 from __future__ import annotations
