@@ -11,11 +11,14 @@ configuration, ``same`` or ``DIFFERENT``, and exits 1 if any differs). Run
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
+from unittest import mock
 
 from .paths import shared_data_dir
 
@@ -86,14 +89,31 @@ def _inputs(tmp: Path, data: Path | None) -> dict[str, str]:
     return out
 
 
+def _fixed_origin(tmp: Path):
+    """A ``.btfc`` records a digest of its input's real path, here in a new temporary folder
+    each run: inside this context an input under ``tmp`` is recorded as if ``tmp`` were
+    ``/identical-files``, so that two runs write the same bytes."""
+    from btfcompress.infra import outputs
+
+    real = outputs.input_origin
+    root = os.path.realpath(tmp)
+
+    def origin(inputs):
+        paths = [os.path.realpath(p) for p in inputs]
+        return real([p.replace(root, "/identical-files", 1) for p in paths])
+
+    return mock.patch.object(outputs, "input_origin", origin)
+
+
 def digests(only: list[str] | None = None, data: Path | None = None) -> dict[str, str]:
     """``{config name: sha256 of its .btfc}`` (configurations without their input left out;
     ``only``: these configurations; ``data``: the shared captures' folder)."""
     from btfcompress.cli import main
 
     out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with contextlib.ExitStack() as stack:
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        stack.enter_context(_fixed_origin(tmp))
         inputs = _inputs(tmp, data)
         for name, key, args in CONFIGS:
             if key not in inputs or (only and name not in only):
