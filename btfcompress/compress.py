@@ -176,7 +176,8 @@ def check(settings: EncodeSettings, layout: str, engine: str) -> None:
         if reason is not None:
             shown = f"{name}={value}" if not isinstance(value, bool) else name
             raise SettingError(f"{shown}: {reason}", name)
-    if strategy == "fixed" and settings.remote and settings.quant is not None:
+    single = layout == "single"  # the multi-view encoder spreads quantised views too
+    if strategy == "fixed" and single and settings.remote and settings.quant is not None:
         raise SettingError(
             f"{'workers' if settings.workers is not None else 'dask'}: a single light stack "
             f"is spread over workers with image-coded planes, not quant={settings.quant}",

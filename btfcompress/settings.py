@@ -26,7 +26,7 @@ from typing import Any
 
 from .infra.errors import BtfError
 
-__all__ = ["DEFAULTS", "GROUPS", "EncodeSettings", "SettingError"]
+__all__ = ["CODING_FIELDS", "DEFAULTS", "GROUPS", "EncodeSettings", "SettingError", "check_coding"]
 
 #: The codecs of image-coded planes, the quantised storage modes, the colour and domain
 #: choices, the texel-order modes and the engines (the CLI's choices come from here).
@@ -165,10 +165,70 @@ class EncodeSettings:
         SettingError
             One line naming the field(s) and what was expected.
         """
-        for check in (_check_choices, _check_numbers, _check_model, _check_coding):
+        for check in (_check_choices, _check_numbers, _check_model):
             check(self)
+        coding = {name: getattr(self, name) for name in CODING_FIELDS}
+        check_coding(coding, strategy=self.strategy, spatial=self.spatial)
         _check_combinations(self)
         return self
+
+
+#: The fields of the coding stage and its targets: :func:`check_coding` checks them alone.
+CODING_FIELDS = (
+    "quant",
+    "codec",
+    "coding_loss",
+    "lossless",
+    "codec_effort",
+    "texel_orders",
+    "target_psnr",
+    "max_bytes",
+)
+
+
+def check_coding(
+    fields: dict[str, Any], *, strategy: str = "fixed", spatial: bool = False
+) -> dict[str, Any]:
+    """Check the coding fields on their own; return them with the defaults filled in.
+
+    The checks :meth:`EncodeSettings.validate` makes of :data:`CODING_FIELDS` (the same
+    one-line :class:`SettingError`), for a path that takes them without the rest of an
+    encode's settings (the multi-view encoder). ``strategy`` (``"fixed"``: a quantised
+    file cannot meet a target; ``"auto"`` meets it by its choice of model) and
+    ``spatial`` (the spatial PCA stage is on) are what the checks need of the rest.
+
+    >>> check_coding({"quant": "u8", "codec": "zstd"})
+    Traceback (most recent call last):
+    ...
+    btfcompress.settings.SettingError: codec: is for image-coded planes; it does not combine ...
+    >>> check_coding({"codec": "zstd"})["coding_loss"]
+    0.2
+    """
+    unknown = sorted(set(fields) - set(CODING_FIELDS))
+    if unknown:
+        _fail(f"{unknown[0]}: not a coding setting", unknown[0])
+    c = {**{name: DEFAULTS[name] for name in CODING_FIELDS}, **fields}
+    _check_choice("quant", c["quant"], (None, *QUANTS))
+    _check_choice("codec", c["codec"], tuple(_codecs()))
+    _check_choice("texel_orders", c["texel_orders"], TEXEL_ORDERS)
+    _positive_int("max_bytes", c["max_bytes"])
+    _finite("coding_loss", c["coding_loss"], 0.0)
+    _finite("target_psnr", c["target_psnr"], 0.0)
+    if c["codec_effort"] is not None:
+        low, high = EFFORTS
+        effort = c["codec_effort"]
+        if not isinstance(effort, int) or isinstance(effort, bool) or not low <= effort <= high:
+            _fail(
+                f"codec_effort: expected an integer {low}..{high}, got {effort!r}", "codec_effort"
+            )
+    _check_coding_rules(c, strategy, spatial)
+    if c["target_psnr"] is not None and c["max_bytes"] is not None:
+        _fail(
+            "target_psnr and max_bytes: give only one (a quality target or a size limit)",
+            "target_psnr",
+            "max_bytes",
+        )
+    return c
 
 
 def _codecs():
@@ -183,33 +243,27 @@ def _fail(message: str, *fields: str):
     raise SettingError(message, *fields)
 
 
+def _check_choice(name: str, value: Any, allowed: tuple) -> None:
+    if value not in allowed:
+        shown = ", ".join(str(a) for a in allowed if a is not None)
+        _fail(f"{name}: expected one of {shown}, got {value!r}", name)
+
+
 def _check_choices(s: EncodeSettings) -> None:
-    for name, allowed in (
-        ("quant", (None, *QUANTS)),
-        ("codec", tuple(_codecs())),
-        ("color", COLORS),
-        ("domain", DOMAINS),
-        ("texel_orders", TEXEL_ORDERS),
-        ("engine", ENGINES),
-    ):
-        value = getattr(s, name)
-        if value not in allowed:
-            shown = ", ".join(str(a) for a in allowed if a is not None)
-            _fail(f"{name}: expected one of {shown}, got {value!r}", name)
+    for name, allowed in (("color", COLORS), ("domain", DOMAINS), ("engine", ENGINES)):
+        _check_choice(name, getattr(s, name), allowed)
     if s.basis is not None and (not isinstance(s.basis, str) or not s.basis):
         _fail(f"basis: expected a basis name, got {s.basis!r}", "basis")
 
 
-def _positive_int(s: EncodeSettings, name: str, low: int = 1) -> None:
-    value = getattr(s, name)
+def _positive_int(name: str, value: Any, low: int = 1) -> None:
     if value is None:
         return
     if not isinstance(value, int) or isinstance(value, bool) or value < low:
         _fail(f"{name}: expected an integer >= {low}, got {value!r}", name)
 
 
-def _finite(s: EncodeSettings, name: str, low: float, high: float | None = None) -> None:
-    value = getattr(s, name)
+def _finite(name: str, value: Any, low: float, high: float | None = None) -> None:
     if value is None:
         return
     ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -221,26 +275,16 @@ def _finite(s: EncodeSettings, name: str, low: float, high: float | None = None)
 
 def _check_numbers(s: EncodeSettings) -> None:
     for name in ("order", "coeffs", "chroma_coeffs", "spatial_rank", "tile_rows"):
-        _positive_int(s, name, 0 if name == "order" else 1)
-    _positive_int(s, "max_bytes")
-    _positive_int(s, "workers")
-    _positive_int(s, "view_rank", 0)
-    _positive_int(s, "spatial_block")
-    _finite(s, "coding_loss", 0.0)
-    _finite(s, "target_psnr", 0.0)
-    _finite(s, "spatial_energy", 0.0, 1.0 + 1e-12)
-    _finite(s, "view_energy", 0.0, 1.0 + 1e-12)
-    _finite(s, "scene_tol", 0.0, 1.0)
+        _positive_int(name, getattr(s, name), 0 if name == "order" else 1)
+    _positive_int("workers", s.workers)
+    _positive_int("view_rank", s.view_rank, 0)
+    _positive_int("spatial_block", s.spatial_block)
+    _finite("spatial_energy", s.spatial_energy, 0.0, 1.0 + 1e-12)
+    _finite("view_energy", s.view_energy, 0.0, 1.0 + 1e-12)
+    _finite("scene_tol", s.scene_tol, 0.0, 1.0)
     ridge = s.ridge
     if not (isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0):
         _fail(f"ridge: expected a finite number >= 0, got {ridge!r}", "ridge")
-    if s.codec_effort is not None:
-        low, high = EFFORTS
-        effort = s.codec_effort
-        if not isinstance(effort, int) or isinstance(effort, bool) or not low <= effort <= high:
-            _fail(
-                f"codec_effort: expected an integer {low}..{high}, got {effort!r}", "codec_effort"
-            )
 
 
 def _check_model(s: EncodeSettings) -> None:
@@ -267,43 +311,41 @@ def _check_model(s: EncodeSettings) -> None:
         _fail(f"basis={s.basis}: give order=K or coeffs=K", "order", "coeffs")
 
 
-def _check_coding(s: EncodeSettings) -> None:
-    if s.codec_effort is not None and s.codec != "jpegxl":
-        _fail(f"codec_effort: only the jpegxl codec has an effort, not {s.codec}", "codec_effort")
-    if s.quant is not None:
+def _check_coding_rules(c: dict[str, Any], strategy: str, spatial: bool) -> None:
+    """What the coding fields ``c`` (every one given) allow together."""
+    if c["codec_effort"] is not None and c["codec"] != "jpegxl":
+        _fail(
+            f"codec_effort: only the jpegxl codec has an effort, not {c['codec']}", "codec_effort"
+        )
+    quant = c["quant"]
+    if quant is not None:
         # basis=auto meets a target with quantised planes too (by its choice of model)
-        targets = ("target_psnr", "max_bytes") if s.strategy == "fixed" else ()
+        targets = ("target_psnr", "max_bytes") if strategy == "fixed" else ()
         for name in (*targets, "lossless", "codec", "coding_loss", "codec_effort"):
-            if getattr(s, name) != DEFAULTS[name]:
+            if c[name] != DEFAULTS[name]:
                 _fail(
-                    f"{name}: is for image-coded planes; it does not combine with quant={s.quant}",
+                    f"{name}: is for image-coded planes; it does not combine with quant={quant}",
                     name,
                     "quant",
                 )
-    if s.texel_orders != "off":
+    if c["texel_orders"] != "off":
         why = (
-            f"quant {s.quant}"
-            if s.quant is not None
+            f"quant {quant}"
+            if quant is not None
             else "spatial PCA"
-            if s.spatial
+            if spatial
             else "lossless"
-            if s.lossless
+            if c["lossless"]
             else None
         )
         if why is not None:
             _fail(
-                f"texel_orders {s.texel_orders}: needs lossy image-coded planes, not {why}",
+                f"texel_orders {c['texel_orders']}: needs lossy image-coded planes, not {why}",
                 "texel_orders",
             )
 
 
 def _check_combinations(s: EncodeSettings) -> None:
-    if s.target_psnr is not None and s.max_bytes is not None:
-        _fail(
-            "target_psnr and max_bytes: give only one (a quality target or a size limit)",
-            "target_psnr",
-            "max_bytes",
-        )
     if s.cv and s.target_psnr is None:
         _fail("cv: only with target_psnr (the cross-validated estimate meets it)", "cv")
     if s.spatial_rank is not None and s.spatial_energy is not None:

@@ -86,7 +86,7 @@ from .container import ContainerReader, ContainerWriter
 from .decode import reconstruct_planes
 from .encode import CODING_LOSS_DB, CODING_TILE_ROWS
 from .limits import check_multiview_meta
-from .stages import Colour, Transfer, check_quant
+from .stages import Colour, Transfer
 from .streaming import memory_header
 
 __all__ = [
@@ -330,34 +330,54 @@ def encode_multiview(
     """
     start = time.perf_counter()
     src, path = _as_source(data), Path(path)
+    fields = {"basis": basis, "order": order, "coeffs": coeffs, "chroma_coeffs": chroma_coeffs}
+    fields.update(color=color, model_options=model_options)
     auto = None
     if basis == "auto":  # the light model the single-view chooser picks on a few views
-        if order is not None or coeffs is not None or chroma_coeffs is not None:
-            raise BtfError("basis 'auto' chooses the order and coefficients; give neither")
-        auto = choose_model(src, domain=domain, target_psnr=target_psnr)
-        model_kw = dict(auto["encode"])
-        basis, order, coeffs = model_kw["basis"], model_kw["order"], model_kw["coeffs"]
-        color, chroma_coeffs = model_kw["color"], model_kw["chroma_coeffs"]
-        model_options = {**(model_kw["model_options"] or {}), **(model_options or {})} or None
-    plane_codec = _check_arguments(
-        src,
-        path,
-        quant,
-        view_rank,
-        view_energy,
-        tile_rows,
-        (codec, coding_loss, target_psnr, max_bytes, lossless, codec_effort),
-    )
+        fields, auto = _auto_model(src, fields, domain, target_psnr)
+    coding = {"quant": quant, "codec": codec, "coding_loss": coding_loss}
+    coding.update(target_psnr=target_psnr, max_bytes=max_bytes, lossless=lossless)
+    coding["codec_effort"] = codec_effort
+    plane_codec = _check_arguments(src, path, coding, view_rank, view_energy, tile_rows)
+    job = _prepare(src, fields, domain, ridge, learn_texels, mapper, quiet)
+    if quant is not None:
+        report = _encode_quantised(job, path, quant, view_rank, view_energy, tile_rows or 64)
+    else:
+        targets = {"coding_loss": coding_loss, "target_psnr": target_psnr, "lossless": lossless}
+        rows = tile_rows or CODING_TILE_ROWS
+        views = (view_rank, view_energy, rows)
+        report = _encode_coded(job, path, plane_codec, targets, max_bytes, *views)
+    report.update(basis=fields["basis"], encode_seconds=time.perf_counter() - start)
+    if auto is not None:
+        report["auto"] = auto
+    return report
+
+
+def _auto_model(src, fields: dict[str, Any], domain: str, target_psnr) -> tuple[dict, dict]:
+    """``basis="auto"``: the light-model fields :func:`choose_model` picks (the caller's
+    ``model_options`` on top of the chosen ones), and its record for the report."""
+    if any(fields[name] is not None for name in ("order", "coeffs", "chroma_coeffs")):
+        raise BtfError("basis 'auto' chooses the order and coefficients; give neither")
+    auto = choose_model(src, domain=domain, target_psnr=target_psnr)
+    chosen = dict(auto["encode"])
+    options = {**(chosen["model_options"] or {}), **(fields["model_options"] or {})} or None
+    names = ("basis", "order", "coeffs", "color", "chroma_coeffs")
+    return {**{name: chosen[name] for name in names}, "model_options": options}, auto
+
+
+def _prepare(src, fields: dict[str, Any], domain, ridge, learn_texels, mapper, quiet) -> _Job:
+    """The stages and the one light model of every view (learned if data-driven), checked
+    against each view's lights: what every later step shares."""
     transfer = Transfer.fit(domain, src.color_space)
-    colour = Colour.fit(color, src.channels, str(src.path))
+    colour = Colour.fit(fields["color"], src.channels, str(src.path))
     model = build_light_model(
-        basis,
+        fields["basis"],
         channels=src.channels,
-        order=order,
-        coeffs=coeffs,
-        chroma_coeffs=chroma_coeffs,
+        order=fields["order"],
+        coeffs=fields["coeffs"],
+        chroma_coeffs=fields["chroma_coeffs"],
         ridge=ridge,
-        options=model_options,
+        options=fields["model_options"],
     )
     dirs = [src.light_dirs[v].to(torch.float64).contiguous() for v in range(src.num_views)]
     for d in dirs:
@@ -366,32 +386,9 @@ def encode_multiview(
         with _one_torch_thread():
             _learn(model, src, dirs, colour, transfer, learn_texels)
     job = _Job(src, dirs, model, colour, transfer, mapper, quiet)
-    job.encoder = {
-        "btfcompress": __version__,
-        "basis": basis,
-        "order": order,
-        "coeffs": coeffs,
-        "chroma_coeffs": chroma_coeffs,
-        "ridge": ridge,
-    }
-    if quant is not None:
-        report = _encode_quantised(job, path, quant, view_rank, view_energy, tile_rows or 64)
-    else:
-        targets = {"coding_loss": coding_loss, "target_psnr": target_psnr, "lossless": lossless}
-        report = _encode_coded(
-            job,
-            path,
-            plane_codec,
-            targets,
-            max_bytes,
-            view_rank,
-            view_energy,
-            tile_rows or CODING_TILE_ROWS,
-        )
-    report.update(basis=basis, encode_seconds=time.perf_counter() - start)
-    if auto is not None:
-        report["auto"] = auto
-    return report
+    names = ("basis", "order", "coeffs", "chroma_coeffs")
+    job.encoder = {"btfcompress": __version__, **{n: fields[n] for n in names}, "ridge": ridge}
+    return job
 
 
 #: Views the light model is chosen on for ``basis="auto"`` (evenly spread over the file).
@@ -470,27 +467,15 @@ def _mean_psnr(values: list[float | None]) -> float | None:
     return psnr_from_mse(sum(10 ** (-v / 10) for v in values) / len(values))
 
 
-def _check_arguments(src, path, quant, view_rank, view_energy, tile_rows, coding):
-    """One-line errors for bad arguments; the plane codec (None with ``quant``)."""
-    from ..settings import EncodeSettings
+def _check_arguments(src, path, coding: dict[str, Any], view_rank, view_energy, tile_rows):
+    """One-line errors for bad arguments (``coding``: the coding fields,
+    :func:`btfcompress.settings.check_coding`); the plane codec (None with ``quant``)."""
+    from ..settings import check_coding
     from .encode import _check_output
 
-    if quant is not None:
-        check_quant(quant)
-    codec, coding_loss, target_psnr, max_bytes, lossless, effort = coding
-    # the coding fields checked by the one validator, as for a fixed light model
-    EncodeSettings(
-        basis="legendre-fourier",
-        order=1,
-        quant=quant,
-        codec=codec,
-        coding_loss=coding_loss,
-        target_psnr=target_psnr,
-        max_bytes=max_bytes,
-        lossless=lossless,
-        codec_effort=effort,
-    ).validate()
-    plane_codec = None if quant is not None else pc.get_codec(codec, effort=effort)
+    check_coding(coding)  # as for a fixed light model: a quantised file meets no target
+    quant, codec = coding["quant"], coding["codec"]
+    plane_codec = None if quant is not None else pc.get_codec(codec, effort=coding["codec_effort"])
     if view_rank is not None and view_energy is not None:
         raise BtfError("view rank and view energy: give at most one")
     if view_energy is not None and not 0 < view_energy <= 1:
@@ -651,7 +636,7 @@ class _ViewPCA:
 
 def _encode_quantised(job: _Job, path, quant, view_rank, view_energy, tile_rows) -> dict:
     """Header version 1: mean and components uniformly quantised, zstd per row tile."""
-    src, mapper = job.src, job.mapper
+    src = job.src
     nv, p, h, w = src.num_views, job.model.num_latents, src.height, src.width
     with _one_torch_thread():
         planes, _, _ = job.project(with_error=False)
@@ -659,39 +644,52 @@ def _encode_quantised(job: _Job, path, quant, view_rank, view_energy, tile_rows)
         high = planes.amax(dim=(0, 2, 3)).to(torch.float64)
         pca = _ViewPCA.fit(planes.reshape(nv, -1), view_rank, view_energy, DEFAULT_VIEW_ENERGY)
         del planes
-    rank, scores = pca.rank, pca.scores
-    mu_p = pca.mean.reshape(p, h, w)
-    comps_p = pca.comps.reshape(rank, p, h, w)
-    comp_max = comps_p.abs().amax(dim=(0, 2, 3)).double() if rank else torch.zeros(p)
-    if quant in _LEVELS:
-        mstep, cstep = _steps(quant, low, high, rank, nv)
-        q_mean = torch.round(mu_p / mstep[:, None, None])
-        q_comp = comps_p.div_(cstep.to(torch.float32)[None, :, None, None]).round_()
-        deq_mean = q_mean * mstep[:, None, None]
-    else:
-        mstep = cstep = torch.zeros(p, dtype=torch.float64)
-        ftype = torch.float16 if quant == "f16" else torch.float32
-        biggest = max(float(mu_p.abs().max()), float(comp_max.max()))
-        if quant == "f16" and biggest > 65504:
-            raise BtfError("quant f16: latents exceed the float16 range; use f32 or u16")
-        q_mean, q_comp = mu_p.to(ftype), comps_p.to(ftype)
-        deq_mean = q_mean.to(torch.float64)
-    del pca.comps, comps_p
+    q = _Quantised.of(pca, quant, low, high, (nv, p, h, w))
     tiles = [[y0, min(h, y0 + tile_rows)] for y0 in range(0, h, tile_rows)]
-    config, tensors = job.state
-    with ContainerWriter(path) as writer:
-        for name, tensor in tensors.items():
-            writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
-        writer.add("views/scores", scores.numpy().astype(np.float64))
-        jobs = [
-            (q_mean[:, y0:y1].contiguous(), q_comp[:, :, y0:y1].contiguous(), quant in _LEVELS)
-            for y0, y1 in tiles
-        ]
-        encoded = (mapper or _map_local)(_encode_tile, jobs)
-        for i, (mean_enc, comp_enc) in enumerate(encoded):
-            writer.add_encoded(f"tile/{i:06d}/mean", mean_enc)
-            writer.add_encoded(f"tile/{i:06d}/comp", comp_enc)
-        quant_meta = {
+    encoded = _write_quantised(path, job, q, pca, tiles)
+    sse, count = _quantised_error(job, q, pca.scores, encoded, tiles)
+    report = job.report(path, sse, count, pca.rank, pca.kept)
+    report["quant"] = quant
+    return report
+
+
+@dataclass
+class _Quantised:
+    """The stored mean ``(P, H, W)`` and components ``(R, P, H, W)`` of a ``quant`` file
+    (integers, or the floats at ``f16`` / ``f32``), their steps and the header's record."""
+
+    mean: torch.Tensor
+    comp: torch.Tensor
+    mean_step: torch.Tensor  # (P,) float64; zeros for the float modes
+    step: torch.Tensor  # (P,) the components' step (ones for the float modes)
+    dequantised_mean: torch.Tensor  # (P, H, W) float64
+    integer: bool
+    meta: dict[str, Any]
+
+    @classmethod
+    def of(cls, pca: _ViewPCA, quant: str, low, high, shape) -> _Quantised:
+        """Quantise the cross-view PCA (its components in place: ``pca.comps`` is freed)."""
+        nv, p, h, w = shape
+        rank = pca.rank
+        mu_p = pca.mean.reshape(p, h, w)
+        comps_p = pca.comps.reshape(rank, p, h, w)
+        comp_max = comps_p.abs().amax(dim=(0, 2, 3)).double() if rank else torch.zeros(p)
+        integer = quant in _LEVELS
+        if integer:
+            mstep, cstep = _steps(quant, low, high, rank, nv)
+            q_mean = torch.round(mu_p / mstep[:, None, None])
+            q_comp = comps_p.div_(cstep.to(torch.float32)[None, :, None, None]).round_()
+            deq_mean = q_mean * mstep[:, None, None]
+        else:
+            mstep = cstep = torch.zeros(p, dtype=torch.float64)
+            ftype = torch.float16 if quant == "f16" else torch.float32
+            biggest = max(float(mu_p.abs().max()), float(comp_max.max()))
+            if quant == "f16" and biggest > 65504:
+                raise BtfError("quant f16: latents exceed the float16 range; use f32 or u16")
+            q_mean, q_comp = mu_p.to(ftype), comps_p.to(ftype)
+            deq_mean = q_mean.to(torch.float64)
+        del pca.comps, comps_p
+        meta = {
             "dtype": quant,
             "mean_step": mstep.tolist(),
             "comp_step": cstep.tolist(),
@@ -700,36 +698,57 @@ def _encode_quantised(job: _Job, path, quant, view_rank, view_energy, tile_rows)
             "mean_max": mu_p.abs().amax(dim=(1, 2)).tolist(),
             "comp_max": comp_max.tolist(),
         }
+        step = cstep if integer else torch.ones(p, dtype=torch.float64)
+        return cls(q_mean, q_comp, mstep, step, deq_mean, integer, meta)
+
+
+def _write_quantised(path, job: _Job, q: _Quantised, pca: _ViewPCA, tiles) -> list:
+    """Write the version-1 file; the zstd-coded tiles (the workers rebuild from them)."""
+    _, tensors = job.state
+    with ContainerWriter(path) as writer:
+        for name, tensor in tensors.items():
+            writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
+        writer.add("views/scores", pca.scores.numpy().astype(np.float64))
+        jobs = [
+            (q.mean[:, y0:y1].contiguous(), q.comp[:, :, y0:y1].contiguous(), q.integer)
+            for y0, y1 in tiles
+        ]
+        encoded = (job.mapper or _map_local)(_encode_tile, jobs)
+        for i, (mean_enc, comp_enc) in enumerate(encoded):
+            writer.add_encoded(f"tile/{i:06d}/mean", mean_enc)
+            writer.add_encoded(f"tile/{i:06d}/comp", comp_enc)
         writer.meta.update(
             job.header(
-                view_rank=rank, view_energy=pca.kept, quant=quant_meta, tiles=tiles, version=1
+                view_rank=pca.rank, view_energy=pca.kept, quant=q.meta, tiles=tiles, version=1
             )
         )
-    # what decoding will return, against the source
-    step = cstep if quant in _LEVELS else torch.ones(p, dtype=torch.float64)
+    return encoded
+
+
+def _quantised_error(job: _Job, q: _Quantised, scores, encoded, tiles) -> tuple[float, int]:
+    """Squared error and count over every (view, light) of what the file decodes to."""
+    src, mapper = job.src, job.mapper
     if mapper is None:
         errs = _over_views(
             lambda v, values: _measure(
                 values,
-                _view_latents(deq_mean, q_comp, step, scores[v]),
+                _view_latents(q.dequantised_mean, q.comp, q.step, scores[v]),
                 job.dirs[v],
                 job.state,
                 job.stages,
                 job.kw,
             ),
-            nv,
+            src.num_views,
             src.read_view_values,
             desc="measure",
             quiet=job.quiet,
         )
     else:  # workers rebuild the dequantised planes from the coded tiles (small) themselves
-        del deq_mean, q_comp
-        coded = (encoded, tiles, mstep, step, quant in _LEVELS, job.state, job.stages, job.kw)
-        jobs = [(_remote_spec(src, v), scores[v], job.dirs[v]) for v in range(nv)]
+        del q.dequantised_mean, q.comp
+        coded = (encoded, tiles, q.mean_step, q.step, q.integer, job.state, job.stages, job.kw)
+        jobs = [(_remote_spec(src, v), scores[v], job.dirs[v]) for v in range(src.num_views)]
         errs = mapper(_measure_remote, jobs, common=coded)
-    report = job.report(path, sum(e[0] for e in errs), sum(e[1] for e in errs), rank, pca.kept)
-    report["quant"] = quant
-    return report
+    return sum(e[0] for e in errs), sum(e[1] for e in errs)
 
 
 def _coding_setup(job: _Job) -> Any:
