@@ -723,13 +723,30 @@ def _write_states(writer: ContainerWriter, model: LightModel, pca, dirs=None) ->
     return config, tensors, spatial_config
 
 
+def _file_header(pipe, states: tuple, texel_groups, **fields: Any) -> FileHeader:
+    """The header of a file of ``pipe`` (``states``: what :func:`_write_states` returned;
+    ``fields``: the rest, ``quant``, ``encoder``, ...)."""
+    config, tensors, spatial_config = states
+    return FileHeader(
+        source=SourceInfo.of(pipe.source, pipe.dirs),
+        color=pipe.colour.state(),
+        transfer=pipe.transfer.state(),
+        model={"config": config, "tensors": sorted(tensors)},
+        num_latents=pipe.model.num_latents,
+        spatial=spatial_config,
+        tile_rows=pipe.rows,
+        tiles=pipe.tiles,
+        coefficients={"per_channel": pipe.model.per_channel_counts, "texel_groups": texel_groups},
+        **fields,
+    )
+
+
 def _write_coded(path, pipe, plan, tiles, pca, encoder):
     """Write the container: model, spatial and coding tensors, coded tiles, header."""
     import numpy as np
 
-    source, p = pipe.source, pipe.model.num_latents
     with ContainerWriter(path, compact_header=True) as writer:
-        config, tensors, spatial_config = _write_states(writer, pipe.model, pca, pipe.dirs)
+        states = _write_states(writer, pipe.model, pca, pipe.dirs)
         for name, array in plan.coder.tensors().items():
             writer.add(f"coding/{name}", array)
         orders = plan.coder.orders
@@ -744,20 +761,11 @@ def _write_coded(path, pipe, plan, tiles, pca, encoder):
             writer.add(
                 f"tile/{i:06d}", np.frombuffer(b"".join(blobs), dtype=np.uint8), compress=False
             )
-        header = FileHeader(
-            source=SourceInfo.of(source, pipe.dirs),
-            color=pipe.colour.state(),
-            transfer=pipe.transfer.state(),
-            model={"config": config, "tensors": sorted(tensors)},
-            num_latents=p,
+        header = _file_header(
+            pipe,
+            states,
+            None if orders is None else orders.to_meta(),
             quant=None,
-            spatial=spatial_config,
-            tile_rows=pipe.rows,
-            tiles=pipe.tiles,
-            coefficients={
-                "per_channel": pipe.model.per_channel_counts,
-                "texel_groups": None if orders is None else orders.to_meta(),
-            },
             encoder=encoder,
             coding={**plan.coder.to_meta(), "lengths": lengths},
             version=HEADER_VERSION if orders is None else HEADER_VERSION_GROUPS,
@@ -814,7 +822,7 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
     source, p = pipe.source, pipe.model.num_latents
     sse, count = 0.0, 0
     with ContainerWriter(path) as writer:
-        config, tensors, spatial_config = _write_states(writer, pipe.model, pca)
+        states = _write_states(writer, pipe.model, pca)
         for i, (y0, y1) in enumerate(progress(pipe.tiles, desc="quantise", quiet=quiet)):
             q = quantizer.forward(stored[i])
             writer.add(f"tile/{i:06d}", q)
@@ -825,18 +833,8 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
             sse += tile_sse
             count += tile_count
             del rec
-        header = FileHeader(
-            source=SourceInfo.of(source, pipe.dirs),
-            color=pipe.colour.state(),
-            transfer=pipe.transfer.state(),
-            model={"config": config, "tensors": sorted(tensors)},
-            num_latents=p,
-            quant=quantizer.state(meter.low, meter.high),
-            spatial=spatial_config,
-            tile_rows=pipe.rows,
-            tiles=pipe.tiles,
-            coefficients={"per_channel": pipe.model.per_channel_counts, "texel_groups": None},
-            encoder=encoder,
+        header = _file_header(
+            pipe, states, None, quant=quantizer.state(meter.low, meter.high), encoder=encoder
         )
         writer.meta.update(header.to_json())
     return sse, count

@@ -11,10 +11,23 @@ from ..infra.errors import BtfError
 from . import open_stack
 from .stack import ImageStackSource
 
-__all__ = ["describe_stack"]
+__all__ = ["describe_stack", "image_fields"]
 
 #: .btfd value files up to this size are scanned for ``max_value`` without --check.
 _CHEAP_SCAN_BYTES = 64 * 2**20
+
+
+def image_fields(src) -> dict:
+    """What ``info`` shows of a source's images (one view's or every view's): lights, size,
+    channels, bit depth and colour space."""
+    return {
+        "lights": src.num_lights,
+        "width": src.width,
+        "height": src.height,
+        "channels": src.channels,
+        "bit_depth": src.bit_depth,
+        "color_space": src.color_space,
+    }
 
 
 def describe_stack(path: str | Path, *, check: bool = False, **options) -> dict:
@@ -39,12 +52,7 @@ def describe_stack(path: str | Path, *, check: bool = False, **options) -> dict:
     out = {
         "path": str(path),
         "format": src.format,
-        "lights": src.num_lights,
-        "width": src.width,
-        "height": src.height,
-        "channels": src.channels,
-        "bit_depth": src.bit_depth,
-        "color_space": src.color_space,
+        **image_fields(src),
         "elevation_deg": [round(float(elev.min()), 4), round(float(elev.max()), 4)],
         "max_value": max_value,
         "raw_bytes": src.raw_bytes(),

@@ -39,6 +39,17 @@ def _folder(path: Path) -> Path | None:
     return None
 
 
+def _rows_per_image(file: Path, what: str, images: int, names_file: Path, notes: list):
+    """The 3-column rows of ``file``, one per image listed in ``names_file``."""
+    rows, _ = parse_rows(read_text(file), str(file), columns=3, notes=notes)
+    if rows.shape[0] != images:
+        raise BtfError(
+            f"{file}: {rows.shape[0]} {what} for {images} "
+            f"images in {names_file.name}; expected one per image"
+        )
+    return rows
+
+
 def is_diligent(path: Path) -> bool:
     return _folder(path) is not None
 
@@ -60,21 +71,11 @@ def open_diligent(
     notes: list[str] = []
     names, name_lines = parse_names(read_text(names_file), str(names_file))
     dirs_file = folder / "light_directions.txt"
-    dirs, _ = parse_rows(read_text(dirs_file), str(dirs_file), columns=3, notes=notes)
-    if dirs.shape[0] != len(names):
-        raise BtfError(
-            f"{dirs_file}: {dirs.shape[0]} light directions for {len(names)} "
-            f"images in {names_file.name}; expected one per image"
-        )
+    dirs = _rows_per_image(dirs_file, "light directions", len(names), names_file, notes)
     divisors = None
     int_file = folder / "light_intensities.txt"
     if normalize_intensities and int_file.is_file():
-        divisors, _ = parse_rows(read_text(int_file), str(int_file), columns=3, notes=notes)
-        if divisors.shape[0] != len(names):
-            raise BtfError(
-                f"{int_file}: {divisors.shape[0]} intensity rows for {len(names)} "
-                f"images in {names_file.name}; expected one per image"
-            )
+        divisors = _rows_per_image(int_file, "intensity rows", len(names), names_file, notes)
     mask = None
     if (folder / "mask.png").is_file():
         ref = ImageRef(folder / "mask.png")

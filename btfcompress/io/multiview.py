@@ -240,6 +240,8 @@ def open_btf(path: str | Path, **options) -> MultiViewSource:
 
 def describe_btf(path: str | Path, **options) -> dict:
     """Views, lights, size of a BTF, from headers only."""
+    from .describe import image_fields
+
     path = Path(path)
     if is_ubo2014(path):
         return describe_ubo2014(path)
@@ -249,12 +251,7 @@ def describe_btf(path: str | Path, **options) -> dict:
         "path": str(path),
         "format": src.format,
         "views": src.num_views,
-        "lights": src.num_lights,
-        "width": src.width,
-        "height": src.height,
-        "channels": src.channels,
-        "bit_depth": src.bit_depth,
-        "color_space": src.color_space,
+        **image_fields(src),
         "view_theta_deg": [
             round(float(torch.rad2deg(theta).min()), 4),
             round(float(torch.rad2deg(theta).max()), 4),

@@ -66,6 +66,17 @@ def light_set(lights: str | int = "fibonacci") -> torch.Tensor:
     return fibonacci_hemisphere(int(lights))
 
 
+def _surface_meta(kind: str, seed, size, shading, height: torch.Tensor) -> dict:
+    """The metadata of a simulated surface's BTF (one view or many)."""
+    return {
+        "simulated": kind,
+        "seed": int(seed),
+        "size": int(size),
+        "shading": bool(shading),
+        "height_range": [float(height.min()), float(height.max())],
+    }
+
+
 def simulate_surface(
     kind: str,
     *,
@@ -83,13 +94,7 @@ def simulate_surface(
     """
     dirs = light_set(lights)
     height, albedo = surface_height_albedo(kind, size=size, seed=seed)
-    meta = {
-        "simulated": kind,
-        "seed": int(seed),
-        "size": int(size),
-        "shading": bool(shading),
-        "height_range": [float(height.min()), float(height.max())],
-    }
+    meta = _surface_meta(kind, seed, size, shading, height)
     return render_heightfield(
         height, dirs, albedo=albedo, shading=shading, quiet=quiet, metadata=meta
     )
@@ -180,13 +185,7 @@ def simulate_views(
     vdirs = view_set(int(views)) if isinstance(views, int) else torch.as_tensor(views)
     ldirs = lights if torch.is_tensor(lights) else light_set(lights)
     height, albedo = surface_height_albedo(kind, size=size, seed=seed)
-    meta = {
-        "simulated": kind,
-        "seed": int(seed),
-        "size": int(size),
-        "shading": bool(shading),
-        "height_range": [float(height.min()), float(height.max())],
-    }
+    meta = _surface_meta(kind, seed, size, shading, height)
     return render_heightfield_views(
         height, vdirs, ldirs, albedo=albedo, shading=shading, quiet=quiet, metadata=meta
     )

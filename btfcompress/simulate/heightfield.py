@@ -43,6 +43,29 @@ __all__ = [
 ]
 
 
+def _marches(dirs: torch.Tensor, span: float, limit, step: float, batch: int, quiet):
+    """The light batches of a shadow march: per batch with some light above the horizon,
+    ``(start, d, lit_any, slope, t, dcol, drow)``: its directions, which are not at the
+    zenith, the rise per texel of horizontal travel, the march positions ``t`` ``(S,)``
+    (far enough to climb ``span`` at the lowest light, at most ``limit`` texels) and the
+    column and row steps per texel of travel."""
+    horiz = torch.linalg.vector_norm(dirs[:, :2], dim=1)
+    starts = range(0, dirs.shape[0], batch)
+    for start in progress(starts, desc="shadows", total=len(starts), quiet=quiet):
+        d = dirs[start : start + batch]
+        hz = horiz[start : start + batch]
+        lit_any = hz > 1e-9
+        if not bool(lit_any.any()):
+            continue
+        slope = (d[:, 2] / hz.clamp(min=1e-9)).to(torch.float32)
+        reach = span / max(float(slope[lit_any].min()), 1e-6)
+        n_steps = max(1, int(math.ceil(min(reach, float(limit)) / step)))
+        t = torch.arange(1, n_steps + 1, dtype=torch.float32) * step  # (S,)
+        dcol = (d[:, 0] / hz.clamp(min=1e-9)).to(torch.float32)
+        drow = (-d[:, 1] / hz.clamp(min=1e-9)).to(torch.float32)
+        yield start, d, lit_any, slope, t, dcol, drow
+
+
 def shadow_mask(
     height: torch.Tensor,
     dirs: torch.Tensor,
@@ -82,7 +105,6 @@ def shadow_mask(
     dirs = torch.as_tensor(dirs, dtype=torch.float64)
     h, w = height.shape
     span = float(height.max() - height.min())
-    horiz = torch.linalg.vector_norm(dirs[:, :2], dim=1)
     out = torch.ones(dirs.shape[0], h, w, dtype=torch.bool)
     if span <= 0:
         return out
@@ -91,20 +113,8 @@ def shadow_mask(
     rows0 = torch.arange(h, dtype=torch.float32)[:, None].expand(h, w) + h
     cols0 = torch.arange(w, dtype=torch.float32)[None, :].expand(h, w) + w
     limit = max(h, w) if max_steps is None else min(max_steps, max(h, w))
-    starts = range(0, dirs.shape[0], batch)
-    for start in progress(starts, desc="shadows", total=len(starts), quiet=quiet):
-        d = dirs[start : start + batch]
-        hz = horiz[start : start + batch]
-        lit_any = hz > 1e-9
-        if not bool(lit_any.any()):
-            continue
-        # slope = rise per texel of horizontal travel
-        slope = (d[:, 2] / hz.clamp(min=1e-9)).to(torch.float32)
-        reach = span / max(float(slope[lit_any].min()), 1e-6)
-        n_steps = max(1, int(math.ceil(min(reach, float(limit)) / step)))
-        t = torch.arange(1, n_steps + 1, dtype=torch.float32) * step  # (S,)
-        dcol = (d[:, 0] / hz.clamp(min=1e-9)).to(torch.float32)
-        drow = (-d[:, 1] / hz.clamp(min=1e-9)).to(torch.float32)
+    for start, d, lit_any, slope, t, dcol, drow in _marches(dirs, span, limit, step, batch, quiet):
+        n_steps = t.shape[0]
         rr = rows0[None, None] + drow[:, None, None, None] * t[None, :, None, None]
         cc = cols0[None, None] + dcol[:, None, None, None] * t[None, :, None, None]
         grid = torch.stack([cc / (3 * w - 1), rr / (3 * h - 1)], dim=-1) * 2 - 1
@@ -284,24 +294,13 @@ def visible_from(
     dirs = torch.as_tensor(dirs, dtype=torch.float64)
     hw = max(height.shape)
     span = float(height.max() - z.min())
-    horiz = torch.linalg.vector_norm(dirs[:, :2], dim=1)
     out = torch.ones((dirs.shape[0], *rows.shape), dtype=torch.bool)
     if span <= 1e-4:
         return out
-    starts = range(0, dirs.shape[0], batch)
-    for start in progress(starts, desc="shadows", total=len(starts), quiet=quiet):
-        d = dirs[start : start + batch]
-        hz = horiz[start : start + batch]
-        lit_any = hz > 1e-9
-        if not bool(lit_any.any()):
-            continue
-        slope = (d[:, 2] / hz.clamp(min=1e-9)).to(torch.float32)
-        reach = span / max(float(slope[lit_any].min()), 1e-6)
-        n_steps = max(1, int(math.ceil(min(reach, float(hw)) / step)))
-        t = torch.arange(1, n_steps + 1, dtype=torch.float32) * step
-        shape = (-1, n_steps) + (1,) * rows.ndim
-        dcol = (d[:, 0] / hz.clamp(min=1e-9)).to(torch.float32)[:, None] * t[None]
-        drow = (-d[:, 1] / hz.clamp(min=1e-9)).to(torch.float32)[:, None] * t[None]
+    for start, _, lit_any, slope, t, dcol, drow in _marches(dirs, span, hw, step, batch, quiet):
+        shape = (-1, t.shape[0]) + (1,) * rows.ndim
+        dcol = dcol[:, None] * t[None]
+        drow = drow[:, None] * t[None]
         ground = sample_periodic(
             height, rows[None, None] + drow.reshape(shape), cols[None, None] + dcol.reshape(shape)
         )
