@@ -46,30 +46,27 @@ CONFIGS: list[tuple[str, str, list[str]]] = [
     ("lion-pca9", "lion", ["--basis", "pca", "--coeffs", "9"]),
     ("lion-orders", "lion", ["--basis", "hsh", "--order", "4", "--texel-orders", "always"]),
     ("lion-ycocg", "lion", ["--basis", "pca", "--coeffs", "6", "--color", "ycocg"]),
-    # multi-view (3 views x 40 lights, 16 x 16): image-coded, quantised, the targets
-    ("mv-hsh3", "mview", ["--basis", "hsh", "--order", "3"]),
-    ("mv-u8", "mview", ["--basis", "hsh", "--order", "3", "--quant", "u8"]),
-    ("mv-f16", "mview", ["--basis", "legendre-fourier", "--order", "2", "--quant", "f16"]),
-    ("mv-pca", "mview", ["--basis", "pca", "--coeffs", "6"]),
-    ("mv-zstd", "mview", ["--basis", "hsh", "--order", "2", "--codec", "zstd"]),
-    ("mv-lossless", "mview", ["--basis", "hsh", "--order", "2", "--lossless"]),
-    ("mv-rank1", "mview", ["--basis", "hsh", "--order", "2", "--view-rank", "1"]),
-    ("mv-energy", "mview", ["--basis", "hsh", "--order", "2", "--view-energy", "0.9"]),
-    (
-        "mv-ycbcr",
-        "mview",
-        ["--basis", "hsh", "--order", "3", "--color", "ycbcr", "--chroma-coeffs", "4"],
-    ),
-    ("mv-maxbytes", "mview", ["--basis", "hsh", "--order", "3", "--max-bytes", "18000"]),
-    ("mv-psnr", "mview", ["--basis", "hsh", "--order", "3", "--target-psnr", "40"]),
-    ("mv-auto", "mview", []),
-    ("mv-workers", "mview", ["--basis", "hsh", "--order", "3", "--workers", "2"]),
-    (
-        "mv-u8-workers",
-        "mview",
-        ["--basis", "hsh", "--order", "3", "--quant", "u8", "--workers", "2"],
-    ),
 ]
+
+#: Multi-view configurations (3 views x 40 lights, 16 x 16): image-coded, quantised, the
+#: targets, auto, over workers (``mv-u8-workers`` is refused before this change's fix).
+MULTI_VIEW: dict[str, list[str]] = {
+    "mv-hsh3": ["--basis", "hsh", "--order", "3"],
+    "mv-u8": ["--basis", "hsh", "--order", "3", "--quant", "u8"],
+    "mv-f16": ["--basis", "legendre-fourier", "--order", "2", "--quant", "f16"],
+    "mv-pca": ["--basis", "pca", "--coeffs", "6"],
+    "mv-zstd": ["--basis", "hsh", "--order", "2", "--codec", "zstd"],
+    "mv-lossless": ["--basis", "hsh", "--order", "2", "--lossless"],
+    "mv-rank1": ["--basis", "hsh", "--order", "2", "--view-rank", "1"],
+    "mv-energy": ["--basis", "hsh", "--order", "2", "--view-energy", "0.9"],
+    "mv-ycbcr": ["--basis", "hsh", "--order", "3", "--color", "ycbcr", "--chroma-coeffs", "4"],
+    "mv-maxbytes": ["--basis", "hsh", "--order", "3", "--max-bytes", "18000"],
+    "mv-psnr": ["--basis", "hsh", "--order", "3", "--target-psnr", "40"],
+    "mv-auto": [],
+    "mv-workers": ["--basis", "hsh", "--order", "3", "--workers", "2"],
+    "mv-u8-workers": ["--basis", "hsh", "--order", "3", "--quant", "u8", "--workers", "2"],
+}
+CONFIGS += [(name, "mview", args) for name, args in MULTI_VIEW.items()]
 
 
 def _inputs(tmp: Path, data: Path | None) -> dict[str, str]:

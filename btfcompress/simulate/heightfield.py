@@ -66,6 +66,20 @@ def _marches(dirs: torch.Tensor, span: float, limit, step: float, batch: int, qu
         yield start, d, lit_any, slope, t, dcol, drow
 
 
+def _albedo(albedo, height: torch.Tensor) -> torch.Tensor:
+    """``albedo`` ``(H, W, C)`` float32 for ``height`` ``(H, W)`` (default: 0.8 grey)."""
+    if albedo is None:
+        albedo = torch.full(height.shape, 0.8)
+    albedo = torch.as_tensor(albedo, dtype=torch.float32)
+    if albedo.ndim == 2:
+        albedo = albedo[..., None]
+    if albedo.shape[:2] != height.shape:
+        raise BtfError(
+            f"albedo: expected shape {tuple(height.shape)} (+ channels), got {tuple(albedo.shape)}"
+        )
+    return albedo
+
+
 def shadow_mask(
     height: torch.Tensor,
     dirs: torch.Tensor,
@@ -180,15 +194,7 @@ def render_heightfield(
     """
     height = torch.as_tensor(height, dtype=torch.float32)
     dirs = torch.as_tensor(dirs, dtype=torch.float64)
-    if albedo is None:
-        albedo = torch.full(height.shape, 0.8)
-    albedo = torch.as_tensor(albedo, dtype=torch.float32)
-    if albedo.ndim == 2:
-        albedo = albedo[..., None]
-    if albedo.shape[:2] != height.shape:
-        raise BtfError(
-            f"albedo: expected shape {tuple(height.shape)} (+ channels), got {tuple(albedo.shape)}"
-        )
+    albedo = _albedo(albedo, height)
     vis = shadow_mask(height, dirs, quiet=quiet).to(torch.float32)  # (L, H, W)
     if shading:
         normals = height_normals(height)
@@ -348,15 +354,7 @@ def render_heightfield_views(
     height = torch.as_tensor(height, dtype=torch.float32)
     views = torch.as_tensor(view_dirs, dtype=torch.float64).reshape(-1, 3)
     dirs = torch.as_tensor(light_dirs, dtype=torch.float64).reshape(-1, 3)
-    if albedo is None:
-        albedo = torch.full(height.shape, 0.8)
-    albedo = torch.as_tensor(albedo, dtype=torch.float32)
-    if albedo.ndim == 2:
-        albedo = albedo[..., None]
-    if albedo.shape[:2] != height.shape:
-        raise BtfError(
-            f"albedo: expected shape {tuple(height.shape)} (+ channels), got {tuple(albedo.shape)}"
-        )
+    albedo = _albedo(albedo, height)
     normals = height_normals(height)
     out = []
     for vi in range(views.shape[0]):
