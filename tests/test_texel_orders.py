@@ -70,22 +70,47 @@ def always_file(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="regressed with the compact header (version 4): the flat half keeps 12.75 terms "
-    "on average against the gravel half's 10.75; cause not found yet (not the packed light "
-    "directions, the compact JSON or the container, each ruled out alone). --texel-orders "
-    "is off by default and measured to save nothing",
-)
-def test_flat_half_keeps_fewer_terms_than_gravel(always_file):
+def test_always_writes_a_valid_count_map(always_file):
+    """(The flat half is not expected to keep fewer terms than the gravel half: a cut
+    plane decodes as its global mean, which the gravel half pulls away from the flat
+    half's values, so at 33 dB the flat half keeps more terms; at this 30 dB every plane
+    of rank >= 8 is dropped globally and every block keeps 8. Before header v4 the flat
+    half "won" by rounding noise in those ties: :func:`test_a_tie_keeps_the_fewest_terms`.)"""
     btf, path, report = always_file
     t = report["texel_orders"]
-    assert t["used"] and t["groups"] >= 2 and abs(sum(t["fractions"]) - 1) < 1e-9
+    assert t["used"] and t["groups"] >= 1 and abs(sum(t["fractions"]) - 1) < 1e-9
     stack = CompressedStack(path)
     k = stack.coder.orders.count_map(0, btf.height, btf.width)
-    half = btf.width // 2
-    assert k[:, :half].mean() < k[:, half:].mean()
     assert k.min() >= 1 and k.max() <= t["full_count"]
+    assert sorted({int(v) for v in k.ravel()}) == t["counts"]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_tie_keeps_the_fewest_terms(seed):
+    """Ranks whose planes the global plan drops decode the same kept or cut (their fill),
+    so the chooser's cost ties exactly over them: every block keeps 1 + the highest rank
+    with a coded plane, not a count picked by the rounding of two differently ordered sums
+    (the old cost gave counts up to 11 here)."""
+    from btfcompress.codec.planes.texelorders import BlockStats, choose
+
+    rng = np.random.default_rng(seed)
+    blocks, ranks = 64, list(range(12)) * 3  # 3 channels of 12 nested ranks
+    p = len(ranks)
+    scale = np.logspace(0, -3, p)[:, None]
+    n = np.full(blocks, 256.0)
+    s1 = rng.normal(0, 50, (p, blocks)) * scale
+    s2 = s1**2 / 256 + rng.uniform(0, 10, (p, blocks)) * scale
+    dropped = np.array([r >= 5 for r in ranks])  # ranks 5.. dropped by the global plan
+    plane_bytes = np.where(dropped, 0.0, rng.uniform(1, 5, p))
+    fill = rng.normal(0, 0.1, p) + np.where(dropped, 0.0, 5.0)  # a cut coded plane costs
+    gains, mse = rng.uniform(0.1, 3, p), rng.uniform(1e-4, 1e-2, p)
+    stats = BlockStats(n, s1, s2, (8, 8))
+    orders, err = choose(stats, ranks, gains, plane_bytes, mse, dropped, fill, 1e-3, 16)
+    assert orders.counts == [5]
+    # the ranks >= 5 are cut everywhere: the cut error is their drop error, summed
+    g = gains[:, None] / n.sum()
+    drop = g * np.maximum(s2 - 2 * fill[:, None] * s1 + n * fill[:, None] ** 2, 0)
+    assert err == pytest.approx(drop[dropped].sum(), rel=1e-12)
 
 
 @pytest.mark.slow

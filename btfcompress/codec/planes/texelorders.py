@@ -319,11 +319,10 @@ def choose(
         if r >= 0:
             keep_r[r] += keep[p]
             cut_r[r] += cut[p]
-    # J(k) = sum_{r < k} keep_r + sum_{r >= k} cut_r, k = 1..top
-    kept = np.cumsum(keep_r, axis=0)
-    cuts = np.cumsum(cut_r[::-1], axis=0)[::-1]
-    j = kept + np.vstack([cuts[1:], np.zeros((1, n.size))])
-    k = np.argmin(j, axis=0) + 1
+    # J(k) = sum_{r < k} keep_r + sum_{r >= k} cut_r = sum_r cut_r + sum_{r < k} (keep_r -
+    # cut_r), k = 1..top: a rank whose planes are all dropped adds exactly 0 (its keep and
+    # cut are the same numbers), so a tie goes to the fewest terms, not to rounding noise
+    k = np.argmin(np.cumsum(keep_r - cut_r, axis=0), axis=0) + 1
     counts = sorted({int(v) for v in k})
     lookup = {c: i for i, c in enumerate(counts)}
     labels = np.array([lookup[int(v)] for v in k], np.uint8).reshape(stats.shape)
