@@ -1,24 +1,25 @@
 """Byte-identical files across a refactoring: ``python -m eval.identical_files record|check FILE``.
 
-Encodes a fixed set of configurations (a simulated gravel texture, 32 x 32, a
-simulated 3-view gravel ``.btfm``, 16 x 16, and the shared loewenkopf capture when
-present) through the CLI in this process and writes the sha256 of every ``.btfc``
-to ``FILE`` (``record``), or compares them with ``FILE`` (``check``: prints each
-configuration, ``same`` or ``DIFFERENT``, and exits 1 if any differs). Run
-``record`` on the code before a change and ``check`` after it.
+Encodes a fixed set of configurations (a simulated gravel texture, 32 x 32, and
+the shared loewenkopf capture when present) through the CLI in this process and
+writes the sha256 of every ``.btfc`` to ``FILE`` (``record``), or compares them
+with ``FILE`` (``check``: prints each configuration, ``same`` or ``DIFFERENT``,
+and exits 1 if any differs). Run ``record`` on the code before a change and
+``check`` after it.
+
+The digest covers every byte of the file but the header's ``origin`` (a digest of the
+input's real path, which differs with each run's temporary input): the tensors' bytes as
+written, then the header's JSON without that key (:func:`file_digest`).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import hashlib
 import json
-import os
 import sys
 import tempfile
 from pathlib import Path
-from unittest import mock
 
 from .paths import shared_data_dir
 
@@ -48,25 +49,24 @@ CONFIGS: list[tuple[str, str, list[str]]] = [
     ("lion-ycocg", "lion", ["--basis", "pca", "--coeffs", "6", "--color", "ycocg"]),
 ]
 
-#: Multi-view configurations (3 views x 40 lights, 16 x 16): image-coded, quantised, the
-#: targets, auto, over workers (``mv-u8-workers`` is refused before this change's fix).
-MULTI_VIEW: dict[str, list[str]] = {
-    "mv-hsh3": ["--basis", "hsh", "--order", "3"],
-    "mv-u8": ["--basis", "hsh", "--order", "3", "--quant", "u8"],
-    "mv-f16": ["--basis", "legendre-fourier", "--order", "2", "--quant", "f16"],
-    "mv-pca": ["--basis", "pca", "--coeffs", "6"],
-    "mv-zstd": ["--basis", "hsh", "--order", "2", "--codec", "zstd"],
-    "mv-lossless": ["--basis", "hsh", "--order", "2", "--lossless"],
-    "mv-rank1": ["--basis", "hsh", "--order", "2", "--view-rank", "1"],
-    "mv-energy": ["--basis", "hsh", "--order", "2", "--view-energy", "0.9"],
-    "mv-ycbcr": ["--basis", "hsh", "--order", "3", "--color", "ycbcr", "--chroma-coeffs", "4"],
-    "mv-maxbytes": ["--basis", "hsh", "--order", "3", "--max-bytes", "18000"],
-    "mv-psnr": ["--basis", "hsh", "--order", "3", "--target-psnr", "40"],
-    "mv-auto": [],
-    "mv-workers": ["--basis", "hsh", "--order", "3", "--workers", "2"],
-    "mv-u8-workers": ["--basis", "hsh", "--order", "3", "--quant", "u8", "--workers", "2"],
-}
-CONFIGS += [(name, "mview", args) for name, args in MULTI_VIEW.items()]
+
+def file_digest(path: Path) -> str:
+    """sha256 of a ``.btfc``'s bytes before its header, then of its header's JSON without
+    ``origin`` (the input path's digest); the same as the whole file's for files that
+    differ only there."""
+    import zstandard
+
+    from btfcompress.codec.container import TRAILER
+
+    data = path.read_bytes()
+    offset, length, _, _ = TRAILER.unpack(data[-TRAILER.size :])
+    blob = data[offset : offset + length]
+    if blob[:1] != b"{":  # a compact header: zstd
+        blob = zstandard.ZstdDecompressor().decompress(blob)
+    header = json.loads(blob)
+    header.pop("origin", None)
+    text = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
+    return hashlib.sha256(data[:offset] + text).hexdigest()
 
 
 def _inputs(tmp: Path, data: Path | None) -> dict[str, str]:
@@ -86,20 +86,26 @@ def _inputs(tmp: Path, data: Path | None) -> dict[str, str]:
     return out
 
 
-def _fixed_origin(tmp: Path):
-    """A ``.btfc`` records a digest of its input's real path, here in a new temporary folder
-    each run: inside this context an input under ``tmp`` is recorded as if ``tmp`` were
-    ``/identical-files``, so that two runs write the same bytes."""
-    from btfcompress.infra import outputs
-
-    real = outputs.input_origin
-    root = os.path.realpath(tmp)
-
-    def origin(inputs):
-        paths = [os.path.realpath(p) for p in inputs]
-        return real([p.replace(root, "/identical-files", 1) for p in paths])
-
-    return mock.patch.object(outputs, "input_origin", origin)
+#: Multi-view configurations (a simulated 3-view gravel ``.btfm``, 40 lights, 16 x 16):
+#: image-coded, quantised, the targets, auto, over workers (``mv-u8-workers`` was refused
+#: before [door]'s fix; it gives ``mv-u8``'s file).
+MULTI_VIEW: dict[str, list[str]] = {
+    "mv-hsh3": ["--basis", "hsh", "--order", "3"],
+    "mv-u8": ["--basis", "hsh", "--order", "3", "--quant", "u8"],
+    "mv-f16": ["--basis", "legendre-fourier", "--order", "2", "--quant", "f16"],
+    "mv-pca": ["--basis", "pca", "--coeffs", "6"],
+    "mv-zstd": ["--basis", "hsh", "--order", "2", "--codec", "zstd"],
+    "mv-lossless": ["--basis", "hsh", "--order", "2", "--lossless"],
+    "mv-rank1": ["--basis", "hsh", "--order", "2", "--view-rank", "1"],
+    "mv-energy": ["--basis", "hsh", "--order", "2", "--view-energy", "0.9"],
+    "mv-ycbcr": ["--basis", "hsh", "--order", "3", "--color", "ycbcr", "--chroma-coeffs", "4"],
+    "mv-maxbytes": ["--basis", "hsh", "--order", "3", "--max-bytes", "18000"],
+    "mv-psnr": ["--basis", "hsh", "--order", "3", "--target-psnr", "40"],
+    "mv-auto": [],
+    "mv-workers": ["--basis", "hsh", "--order", "3", "--workers", "2"],
+    "mv-u8-workers": ["--basis", "hsh", "--order", "3", "--quant", "u8", "--workers", "2"],
+}
+CONFIGS += [(name, "mview", args) for name, args in MULTI_VIEW.items()]
 
 
 def digests(only: list[str] | None = None, data: Path | None = None) -> dict[str, str]:
@@ -108,9 +114,8 @@ def digests(only: list[str] | None = None, data: Path | None = None) -> dict[str
     from btfcompress.cli import main
 
     out = {}
-    with contextlib.ExitStack() as stack:
-        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        stack.enter_context(_fixed_origin(tmp))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
         inputs = _inputs(tmp, data)
         for name, key, args in CONFIGS:
             if key not in inputs or (only and name not in only):
@@ -120,7 +125,7 @@ def digests(only: list[str] | None = None, data: Path | None = None) -> dict[str
             if code not in (0, None):
                 out[name] = f"exit {code}"
             else:
-                out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+                out[name] = file_digest(path)
             print(f"{name}: {out[name][:16]}", file=sys.stderr, flush=True)
     return out
 

@@ -723,30 +723,13 @@ def _write_states(writer: ContainerWriter, model: LightModel, pca, dirs=None) ->
     return config, tensors, spatial_config
 
 
-def _file_header(pipe, states: tuple, texel_groups, **fields: Any) -> FileHeader:
-    """The header of a file of ``pipe`` (``states``: what :func:`_write_states` returned;
-    ``fields``: the rest, ``quant``, ``encoder``, ...)."""
-    config, tensors, spatial_config = states
-    return FileHeader(
-        source=SourceInfo.of(pipe.source, pipe.dirs),
-        color=pipe.colour.state(),
-        transfer=pipe.transfer.state(),
-        model={"config": config, "tensors": sorted(tensors)},
-        num_latents=pipe.model.num_latents,
-        spatial=spatial_config,
-        tile_rows=pipe.rows,
-        tiles=pipe.tiles,
-        coefficients={"per_channel": pipe.model.per_channel_counts, "texel_groups": texel_groups},
-        **fields,
-    )
-
-
 def _write_coded(path, pipe, plan, tiles, pca, encoder):
     """Write the container: model, spatial and coding tensors, coded tiles, header."""
     import numpy as np
 
+    source, p = pipe.source, pipe.model.num_latents
     with ContainerWriter(path, compact_header=True) as writer:
-        states = _write_states(writer, pipe.model, pca, pipe.dirs)
+        config, tensors, spatial_config = _write_states(writer, pipe.model, pca, pipe.dirs)
         for name, array in plan.coder.tensors().items():
             writer.add(f"coding/{name}", array)
         orders = plan.coder.orders
@@ -761,11 +744,20 @@ def _write_coded(path, pipe, plan, tiles, pca, encoder):
             writer.add(
                 f"tile/{i:06d}", np.frombuffer(b"".join(blobs), dtype=np.uint8), compress=False
             )
-        header = _file_header(
-            pipe,
-            states,
-            None if orders is None else orders.to_meta(),
+        header = FileHeader(
+            source=SourceInfo.of(source, pipe.dirs),
+            color=pipe.colour.state(),
+            transfer=pipe.transfer.state(),
+            model={"config": config, "tensors": sorted(tensors)},
+            num_latents=p,
             quant=None,
+            spatial=spatial_config,
+            tile_rows=pipe.rows,
+            tiles=pipe.tiles,
+            coefficients={
+                "per_channel": pipe.model.per_channel_counts,
+                "texel_groups": None if orders is None else orders.to_meta(),
+            },
             encoder=encoder,
             coding={**plan.coder.to_meta(), "lengths": lengths},
             version=HEADER_VERSION if orders is None else HEADER_VERSION_GROUPS,
@@ -822,7 +814,7 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
     source, p = pipe.source, pipe.model.num_latents
     sse, count = 0.0, 0
     with ContainerWriter(path) as writer:
-        states = _write_states(writer, pipe.model, pca)
+        config, tensors, spatial_config = _write_states(writer, pipe.model, pca)
         for i, (y0, y1) in enumerate(progress(pipe.tiles, desc="quantise", quiet=quiet)):
             q = quantizer.forward(stored[i])
             writer.add(f"tile/{i:06d}", q)
@@ -833,8 +825,18 @@ def _write_pass(path, pipe, stored, pca, quantizer, meter, encoder, quiet):
             sse += tile_sse
             count += tile_count
             del rec
-        header = _file_header(
-            pipe, states, None, quant=quantizer.state(meter.low, meter.high), encoder=encoder
+        header = FileHeader(
+            source=SourceInfo.of(source, pipe.dirs),
+            color=pipe.colour.state(),
+            transfer=pipe.transfer.state(),
+            model={"config": config, "tensors": sorted(tensors)},
+            num_latents=p,
+            quant=quantizer.state(meter.low, meter.high),
+            spatial=spatial_config,
+            tile_rows=pipe.rows,
+            tiles=pipe.tiles,
+            coefficients={"per_channel": pipe.model.per_channel_counts, "texel_groups": None},
+            encoder=encoder,
         )
         writer.meta.update(header.to_json())
     return sse, count
