@@ -330,14 +330,26 @@ def encode_multiview(
     """
     start = time.perf_counter()
     src, path = _as_source(data), Path(path)
-    fields = {"basis": basis, "order": order, "coeffs": coeffs, "chroma_coeffs": chroma_coeffs}
-    fields.update(color=color, model_options=model_options)
+    fields = {  # the light model's
+        "basis": basis,
+        "order": order,
+        "coeffs": coeffs,
+        "chroma_coeffs": chroma_coeffs,
+        "color": color,
+        "model_options": model_options,
+    }
     auto = None
     if basis == "auto":  # the light model the single-view chooser picks on a few views
         fields, auto = _auto_model(src, fields, domain, target_psnr)
-    coding = {"quant": quant, "codec": codec, "coding_loss": coding_loss}
-    coding.update(target_psnr=target_psnr, max_bytes=max_bytes, lossless=lossless)
-    coding["codec_effort"] = codec_effort
+    coding = {
+        "quant": quant,
+        "codec": codec,
+        "coding_loss": coding_loss,
+        "target_psnr": target_psnr,
+        "max_bytes": max_bytes,
+        "lossless": lossless,
+        "codec_effort": codec_effort,
+    }
     plane_codec = _check_arguments(src, path, coding, view_rank, view_energy, tile_rows)
     job = _prepare(src, fields, domain, ridge, learn_texels, mapper, quiet)
     if quant is not None:
@@ -345,8 +357,9 @@ def encode_multiview(
     else:
         targets = {"coding_loss": coding_loss, "target_psnr": target_psnr, "lossless": lossless}
         rows = tile_rows or CODING_TILE_ROWS
-        views = (view_rank, view_energy, rows)
-        report = _encode_coded(job, path, plane_codec, targets, max_bytes, *views)
+        report = _encode_coded(
+            job, path, plane_codec, targets, max_bytes, view_rank, view_energy, rows
+        )
     report.update(basis=fields["basis"], encode_seconds=time.perf_counter() - start)
     if auto is not None:
         report["auto"] = auto
