@@ -1,5 +1,6 @@
 """The same settings give byte-identical single-view files with 1 or 2 threads and 1 or 2
-Dask workers (multi-view worker determinism: tests/test_codec_multiview.py)."""
+Dask workers, and multi-view files with 1 or 2 workers through the CLI (the library's
+multi-view mapper: tests/test_codec_multiview.py)."""
 
 from __future__ import annotations
 
@@ -73,4 +74,18 @@ def test_workers_give_the_same_file(stack, tmp_path):
     here, spread = tmp_path / "here.btfc", tmp_path / "spread.btfc"
     _run("encode", str(stack), "-o", str(here), *options)
     _run("encode", str(stack), "-o", str(spread), "--workers", "2", *options)
+    assert _digest(here) == _digest(spread)
+
+
+@pytest.mark.parametrize("options", [["--quant", "u8"], []], ids=["u8", "coded"])
+def test_multiview_workers_give_the_same_file(tmp_path, options):
+    """A multi-view file over 2 workers, quantised (once refused with the single-stack
+    message) or image-coded: the same bytes as in this process."""
+    pytest.importorskip("distributed")
+    mv = tmp_path / "mv.btfm"
+    _run("simulate", "gravel", "--views", "3", "--size", "16", "--lights", "30", "-o", str(mv))
+    options = ["--basis", "hsh", "--order", "2", *options]
+    here, spread = tmp_path / "here.btfc", tmp_path / "spread.btfc"
+    _run("encode", str(mv), "-o", str(here), *options)
+    _run("encode", str(mv), "-o", str(spread), "--workers", "2", *options)
     assert _digest(here) == _digest(spread)
