@@ -6,6 +6,10 @@ writes the sha256 of every ``.btfc`` to ``FILE`` (``record``), or compares them
 with ``FILE`` (``check``: prints each configuration, ``same`` or ``DIFFERENT``,
 and exits 1 if any differs). Run ``record`` on the code before a change and
 ``check`` after it.
+
+The digest covers every byte of the file but the header's ``origin`` (a digest of the
+input's real path, which differs with each run's temporary input): the tensors' bytes as
+written, then the header's JSON without that key (:func:`file_digest`).
 """
 
 from __future__ import annotations
@@ -46,6 +50,25 @@ CONFIGS: list[tuple[str, str, list[str]]] = [
 ]
 
 
+def file_digest(path: Path) -> str:
+    """sha256 of a ``.btfc``'s bytes before its header, then of its header's JSON without
+    ``origin`` (the input path's digest); the same as the whole file's for files that
+    differ only there."""
+    import zstandard
+
+    from btfcompress.codec.container import TRAILER
+
+    data = path.read_bytes()
+    offset, length, _, _ = TRAILER.unpack(data[-TRAILER.size :])
+    blob = data[offset : offset + length]
+    if blob[:1] != b"{":  # a compact header: zstd
+        blob = zstandard.ZstdDecompressor().decompress(blob)
+    header = json.loads(blob)
+    header.pop("origin", None)
+    text = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
+    return hashlib.sha256(data[:offset] + text).hexdigest()
+
+
 def _inputs(tmp: Path, data: Path | None) -> dict[str, str]:
     from btfcompress.cli import main
 
@@ -75,7 +98,7 @@ def digests(only: list[str] | None = None, data: Path | None = None) -> dict[str
             if code not in (0, None):
                 out[name] = f"exit {code}"
             else:
-                out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+                out[name] = file_digest(path)
             print(f"{name}: {out[name][:16]}", file=sys.stderr, flush=True)
     return out
 

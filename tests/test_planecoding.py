@@ -129,7 +129,7 @@ def test_measured_blobs_decode_to_the_measured_error(name):
     lengths = [len(m.blobs[p][lv]) if lv != pc.DROP else 0 for p, lv in enumerate(levels)]
     out = pc.decode_tile(b"".join(blobs), lengths, levels, codec, offset, scale, fill, x.shape[1:])
     for p, lv in enumerate(levels):
-        sse = float(np.square(out[p].numpy().astype(np.float64) - x[p]).sum())
+        sse = float(np.square(out[p].astype(np.float64) - x[p]).sum())
         want = m.drop_sse[p] if lv == pc.DROP else m.sse[p, lv]
         assert sse == pytest.approx(want, rel=1e-4, abs=1e-9)
 
@@ -202,8 +202,8 @@ def test_plan_codes_tiles_and_the_header_decodes_them():
         blobs = plan.tile_blobs(i)
         nbytes += sum(map(len, blobs))
         back = coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], t.shape[1:])
-        dz = setup.rotation.forward(back) - setup.rotation.forward(t)
-        sse += float((dz.to(torch.float64).square().sum(dim=(1, 2)).numpy() * setup.gains).sum())
+        dz = setup.rotation.forward(back) - setup.rotation.forward(t.numpy())
+        sse += float((np.square(dz.astype(np.float64)).sum(axis=(1, 2)) * setup.gains).sum())
     assert nbytes == plan.allocation.bytes
     assert sse / (50 * 40) == pytest.approx(plan.allocation.mse, rel=1e-3)
     lossless = pc.plan_coding(tiles, 2, setup, codec, lossless=True)

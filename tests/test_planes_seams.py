@@ -48,7 +48,7 @@ def test_a_registered_codec_runs_through_the_stage_without_a_branch_on_its_name(
         coder = pc.PlaneCoder.from_meta(meta, plan.coder.tensors())
         back = coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], (16, 20))
         step = float(np.max(plan.coder.scale))
-        assert float((back - planes).abs().max()) <= step  # lossless up to the 16-bit map
+        assert float(np.abs(back - planes.numpy()).max()) <= step  # lossless up to the 16-bit map
     finally:
         del pc.CODECS["raw-test"]
 
@@ -118,12 +118,12 @@ def test_setup_reads_only_the_layout_and_makes_the_planes_orthonormal():
     basis = get_basis("hsh", order=2)
     setup = pc.setup_for_model(_ThirdParty(basis, 9), dirs)
     a = basis.evaluate(dirs.to(torch.float64))
-    q = a @ torch.linalg.inv(setup.rotation.blocks[0])
-    assert torch.allclose(q.T @ q, torch.eye(9, dtype=torch.float64), atol=1e-5)
+    q = a.numpy() @ np.linalg.inv(setup.rotation.blocks[0])
+    assert np.allclose(q.T @ q, np.eye(9), atol=1e-5)
     assert setup.gains.tolist() == [1 / 40] * 9
     # the same numbers as the library's own analytic model
     same = pc.setup_for_model(BasisModel(basis, [9]), dirs)
-    assert torch.equal(same.rotation.blocks[0], setup.rotation.blocks[0])
+    assert np.array_equal(same.rotation.blocks[0], setup.rotation.blocks[0])
     assert pc.plane_ranks(BasisModel(basis, [9])) == list(range(9))
     with pytest.raises(BtfError, match="nested light model"):
         pc.plane_ranks(_ThirdParty(basis, 9))  # no ranks declared

@@ -72,7 +72,8 @@ def test_at_a_target_error_the_sample_costs_at_most_3_percent_more_bytes(planes,
     for i, tile in enumerate(planes):
         blobs = fast.tile_blobs(i)
         back = fast.coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], tile.shape[1:])
-        sse += float((back.double() - tile.double()).square().sum(dim=(1, 2)).mean())
+        diff = back.astype(np.float64) - np.asarray(tile, np.float64)
+        sse += float(np.square(diff).sum(axis=(1, 2)).mean())
     texels = sum(t.shape[1] * t.shape[2] for t in planes)
     assert sse / texels == pytest.approx(fast.allocation.mse, rel=1e-3)
 
@@ -116,13 +117,13 @@ def test_auto_measures_small_images_exhaustively(codec):
 
 
 def test_sample_bands_stay_bounded_and_aligned():
-    rows = torch.arange(1000.0).reshape(1, 1000, 1)
+    rows = np.arange(1000.0).reshape(1, 1000, 1)
     s = SampleBands(band=4, stride=20, max_values=60)
     for a in range(0, 1000, 100):
         s.add(rows[:, a : a + 100])
     got = s.image()[0, :, 0]
-    assert got.numel() <= 60 + 4 * 2  # thinned as it grew
+    assert got.size <= 60 + 4 * 2  # thinned as it grew
     first = got.reshape(-1, 4)[:, 0]  # whole bands, evenly spaced
-    assert torch.all(got.reshape(-1, 4) - first[:, None] == torch.arange(4.0))
-    assert len(set(torch.diff(first).tolist())) == 1
+    assert np.all(got.reshape(-1, 4) - first[:, None] == np.arange(4.0))
+    assert len(set(np.diff(first).tolist())) == 1
     assert window([3, 1], pc.DROP) == [3] and window([], 2) == []

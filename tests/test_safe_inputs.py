@@ -165,8 +165,8 @@ def test_the_ridge_rotation_is_the_augmented_design():
     rot = LatentRotation.for_design(a, [9, 4], ridge=0.25)
     r = rot.blocks[0]
     assert r.shape == (9, 9) and rot.blocks[1].shape == (4, 4)
-    gram = a.T @ a + 0.25 * torch.eye(9, dtype=torch.float64)
-    torch.testing.assert_close(r.T @ r, gram, rtol=1e-5, atol=1e-5)  # float32-rounded R
+    gram = (a.T @ a + 0.25 * torch.eye(9, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(r.T @ r, gram, rtol=1e-5, atol=1e-5)  # float32-rounded R
     planes = torch.randn(13, 2, 3)
     torch.testing.assert_close(rot.inverse(rot.forward(planes)), planes, rtol=1e-4, atol=1e-4)
 

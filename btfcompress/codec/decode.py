@@ -108,28 +108,9 @@ class CompressedStack:
             )
 
     def _open_coding(self, h: FileHeader) -> None:
-        from .planes import PlaneCoder
+        from .coded import open_coder
 
-        try:
-            names = [f"r{c}" for c in range(len(h.coding.get("rotation") or []))]
-            names += ["mix"] if h.coding.get("mix") else []
-            tensors = {n: self.reader.read(f"coding/{n}") for n in names}
-            self.coder = PlaneCoder.from_meta(h.coding, tensors)
-            self.coding_lengths = [[int(n) for n in t] for t in h.coding["lengths"]]
-        except BtfError:  # a damaged tensor says so itself, naming the file
-            raise
-        except (KeyError, TypeError, ValueError) as exc:
-            raise BtfError(
-                f"{self.path}: incomplete .btfc coding header ({exc!r} missing or bad)"
-            ) from None
-        groups = h.coefficients.get("texel_groups")
-        if groups is not None:  # per-texel orders (header version 3)
-            from .planes import TENSOR, TexelOrders
-
-            labels = self.reader.read(TENSOR)
-            orders = TexelOrders.from_meta(groups, labels, str(self.path))
-            orders.fill = self.coder.fill  # a cut plane is its mean, as a dropped one
-            self.coder.orders = orders
+        self.coder, self.coding_lengths = open_coder(self.reader, h, str(self.path))
 
     def _open_quant(self, h: FileHeader) -> None:
         try:
@@ -152,7 +133,9 @@ class CompressedStack:
         if self.coder is not None:
             b = 1 if self.spatial is None else self.spatial.block
             shape = (-(-(y1 - y0) // b), -(-self.width // b))
-            planes = self.coder.decode_tile(blob, self.coding_lengths[i], shape, y0)
+            planes = torch.from_numpy(
+                self.coder.decode_tile(blob, self.coding_lengths[i], shape, y0)
+            )
         else:
             planes = self.quantizer.inverse_texel_major(blob)
         if self.spatial is not None:

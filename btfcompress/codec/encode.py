@@ -12,12 +12,12 @@ defines them.
 from __future__ import annotations
 
 import math
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from .. import __version__
@@ -29,15 +29,14 @@ from ..infra.progress import progress
 from ..io.source import StackSource
 from ..models import LightModel, build_light_model
 from ..settings import EncodeSettings, SettingError
+from . import coded
 from . import planes as pc
+from .coded import BUDGET_SLACK, CODING_LOSS_DB, CODING_TILE_ROWS
 from .container import ContainerWriter
 from .decode import reconstruct_planes
 from .header import (
-    HEADER_VERSION,
-    HEADER_VERSION_GROUPS,
     FileHeader,
     SourceInfo,
-    compact_meta,
     stored_dirs,
 )
 from .loss import QUIET_ABOVE_DB, WARN_LOSS_DB, warn_loss
@@ -52,17 +51,19 @@ from .streaming import (
     tile_rows,
 )
 
-__all__ = ["QUIET_ABOVE_DB", "WARN_LOSS_DB", "encode", "model_size", "project"]
+__all__ = [
+    "BUDGET_SLACK",
+    "CODING_LOSS_DB",
+    "CODING_TILE_ROWS",
+    "QUIET_ABOVE_DB",
+    "WARN_LOSS_DB",
+    "encode",
+    "model_size",
+    "project",
+]
 
 #: Patches sampled to learn the spatial PCA, by default.
 SPATIAL_SAMPLES = 20000
-#: Rows per coded tile by default (image codecs lose efficiency on thin strips: on
-#: RealRTI item3, PCA 16 at 0.2 dB coding loss, 64 rows cost 545 KB, 256 rows 512 KB).
-CODING_TILE_ROWS = 256
-#: Default coding loss: the PSNR the coding may cost against the unquantised model.
-CODING_LOSS_DB = 0.2
-#: ``max_bytes``: a file this fraction below the budget is re-allocated to spend it.
-BUDGET_SLACK = 0.03
 
 
 def project(
@@ -561,23 +562,17 @@ class _Grouped:
 
 
 def _group_tiles(pipe: _Pipeline, stored, rows: int) -> None:
-    """Merge consecutive projection tiles into coded tiles of at most ``rows`` rows."""
-    groups: list[list[int]] = []
-    merged: list[list[int]] = []
-    for j, (y0, y1) in enumerate(pipe.tiles):
-        if groups and y1 - merged[-1][0] <= max(rows, pipe.rows):
-            groups[-1].append(j)
-            merged[-1][1] = y1
-        else:
-            groups.append([j])
-            merged.append([y0, y1])
-    pipe.groups = groups
+    """Merge consecutive projection tiles into the coded tiles of
+    :func:`~btfcompress.codec.coded.coded_tiles` (at most ``rows`` rows)."""
+    merged = coded.coded_tiles(pipe.source.height, pipe.rows, rows)
+    pipe.groups = [[j for j, (y0, _) in enumerate(pipe.tiles) if a <= y0 < b] for a, b in merged]
     pipe.tiles = merged
     pipe.rows = max(y1 - y0 for y0, y1 in merged)
 
 
 def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, mapper=None, **targets):
-    """Measure, allocate and write the coded planes; the PSNR of what decoding returns.
+    """Measure, allocate and write the coded planes (:mod:`btfcompress.codec.coded`); the
+    PSNR of what decoding returns.
 
     With ``max_bytes``, the header and tensors besides the tiles are first
     estimated, then measured from the written file, and the allocation re-spent
@@ -585,136 +580,87 @@ def _code_pass(path, pipe, stored, pca, setup, codec, encoder, unq, quiet, mappe
     """
     groups = getattr(pipe, "groups", [[i] for i in range(len(pipe.tiles))])
     tiles = _Grouped(stored, groups)
-    base = unq.mse
     texel_orders = targets.pop("texel_orders", "off")
-    target_mse, max_bytes = _coding_target(base, **targets)
-    budget = None
-    if max_bytes is not None:  # a first guess, low (the measured levels must cover the
-        # budget: a re-allocation cannot reach levels not measured); corrected below
-        _, tensors = pipe.model.state()
-        overhead = 1024 + sum(torch.as_tensor(t).nbytes for t in tensors.values()) // 4
-        if pca is not None:
-            overhead += pca.mean.nbytes + pca.components.nbytes
-        budget = max(0, max_bytes - overhead)
-    plan = pc.plan_coding(
+    refine = None
+    if texel_orders != "off":
+
+        def refine(plan, tiles, target_mse, budget):
+            from .planes import plan_with_orders
+
+            plan, _, report = plan_with_orders(
+                plan,
+                tiles,
+                [tuple(t) for t in pipe.tiles],
+                setup,
+                pipe.model,
+                codec,
+                height=pipe.source.height,
+                width=pipe.source.width,
+                target_mse=target_mse,
+                max_bytes=budget,
+                progress_fn=lambda it: progress(it, desc="measure cut", quiet=quiet),
+                always=texel_orders == "always",
+            )
+            cut = report.get("cut_mse", 0.0) if plan.coder.orders is not None else 0.0
+            return plan, cut, report
+
+    result = coded.encode_planes(
+        path,
         tiles,
-        len(tiles),
+        _file_parts(pipe, pca, encoder),
         setup,
-        codec,
-        target_mse=target_mse,
-        max_bytes=budget,
-        lossless=targets["lossless"],
+        base_mse=unq.mse,
+        codec=codec,
         progress_fn=lambda it: progress(it, desc="measure", quiet=quiet),
         mapper=mapper,
+        refine=refine,
+        **targets,
     )
-    orders_report = None
-    if texel_orders != "off":
-        from .planes import plan_with_orders
-
-        plan, _, orders_report = plan_with_orders(
-            plan,
-            tiles,
-            [tuple(t) for t in pipe.tiles],
-            setup,
-            pipe.model,
-            codec,
-            height=pipe.source.height,
-            width=pipe.source.width,
-            target_mse=target_mse,
-            max_bytes=budget,
-            progress_fn=lambda it: progress(it, desc="measure cut", quiet=quiet),
-            always=texel_orders == "always",
-        )
-    if max_bytes is None:
-        _write_coded(path, pipe, plan, tiles, pca, encoder)
-    else:
-        cut = (orders_report or {}).get("cut_mse", 0.0) if plan.coder.orders is not None else 0.0
-        within = None if target_mse is None else target_mse - cut
-        _write_within(path, max_bytes, pipe, plan, tiles, pca, encoder, within)
-    sse, count = _decoded_error(path, pipe, quiet)
-    coding = plan.allocation.to_json(codec)
-    coding["target_coding_mse"] = target_mse
-    coding["unquantised_mse"] = base
-    coding["plane_mse"] = plan.allocation.plane_mse
-    coding["texel_orders"] = orders_report
+    sse, count = _decoded_error(path, pipe, pca, quiet)
+    coding = {
+        **result.coding,
+        "plane_mse": result.plane_mse,
+        "texel_orders": result.texel_orders,
+    }
     return sse, count, coding
 
 
-def _write_within(path, max_bytes, pipe, plan, tiles, pca, encoder, target_mse) -> None:
-    """Write a file of at most ``max_bytes`` that spends it: sized in a temporary file,
-    re-allocated with what the header and tensors really take (until the file is within
-    :data:`BUDGET_SLACK` of ``max_bytes``, or the allocation stops growing), then moved to
-    ``path`` (nothing is written there if it cannot fit)."""
-    import os
-
-    from ..infra.atomic import commit
-
-    with tempfile.TemporaryDirectory(dir=path.parent if str(path.parent) else ".") as tmp:
-        trial = Path(tmp) / "size.btfc"
-        best = Path(tmp) / "best.btfc"
-        have = 0
-        for _ in range(6):
-            _write_coded(trial, pipe, plan, tiles, pca, encoder)
-            size = trial.stat().st_size
-            fixed = size - plan.allocation.bytes
-            if size <= max_bytes:
-                grown = size > have
-                if grown:
-                    os.replace(trial, best)
-                    have = size
-                if size >= (1 - BUDGET_SLACK) * max_bytes or not grown or target_mse is not None:
-                    break
-            elif fixed > max_bytes:
-                raise BtfError(
-                    f"max_bytes {max_bytes}: the model and header alone take {fixed} bytes"
-                )
-            before = plan.allocation.bytes
-            plan.reallocate(max_bytes=max_bytes - fixed - 16, target_mse=target_mse)
-            if have and plan.allocation.bytes <= before:
-                break  # more codestream bytes cannot be spent (every plane at its finest)
-        if not have:
-            raise BtfError(f"max_bytes {max_bytes}: the allocation did not converge; raise it")
-        commit(best, path)  # atomic.commit: a late Ctrl-C finds it complete
-
-
-def _coding_target(base_mse, *, coding_loss, target_psnr, max_bytes, lossless):
-    """``(target coding MSE, codestream budget)`` from the user's targets.
-
-    The coding error adds to the unquantised model's (``base_mse``, stored scale):
-    in the orthonormal planes it is orthogonal to the fit residual; clipping to the
-    stored range only lowers it.
-    """
-    if lossless:
-        return None, None
-    if target_psnr is not None:
-        target = 10 ** (-target_psnr / 10) - base_mse
-        if target <= 0:
-            raise BtfError(
-                f"target_psnr {target_psnr:g}: impossible for this model; it reaches at most "
-                f"{psnr_from_mse(base_mse):.2f} dB on the fitted lights (unquantised)"
-            )
-    elif max_bytes is not None:  # a budget is a target: the least error within it
-        return None, max_bytes
-    else:
-        target = base_mse * (10 ** (coding_loss / 10) - 1)
-    return target, max_bytes
-
-
-def _write_states(writer: ContainerWriter, model: LightModel, pca, dirs=None) -> tuple:
-    """Store the light model's and the spatial PCA's tensors; return what the header needs:
-    the model config, its tensors and the spatial config. With ``dirs`` (a compact file),
-    a model tensor equal to them is not stored (the header names it in ``from_source``)."""
-    config, tensors = model.state()
-    shared = []
+def _file_parts(pipe: _Pipeline, pca, encoder) -> coded.FileParts:
+    """What the coded file records besides its planes: the stages, the light model's state
+    (a tensor equal to the stored light directions named in ``from_source``, not stored
+    twice), the spatial PCA's."""
+    config, tensors = pipe.model.state()
+    arrays, shared = {}, []
     for name, tensor in tensors.items():
         t = torch.as_tensor(tensor).detach().cpu()
-        if dirs is not None and t.shape == dirs.shape and torch.equal(t.to(dirs.dtype), dirs):
+        if t.shape == pipe.dirs.shape and torch.equal(t.to(pipe.dirs.dtype), pipe.dirs):
             shared.append(name)
-            continue
-        writer.add(f"model/{name}", t.numpy())
-    tensors = {k: v for k, v in tensors.items() if k not in shared}
-    if shared:
-        config = {**config, "from_source": shared}
+        arrays[name] = t.numpy()
+    spatial, spatial_tensors = {"kind": "none", "block": 1, "rank": None}, {}
+    if pca is not None:
+        spatial, spatial_tensors = pca.state()
+    return coded.FileParts(
+        source=SourceInfo.of(pipe.source, pipe.dirs),
+        color=pipe.colour.state(),
+        transfer=pipe.transfer.state(),
+        model_config=config,
+        model_tensors=arrays,
+        num_latents=pipe.model.num_latents,
+        per_channel=pipe.model.per_channel_counts,
+        encoder=encoder,
+        tiles=[list(t) for t in pipe.tiles],
+        from_source=shared,
+        spatial=spatial,
+        spatial_tensors=spatial_tensors,
+    )
+
+
+def _write_states(writer: ContainerWriter, model: LightModel, pca) -> tuple:
+    """Store the light model's and the spatial PCA's tensors (a ``--quant`` file); return
+    what the header needs: the model config, its tensors and the spatial config."""
+    config, tensors = model.state()
+    for name, tensor in tensors.items():
+        writer.add(f"model/{name}", torch.as_tensor(tensor).detach().cpu().numpy())
     spatial_config = {"kind": "none", "block": 1, "rank": None}
     if pca is not None:
         spatial_config, spatial_tensors = pca.state()
@@ -723,62 +669,22 @@ def _write_states(writer: ContainerWriter, model: LightModel, pca, dirs=None) ->
     return config, tensors, spatial_config
 
 
-def _write_coded(path, pipe, plan, tiles, pca, encoder):
-    """Write the container: model, spatial and coding tensors, coded tiles, header."""
-    import numpy as np
-
-    source, p = pipe.source, pipe.model.num_latents
-    with ContainerWriter(path, compact_header=True) as writer:
-        config, tensors, spatial_config = _write_states(writer, pipe.model, pca, pipe.dirs)
-        for name, array in plan.coder.tensors().items():
-            writer.add(f"coding/{name}", array)
-        orders = plan.coder.orders
-        if orders is not None:
-            from .planes import TENSOR
-
-            writer.add(TENSOR, orders.labels)
-        lengths = []
-        for i in range(len(pipe.tiles)):
-            blobs = plan.tile_blobs(i)
-            lengths.append([len(b) for b in blobs])
-            writer.add(
-                f"tile/{i:06d}", np.frombuffer(b"".join(blobs), dtype=np.uint8), compress=False
-            )
-        header = FileHeader(
-            source=SourceInfo.of(source, pipe.dirs),
-            color=pipe.colour.state(),
-            transfer=pipe.transfer.state(),
-            model={"config": config, "tensors": sorted(tensors)},
-            num_latents=p,
-            quant=None,
-            spatial=spatial_config,
-            tile_rows=pipe.rows,
-            tiles=pipe.tiles,
-            coefficients={
-                "per_channel": pipe.model.per_channel_counts,
-                "texel_groups": None if orders is None else orders.to_meta(),
-            },
-            encoder=encoder,
-            coding={**plan.coder.to_meta(), "lengths": lengths},
-            version=HEADER_VERSION if orders is None else HEADER_VERSION_GROUPS,
-        )
-        meta, header_tensors = compact_meta(header.to_json())
-        for name, array in header_tensors.items():
-            writer.add(name, array)
-        writer.meta.update(meta)
-
-
-def _decoded_error(path, pipe, quiet):
-    """Squared error and sample count, on the stored scale, of what the file decodes to."""
-    from .decode import CompressedStack
-
-    stack = CompressedStack(path)
+def _decoded_error(path, pipe, pca, quiet):
+    """Squared error and sample count, on the stored scale, of what the file decodes to
+    (:func:`btfcompress.codec.coded.decoded_planes`)."""
     source = pipe.source
     kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
     sse, count = 0.0, 0
-    for i, (y0, y1) in enumerate(progress(pipe.tiles, desc="check", quiet=quiet)):
+    block = 1 if pca is None else pca.block
+    tiles = coded.decoded_planes(path, block=block)
+    for y0, y1, planes in progress(tiles, desc="check", total=len(pipe.tiles), quiet=quiet):
+        planes = torch.from_numpy(planes)
+        if pca is not None:
+            planes = pca.inverse(
+                planes, planes=pipe.model.num_latents, height=y1 - y0, width=source.width
+            )
         out = reconstruct_planes(
-            pipe.model, stack._tile_planes(i), pipe.dirs, pipe.colour.mode, pipe.transfer.name
+            pipe.model, planes, pipe.dirs, pipe.colour.mode, pipe.transfer.name
         )
         ref = source.read_rows(y0, y1)
         release(source, y0, y1)
@@ -800,7 +706,7 @@ def _quant_shares(setup, quantizer, pca) -> list[float]:
         return [0.0] * len(quantizer.scale)
     gains = setup.gains.copy()
     if setup.rotation is not None and pca is None:
-        norms = torch.cat([b.square().sum(dim=0) for b in setup.rotation.blocks]).numpy()
+        norms = np.concatenate([np.square(b).sum(axis=0) for b in setup.rotation.blocks])
         gains = gains * norms
     return list(step * gains)
 

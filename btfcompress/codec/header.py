@@ -119,11 +119,16 @@ def _fold(p: np.ndarray) -> np.ndarray:
 
 
 def stored_dirs(dirs):
-    """The light directions as a compact file stores them (a torch ``(L, 3)`` float64):
-    the encoder fits with these, so decoding uses the same directions."""
-    import torch
+    """The light directions as a compact file stores them, ``(L, 3)`` float64 (a torch
+    tensor for a tensor, else an array): the encoder fits with these, so decoding uses
+    the same directions.
 
-    return torch.from_numpy(unpack_dirs(pack_dirs(dirs.detach().cpu().numpy())))
+    >>> stored_dirs(np.array([[0.0, 0.6, 0.8]])).round(4).tolist()
+    [[0.0, 0.6, 0.8]]
+    """
+    from .planes.arrays import as_array, like
+
+    return like(unpack_dirs(pack_dirs(as_array(dirs))), dirs)
 
 
 @dataclass
@@ -211,7 +216,12 @@ class FileHeader:
 
     @classmethod
     def from_json(
-        cls, meta: dict[str, Any], where: str = ".btfc", *, tensors: dict | None = None
+        cls,
+        meta: dict[str, Any],
+        where: str = ".btfc",
+        *,
+        tensors: dict | None = None,
+        check_model: bool = True,
     ) -> FileHeader:
         """Parse and :meth:`validate` a ``meta`` dict; one-line :class:`BtfError` if bad.
 
@@ -220,11 +230,14 @@ class FileHeader:
         first checks what the header declares against the limits and the stored
         tensors, before anything is parsed or allocated, and
         :func:`~btfcompress.codec.limits.check_texel_map` the label map after the fields.
+        ``check_model=False``: the model kind is not checked (that imports the light
+        models, and torch), for a reader that does not build the model
+        (:func:`btfcompress.codec.coded.decoded_planes`).
         """
         if tensors is not None:
-            from .limits import check_btfc_meta
+            from .limits import check_btfc_meta, check_btfc_sizes
 
-            check_btfc_meta(meta, tensors, where)
+            (check_btfc_meta if check_model else check_btfc_sizes)(meta, tensors, where)
         if not isinstance(meta, dict):
             raise BtfError(f"{where}: the header is not a JSON object")
         version = meta.get("header_version", 1)

@@ -776,7 +776,7 @@ def _encode_coded(job, path, plane_codec, targets, max_bytes, view_rank, view_en
     """Header version 2: the rotated mean and component planes image-coded
     (:func:`btfcompress.codec.planes.plan_coding`), written within ``max_bytes``, checked
     against ``target_psnr`` on what the file decodes to."""
-    from .encode import _coding_target
+    from .coded import coding_target as _coding_target
 
     src = job.src
     nv, p, h, w = src.num_views, job.model.num_latents, src.height, src.width
@@ -1119,8 +1119,10 @@ class CompressedBTF:
         p, rows = self.num_latents, self.tiles[i][1] - self.tiles[i][0]
         if self.coder is not None:
             lengths = self.header.coding["lengths"][i]
-            stored = self.coder.decode_tile(
-                self.reader.read(f"tile/{i:06d}"), lengths, (rows, self.width)
+            stored = torch.from_numpy(
+                self.coder.decode_tile(
+                    self.reader.read(f"tile/{i:06d}"), lengths, (rows, self.width)
+                )
             ).to(torch.float64)
             return stored[:p], stored[p:].reshape(self.rank, p, rows, self.width)
         m = torch.from_numpy(self.reader.read(f"tile/{i:06d}/mean").astype(np.float64))

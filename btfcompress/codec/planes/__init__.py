@@ -36,6 +36,11 @@ that cover its rows. One concern per module:
 
 ``lossless=True`` codes every plane losslessly (the only error left is the
 16-bit step). Every public name of the modules is importable from here.
+
+The stage computes with NumPy and imports no torch (:mod:`.arrays`): planes may be
+arrays or torch tensors, and a function given a tensor returns one. A caller without
+a torch model builds its set-up with :func:`plane_setup`; the file around the planes
+is :mod:`btfcompress.codec.coded`'s.
 """
 
 from ...infra.lazy import lazy_package
@@ -76,6 +81,7 @@ _LAZY = {
     "LatentRotation": ".rotation",
     "PlaneSetup": ".rotation",
     "plane_gains": ".rotation",
+    "plane_setup": ".rotation",
     "setup_for_model": ".rotation",
     "spatial_setup": ".rotation",
     "BLOCK": ".texelorders",
@@ -140,6 +146,7 @@ __all__ = [
     "predicted_mse",
     "rd_frontier",
     "register_codec",
+    "plane_setup",
     "setup_for_model",
     "spatial_setup",
 ]

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from ...infra.errors import BtfError
 from .allocate import Allocation, allocate
+from .arrays import as_array
 from .codecs import PlaneCodec, get_codec
 from .measure import (
     DROP,
@@ -45,7 +45,7 @@ def decode_tile(
     scale: np.ndarray,
     fill: np.ndarray,
     shape: tuple[int, int],
-) -> torch.Tensor:
+) -> np.ndarray:
     """Planes ``(P, h, w)`` float32 from a tile's concatenated codestreams."""
     data = memoryview(blob if isinstance(blob, bytes) else np.asarray(blob, np.uint8).tobytes())
     if sum(lengths) != len(data):
@@ -62,7 +62,7 @@ def decode_tile(
             out[p] = _from_uint(q, offset[p], scale[p])
 
     _map(one, range(len(lengths)))
-    return torch.from_numpy(out)
+    return out
 
 
 #: Above this many plane texels (planes x texels) the measured codestreams are not
@@ -123,9 +123,10 @@ class PlaneCoder:
             rotation=None if rot is None else LatentRotation.from_state(tensors, len(rot)),
         )
 
-    def encode_tile(self, stored: torch.Tensor) -> list[bytes]:
-        """Codestreams of a tile's stored planes at the allocated levels (empty if dropped)."""
-        x = stored.numpy()
+    def encode_tile(self, stored: Any) -> list[bytes]:
+        """Codestreams of a tile's stored planes ``(P, h, w)`` (an array or a tensor) at the
+        allocated levels (empty if dropped)."""
+        x = as_array(stored)
         out = [b""] * len(self.levels)
 
         def one(p: int) -> None:
@@ -138,7 +139,7 @@ class PlaneCoder:
 
     def decode_tile(
         self, blob: bytes | np.ndarray, lengths: Sequence[int], shape, y0: int = 0
-    ) -> torch.Tensor:
+    ) -> np.ndarray:
         """Coefficient planes ``(P, h, w)`` float32 (rotation undone) of the tile at row ``y0``.
 
         With per-texel orders the stored planes beyond each texel's count are zeroed first.
@@ -178,8 +179,8 @@ class CodingPlan:
             ]
         return self.coder.encode_tile(self._stored(i))
 
-    def _stored(self, i: int) -> torch.Tensor:
-        planes = self._tiles[i]
+    def _stored(self, i: int) -> np.ndarray:
+        planes = as_array(self._tiles[i])
         rot = self.coder.rotation
         z = planes if rot is None else rot.forward(planes)
         orders = self.coder.orders
@@ -295,17 +296,17 @@ class _Stored:
 
     def __init__(self, tiles, rotation, orders, rows):
         self.tiles, self.rotation, self.orders, self.rows = tiles, rotation, orders, rows
-        self.kept: dict[int, torch.Tensor] | None = {}
+        self.kept: dict[int, np.ndarray] | None = {}
         self.values = 0
 
-    def __call__(self, i: int) -> torch.Tensor:
+    def __call__(self, i: int) -> np.ndarray:
         if self.kept is not None and i in self.kept:
             return self.kept[i]
-        x = self.tiles[i]
+        x = as_array(self.tiles[i])
         z = x if self.rotation is None else self.rotation.forward(x)
         z = z if self.orders is None else self.orders.flatten(z, self.rows[i])
         if self.kept is not None:
-            self.values += z.numel()
+            self.values += z.size
             if self.values <= KEEP_STORED_VALUES:
                 self.kept[i] = z
             else:
@@ -322,8 +323,9 @@ def _ranges(stored, num_tiles: int, exact, bands: SampleBands | None):
         x = stored(i)
         if bands is not None:
             bands.add(x)
-        x = x.reshape(x.shape[0], -1).to(torch.float64)
-        lo, hi, s = x.amin(1).numpy(), x.amax(1).numpy(), x.sum(1).numpy()
+        x = x.reshape(x.shape[0], -1)
+        lo, hi = x.min(1).astype(np.float64), x.max(1).astype(np.float64)
+        s = x.astype(np.float64).sum(1)
         low = lo if low is None else np.minimum(low, lo)
         high = hi if high is None else np.maximum(high, hi)
         total = s if total is None else total + s
@@ -418,7 +420,7 @@ def _measure_spread(mapper, tiles, codec, offset, scale, fill, levels, stop, kee
     cuts = [(a, min(p, a + step)) for a in range(0, p, step)]
     jobs = [
         (
-            x[a:b].contiguous(),
+            np.ascontiguousarray(x[a:b]),
             codec,
             offset[a:b],
             scale[a:b],

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-import torch
 
+from .arrays import as_array
 from .codecs import PlaneCodec
 
 __all__ = ["DROP", "TileMeasure", "measure_tile", "merge_measures", "plane_map"]
@@ -94,7 +95,7 @@ class TileMeasure:
 
 
 def measure_tile(
-    planes: torch.Tensor | np.ndarray,
+    planes: Any,
     codec: PlaneCodec,
     offset: np.ndarray,
     scale: np.ndarray,
@@ -111,7 +112,7 @@ def measure_tile(
     level whose MSE (per texel, plane units) is at most that. Levels not measured
     get ``bytes = -1``.
     """
-    x = planes.numpy() if isinstance(planes, torch.Tensor) else np.asarray(planes)
+    x = as_array(planes)
     p, h, w = x.shape
     n = len(codec.levels)
     if levels is None:

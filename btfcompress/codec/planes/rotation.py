@@ -22,9 +22,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
-__all__ = ["LatentRotation", "PlaneSetup", "plane_gains", "setup_for_model", "spatial_setup"]
+from .arrays import as_array, like
+
+__all__ = [
+    "LatentRotation",
+    "PlaneSetup",
+    "plane_gains",
+    "plane_setup",
+    "setup_for_model",
+    "spatial_setup",
+]
 
 
 @dataclass
@@ -33,17 +41,23 @@ class LatentRotation:
 
     ``blocks[c]`` is ``(k_c, k_c)`` float64 (rounded through float32, the
     precision it is stored in, so encoder and decoder use the same matrix);
-    latents of channel ``c`` occupy ``offsets[c] : offsets[c] + k_c``.
+    latents of channel ``c`` occupy ``offsets[c] : offsets[c] + k_c``. Blocks (and
+    the mix) given as torch tensors are kept as float64 arrays.
     """
 
-    blocks: list[torch.Tensor]
+    blocks: list[np.ndarray]
     #: Optional colour mix ``(K, C, C)`` float64, orthonormal, applied after ``R`` across the
     #: channels of each coefficient (a KLT of the colour triplets; needs equal counts).
-    mix: torch.Tensor | None = None
+    mix: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.blocks = [np.asarray(as_array(b), np.float64) for b in self.blocks]
+        if self.mix is not None:
+            self.mix = np.asarray(as_array(self.mix), np.float64)
 
     @classmethod
     def for_design(
-        cls, design: torch.Tensor, counts: Sequence[int], *, ridge: float = 0.0
+        cls, design: Any, counts: Sequence[int], *, ridge: float = 0.0
     ) -> LatentRotation:
         """From the design matrix ``(L, K)`` at the fitted lights and the per-channel counts.
 
@@ -53,57 +67,58 @@ class LatentRotation:
         rows; the rotation is then the QR of the ridge's augmented design
         ``[A; sqrt(ridge) I]``, square and invertible (``|R c|^2 = |A c|^2 + ridge |c|^2``).
 
-        >>> a = torch.randn(30, 4, dtype=torch.float64)
+        >>> a = np.random.default_rng(0).standard_normal((30, 4))
         >>> r = LatentRotation.for_design(a, [4]).blocks[0]
-        >>> q = a @ torch.linalg.inv(r)  # reconstruction A c = q z: q is orthonormal
-        >>> bool(torch.allclose(q.T @ q, torch.eye(4, dtype=torch.float64), atol=1e-5))
+        >>> q = a @ np.linalg.inv(r)  # reconstruction A c = q z: q is orthonormal
+        >>> bool(np.allclose(q.T @ q, np.eye(4), atol=1e-5))
         True
         """
-        a = design.to(torch.float64)
+        a = np.asarray(as_array(design), np.float64)
         if a.shape[0] < max(counts):
-            eps = math.sqrt(ridge) if ridge > 0 else 1e-6 * float(a.abs().max().clamp(min=1))
-            a = torch.cat([a, eps * torch.eye(a.shape[1], dtype=torch.float64)])
-        r = torch.linalg.qr(a, mode="r").R
-        return cls([r[:k, :k].to(torch.float32).to(torch.float64) for k in counts])
+            eps = math.sqrt(ridge) if ridge > 0 else 1e-6 * max(float(np.abs(a).max()), 1.0)
+            a = np.concatenate([a, eps * np.eye(a.shape[1])])
+        r = np.linalg.qr(a, mode="r")
+        return cls([r[:k, :k].astype(np.float32).astype(np.float64) for k in counts])
 
     @property
     def counts(self) -> list[int]:
         return [int(b.shape[0]) for b in self.blocks]
 
-    def _split(self, planes: torch.Tensor):
+    def _split(self, planes: np.ndarray):
         o = 0
         for b in self.blocks:
             k = b.shape[0]
             yield b, planes[o : o + k]
             o += k
 
-    def forward(self, planes: torch.Tensor) -> torch.Tensor:
-        """Coefficient planes ``(P, H, W)`` -> rotated planes, same shape, float32."""
-        p, h, w = planes.shape
+    def forward(self, planes: Any) -> Any:
+        """Coefficient planes ``(P, H, W)`` -> rotated planes, same shape, float32 (an array,
+        or a tensor for a tensor)."""
+        x = as_array(planes)
+        p, h, w = x.shape
         out = [
-            (b @ x.reshape(b.shape[0], -1).to(torch.float64)).reshape(-1, h, w)
-            for b, x in self._split(planes)
+            (b @ xb.reshape(b.shape[0], -1).astype(np.float64)).reshape(-1, h, w)
+            for b, xb in self._split(x)
         ]
-        z = torch.cat(out)
+        z = np.concatenate(out)
         if self.mix is not None:
             c, k = len(self.blocks), self.blocks[0].shape[0]
-            z = torch.einsum("kde,ekt->dkt", self.mix, z.reshape(c, k, h * w)).reshape(p, h, w)
-        return z.to(torch.float32)
+            z = np.einsum("kde,ekt->dkt", self.mix, z.reshape(c, k, h * w)).reshape(p, h, w)
+        return like(z.astype(np.float32), planes)
 
-    def inverse(self, planes: torch.Tensor) -> torch.Tensor:
-        """Rotated planes -> coefficient planes (a triangular solve), float32."""
-        p, h, w = planes.shape
-        x = planes.to(torch.float64)
+    def inverse(self, planes: Any) -> Any:
+        """Rotated planes -> coefficient planes (a triangular solve), float32 (an array, or a
+        tensor for a tensor)."""
+        x = as_array(planes)
+        p, h, w = x.shape
+        x = x.astype(np.float64)
         if self.mix is not None:
             c, k = len(self.blocks), self.blocks[0].shape[0]
-            x = torch.einsum("kde,dkt->ekt", self.mix, x.reshape(c, k, h * w)).reshape(p, h, w)
+            x = np.einsum("kde,dkt->ekt", self.mix, x.reshape(c, k, h * w)).reshape(p, h, w)
         out = [
-            torch.linalg.solve_triangular(b, z.reshape(b.shape[0], -1), upper=True).reshape(
-                -1, h, w
-            )
-            for b, z in self._split(x)
+            _solve_upper(b, z.reshape(b.shape[0], -1)).reshape(-1, h, w) for b, z in self._split(x)
         ]
-        return torch.cat(out).to(torch.float32)
+        return like(np.concatenate(out).astype(np.float32), planes)
 
     def can_mix(self) -> bool:
         """Equal counts in several channels: the colour mix applies."""
@@ -117,37 +132,51 @@ class LatentRotation:
         """
         self.mix = None
         c, k = len(self.blocks), self.blocks[0].shape[0]
-        moment = torch.zeros(k, c, c, dtype=torch.float64)
-        total = torch.zeros(k, c, dtype=torch.float64)
+        moment = np.zeros((k, c, c))
+        total = np.zeros((k, c))
         n = 0
         for i in range(num_tiles):
-            z = self.forward(tiles[i]).to(torch.float64)
+            z = as_array(self.forward(as_array(tiles[i]))).astype(np.float64)
             z = z.reshape(c, k, -1)
-            moment += torch.einsum("ckt,dkt->kcd", z, z)
-            total += z.sum(dim=2).T
+            moment += np.einsum("ckt,dkt->kcd", z, z)
+            total += z.sum(axis=2).T
             n += z.shape[2]
         mean = total / max(n, 1)
         cov = moment / max(n, 1) - mean[:, :, None] * mean[:, None, :]
-        _, vecs = torch.linalg.eigh(cov)  # ascending
-        mix = vecs.flip(-1).transpose(1, 2)  # rows: components, strongest first
-        sign = torch.sign(mix.gather(2, mix.abs().argmax(2, keepdim=True)))
-        mix = mix * torch.where(sign == 0, 1.0, sign)
-        self.mix = mix.to(torch.float32).to(torch.float64)
+        _, vecs = np.linalg.eigh(cov)  # ascending
+        mix = np.flip(vecs, -1).transpose(0, 2, 1)  # rows: components, strongest first
+        lead = np.take_along_axis(mix, np.abs(mix).argmax(2)[:, :, None], 2)
+        sign = np.sign(lead)
+        mix = mix * np.where(sign == 0, 1.0, sign)
+        self.mix = mix.astype(np.float32).astype(np.float64)
 
     def state(self) -> dict[str, np.ndarray]:
-        out = {f"r{c}": b.to(torch.float32).numpy() for c, b in enumerate(self.blocks)}
+        out = {f"r{c}": b.astype(np.float32) for c, b in enumerate(self.blocks)}
         if self.mix is not None:
-            out["mix"] = self.mix.to(torch.float32).numpy()
+            out["mix"] = self.mix.astype(np.float32)
         return out
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], channels: int) -> LatentRotation:
-        blocks = [
-            torch.from_numpy(np.asarray(tensors[f"r{c}"])).to(torch.float64)
-            for c in range(channels)
-        ]
+        blocks = [np.asarray(tensors[f"r{c}"], np.float64) for c in range(channels)]
         mix = tensors.get("mix")
-        return cls(blocks, None if mix is None else torch.from_numpy(np.asarray(mix)).double())
+        return cls(blocks, None if mix is None else np.asarray(mix, np.float64))
+
+
+def _solve_upper(r: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``R^-1 y`` for upper-triangular ``r`` ``(k, k)`` and ``y`` ``(k, N)``: back substitution,
+    one row at a time (float64).
+
+    >>> r = np.array([[2.0, 1.0], [0.0, 4.0]])
+    >>> _solve_upper(r, r @ np.array([[1.0], [3.0]])).ravel().tolist()
+    [1.0, 3.0]
+    """
+    k = r.shape[0]
+    out = np.empty(y.shape, np.float64)
+    for i in range(k - 1, -1, -1):
+        row = y[i] - r[i, i + 1 :] @ out[i + 1 :] if i + 1 < k else y[i].copy()
+        out[i] = row / r[i, i]
+    return out
 
 
 def plane_gains(
@@ -156,7 +185,7 @@ def plane_gains(
     num_lights: int,
     channels: int,
     plane_channels: Sequence[int] | None = None,
-    color_matrix: torch.Tensor | None = None,
+    color_matrix: Any = None,
 ) -> np.ndarray:
     """Reconstruction MSE per unit plane MSE, ``(P,)`` float64, for orthonormal planes.
 
@@ -172,7 +201,7 @@ def plane_gains(
     base = 1.0 / (num_lights * channels)
     gains = np.full(num_planes, base)
     if color_matrix is not None and plane_channels is not None:
-        col = color_matrix.to(torch.float64).square().sum(dim=0).numpy()
+        col = np.square(np.asarray(as_array(color_matrix), np.float64)).sum(axis=0)
         for p, c in enumerate(plane_channels):
             if c is not None and c >= 0:
                 gains[p] = base * col[c]
@@ -188,14 +217,49 @@ class PlaneSetup:
     exact: list[int]
 
 
-def setup_for_model(
-    model: Any,
-    dirs: torch.Tensor,
+def plane_setup(
+    num_planes: int,
     *,
-    color_matrix: torch.Tensor | None = None,
+    num_lights: int,
+    channels: int,
+    plane_channels: Sequence[int] | None = None,
+    color_matrix: Any = None,
+    design: Any = None,
+    counts: Sequence[int] = (),
+    ridge: float = 0.0,
+    exact: Sequence[int] = (),
 ) -> PlaneSetup:
-    """The rotation and gains for ``model``, from its
-    :meth:`~btfcompress.models.LightModel.plane_layout`.
+    """The rotation and gains of ``num_planes`` latent planes (NumPy in, no model needed).
+
+    ``design`` ``(L, K)`` (an analytic basis at the fitted lights, in the fitting domain):
+    the planes are its least-squares coefficients, ``counts[c]`` per channel, rotated by
+    the design's ``R`` (:meth:`LatentRotation.for_design`, ``ridge`` as fitted). None (PCA
+    scores, orthonormal already): stored as they are; ``exact`` planes (a cluster index)
+    get gain 0. ``plane_channels`` and ``color_matrix``: as :func:`plane_gains`.
+
+    >>> s = plane_setup(9, num_lights=40, channels=3)  # a joint PCA of 9 scores
+    >>> s.rotation is None, float(s.gains[0]) == 1 / 120, s.exact
+    (True, True, [])
+    """
+    gains = plane_gains(
+        num_planes,
+        num_lights=num_lights,
+        channels=channels,
+        plane_channels=plane_channels,
+        color_matrix=color_matrix,
+    )
+    if design is not None:  # per-channel least-squares coefficients
+        rotation = LatentRotation.for_design(design, list(counts), ridge=ridge)
+        return PlaneSetup(rotation, gains, [])
+    exact = [int(i) for i in exact]
+    for i in exact:
+        gains[i] = 0.0
+    return PlaneSetup(None, gains, exact)
+
+
+def setup_for_model(model: Any, dirs: Any, *, color_matrix: Any = None) -> PlaneSetup:
+    """The rotation and gains for ``model`` (a torch light model) at ``dirs`` ``(L, 3)``,
+    from its :meth:`~btfcompress.models.LightModel.plane_layout` (:func:`plane_setup`).
 
     * a layout with a ``basis`` (analytic models): rotated by the design's ``R`` at
       ``dirs``; gains exact (colour included);
@@ -206,27 +270,26 @@ def setup_for_model(
 
     ``color_matrix`` ``M`` (3, 3) maps decorrelated channels to RGB (None: RGB).
     """
-    num_lights, channels, p = int(dirs.shape[0]), model.channels, model.num_latents
     layout = model.plane_layout()
-    gains = plane_gains(
-        p,
-        num_lights=num_lights,
-        channels=channels,
+    design = None
+    if layout.basis is not None:
+        import torch  # the model's basis evaluates torch directions
+
+        design = layout.basis.evaluate(torch.as_tensor(dirs).to(torch.float64))
+    return plane_setup(
+        model.num_latents,
+        num_lights=int(dirs.shape[0]),
+        channels=model.channels,
         plane_channels=layout.channels,
         color_matrix=color_matrix,
+        design=design,
+        counts=layout.counts,
+        ridge=float(getattr(model, "ridge", 0.0)),
+        exact=layout.exact,
     )
-    if layout.basis is not None:  # per-channel least-squares coefficients
-        design = layout.basis.evaluate(dirs.to(torch.float64))
-        ridge = float(getattr(model, "ridge", 0.0))
-        rotation = LatentRotation.for_design(design, layout.counts, ridge=ridge)
-        return PlaneSetup(rotation, gains, [])
-    exact = [int(i) for i in layout.exact]
-    for i in exact:
-        gains[i] = 0.0
-    return PlaneSetup(None, gains, exact)
 
 
-def spatial_setup(setup: PlaneSetup, components: torch.Tensor, block: int) -> PlaneSetup:
+def spatial_setup(setup: PlaneSetup, components: Any, block: int) -> PlaneSetup:
     """The setup of spatial-PCA score planes, from the latents' ``setup``.
 
     A score error ``e`` spreads over a ``b x b`` patch as ``e`` times its component
@@ -235,11 +298,12 @@ def spatial_setup(setup: PlaneSetup, components: torch.Tensor, block: int) -> Pl
     The scores are coded as they are (no rotation); exact latent planes are not
     supported through the spatial stage.
     """
+    components = np.asarray(as_array(components), np.float64)
     r = components.shape[0]
     p = len(setup.gains)
-    comp = components.to(torch.float64).reshape(r, p, block * block).permute(1, 0, 2)
+    comp = components.reshape(r, p, block * block).transpose(1, 0, 2)
     if setup.rotation is not None:
-        comp = setup.rotation.forward(comp.to(torch.float32)).to(torch.float64)
-    g = torch.from_numpy(setup.gains)[:, None, None]
-    gains = (g * comp.square()).sum(dim=(0, 2)).numpy() / (block * block)
+        comp = setup.rotation.forward(comp.astype(np.float32)).astype(np.float64)
+    g = setup.gains[:, None, None]
+    gains = (g * np.square(comp)).sum(axis=(0, 2)) / (block * block)
     return PlaneSetup(None, gains, [])

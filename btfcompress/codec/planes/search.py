@@ -30,9 +30,9 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
-import torch
 
 from .allocate import allocate
+from .arrays import as_array
 from .measure import DROP, TileMeasure, merge_measures
 
 __all__ = ["MAX_ROUNDS", "SAMPLE_BAND", "SAMPLE_STRIDE", "SampleBands", "refine", "window"]
@@ -58,7 +58,7 @@ class SampleBands:
     doubles (the kept bands stay aligned), so the sample stays bounded on any image.
 
     >>> s = SampleBands(band=2, stride=4)
-    >>> s.add(torch.arange(10.0).reshape(1, 10, 1))
+    >>> s.add(np.arange(10.0).reshape(1, 10, 1))
     >>> s.image()[0, :, 0].tolist()  # rows 1, 2, 5, 6, 9
     [1.0, 2.0, 5.0, 6.0, 9.0]
     """
@@ -71,11 +71,12 @@ class SampleBands:
     ):
         self.band, self.stride, self.max_values = band, stride, max_values
         self.offset = (stride - band) // 2
-        self.parts: dict[int, list[torch.Tensor]] = {}
+        self.parts: dict[int, list[np.ndarray]] = {}
         self.y = 0
 
-    def add(self, planes: torch.Tensor) -> None:
-        """The next tile's stored planes ``(P, h, W)``."""
+    def add(self, planes) -> None:
+        """The next tile's stored planes ``(P, h, W)`` (an array or a tensor)."""
+        planes = as_array(planes)
         h = planes.shape[1]
         rows = np.arange(self.y, self.y + h)
         self.y += h
@@ -84,24 +85,24 @@ class SampleBands:
         keep = (local < self.band) & (rows >= self.offset)
         for k in np.unique(band[keep]):
             sel = np.nonzero(keep & (band == k))[0]
-            part = planes[:, int(sel[0]) : int(sel[-1]) + 1].clone()
+            part = planes[:, int(sel[0]) : int(sel[-1]) + 1].copy()
             self.parts.setdefault(int(k), []).append(part)
         while self._values() > self.max_values and len(self.parts) > 1:
             self.parts = {k // 2: v for k, v in self.parts.items() if k % 2 == 0}
             self.stride *= 2
 
     def _values(self) -> int:
-        return sum(int(p.numel()) for parts in self.parts.values() for p in parts)
+        return sum(int(p.size) for parts in self.parts.values() for p in parts)
 
     @property
     def texels(self) -> int:
         return sum(int(p.shape[1] * p.shape[2]) for parts in self.parts.values() for p in parts)
 
-    def image(self) -> torch.Tensor | None:
+    def image(self) -> np.ndarray | None:
         """The bands stacked ``(P, rows, W)``, or None if no band was seen."""
         if not self.parts:
             return None
-        return torch.cat([p for k in sorted(self.parts) for p in self.parts[k]], dim=1)
+        return np.concatenate([p for k in sorted(self.parts) for p in self.parts[k]], axis=1)
 
 
 def scaled(m: TileMeasure, texels: int) -> TileMeasure:

@@ -45,10 +45,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from ...infra.errors import BtfError
 from .allocate import allocate, rd_frontier
+from .arrays import as_array, like
 from .coder import plan_coding
 from .measure import DROP
 
@@ -73,7 +73,7 @@ class TexelOrders:
     ``labels`` ``(ceil(H / block), ceil(W / block))`` uint8.
 
     >>> t = TexelOrders(2, [1, 2], [0, 1], np.array([[0, 1]], np.uint8))
-    >>> z = torch.ones(2, 2, 4)
+    >>> z = np.ones((2, 2, 4), np.float32)
     >>> t.apply(z, 0)[1].tolist()  # plane of rank 1: cut in the left block (count 1)
     [[0.0, 0.0, 1.0, 1.0], [0.0, 0.0, 1.0, 1.0]]
     """
@@ -92,38 +92,40 @@ class TexelOrders:
         bx = np.arange(width) // self.block
         return np.asarray(self.counts, np.int64)[self.labels[by][:, bx]]
 
-    def apply(self, stored: torch.Tensor, y0: int) -> torch.Tensor:
-        """Set, in place, the stored planes ``(P, h, W)`` of rows from ``y0`` beyond each
-        texel's count to :attr:`fill` (0 by default); returns ``stored``."""
-        p, h, w = stored.shape
-        counts = torch.from_numpy(self.count_map(y0, y0 + h, w))
+    def apply(self, stored: Any, y0: int) -> Any:
+        """Set, in place, the stored planes ``(P, h, W)`` (an array or a tensor) of rows from
+        ``y0`` beyond each texel's count to :attr:`fill` (0 by default); returns ``stored``."""
+        x = as_array(stored)
+        p, h, w = x.shape
+        counts = self.count_map(y0, y0 + h, w)
         for i, r in enumerate(self.ranks):
             if r >= 0:
                 value = 0.0 if self.fill is None else float(self.fill[i])
-                stored[i].masked_fill_(counts <= r, value)
+                x[i][counts <= r] = value
         return stored
 
-    def flatten(self, stored: torch.Tensor, y0: int) -> torch.Tensor:
+    def flatten(self, stored: Any, y0: int) -> Any:
         """The encoder's side of :meth:`apply`: cut texels take their block's mean.
 
         The decoder overwrites them, so what they hold is free; a constant per block
         is what an image codec codes cheapest (no AC, a smooth DC field), cheaper
-        than a jump to :attr:`fill`. Returns a new tensor.
+        than a jump to :attr:`fill`. Returns a new array (a tensor for a tensor).
         """
-        p, h, w = stored.shape
+        src = as_array(stored)
+        p, h, w = src.shape
         by = (np.arange(y0, y0 + h) // self.block) - y0 // self.block
         bx = np.arange(w) // self.block
         nbx = int(bx[-1]) + 1
         idx = (by[:, None] * nbx + bx[None, :]).ravel()
         n = np.maximum(np.bincount(idx), 1)
         counts = self.count_map(y0, y0 + h, w).ravel()
-        x = stored.to(torch.float64).numpy().reshape(p, -1).copy()
+        x = src.astype(np.float64).reshape(p, -1)
         for i, r in enumerate(self.ranks):
             cut = counts <= r
             if r >= 0 and cut.any():
                 mean = np.bincount(idx, weights=x[i], minlength=n.size) / n
                 x[i][cut] = mean[idx[cut]]
-        return torch.from_numpy(x.reshape(p, h, w)).to(stored.dtype)
+        return like(x.reshape(p, h, w).astype(src.dtype), stored)
 
     def fractions(self) -> list[float]:
         """Fraction of the blocks in each group (edge blocks count as whole)."""
@@ -266,7 +268,7 @@ class BlockStats:
         s1 = s2 = None
         bx = np.arange(width) // block
         for i, (y0, y1) in enumerate(rows):
-            z = stored(i).to(torch.float64).numpy()
+            z = as_array(stored(i)).astype(np.float64)
             p = z.shape[0]
             if s1 is None:
                 s1, s2 = np.zeros((p, bh * bw)), np.zeros((p, bh * bw))
