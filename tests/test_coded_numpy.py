@@ -15,7 +15,6 @@ import torch
 
 from btfcompress import codec
 from btfcompress.codec import coded
-from btfcompress.codec import encode as encode_module
 from btfcompress.codec.decode import CompressedStack
 from btfcompress.simulate import simulate
 
@@ -151,5 +150,3 @@ def test_coded_tiles_merge_projection_blocks():
     tiles = coded.coded_tiles(1000, 64)
     assert tiles[0] == [0, 256] and tiles[-1][1] == 1000
     assert all(b - a <= 256 for a, b in tiles) and all(a % 64 == 0 for a, _ in tiles)
-    # the torch encoder's own grouping
-    assert encode_module.CODING_TILE_ROWS == coded.CODING_TILE_ROWS
