@@ -671,27 +671,20 @@ def _write_states(writer: ContainerWriter, model: LightModel, pca) -> tuple:
 
 def _decoded_error(path, pipe, pca, quiet):
     """Squared error and sample count, on the stored scale, of what the file decodes to
-    (:func:`btfcompress.codec.coded.decoded_planes`)."""
-    source = pipe.source
-    kw = {"color_space": source.color_space, "bit_depth": source.bit_depth}
+    (:func:`btfcompress.codec.coded.decoded_planes`, measured as
+    :meth:`_Pipeline.stored_error`: with the sRGB transfer, in the fitting domain)."""
     sse, count = 0.0, 0
-    block = 1 if pca is None else pca.block
-    tiles = coded.decoded_planes(path, block=block)
+    tiles = coded.decoded_planes(path, block=1 if pca is None else pca.block)
     for y0, y1, planes in progress(tiles, desc="check", total=len(pipe.tiles), quiet=quiet):
         planes = torch.from_numpy(planes)
         if pca is not None:
             planes = pca.inverse(
-                planes, planes=pipe.model.num_latents, height=y1 - y0, width=source.width
+                planes, planes=pipe.model.num_latents, height=y1 - y0, width=pipe.source.width
             )
-        out = reconstruct_planes(
-            pipe.model, planes, pipe.dirs, pipe.colour.mode, pipe.transfer.name
-        )
-        ref = source.read_rows(y0, y1)
-        release(source, y0, y1)
-        diff = stored_scale(out, **kw) - stored_scale(ref, **kw)
-        sse += _sum_squares_(diff)
-        count += diff.numel()
-        del out, ref, diff
+        tile_sse, tile_count = pipe.stored_error(planes, y0, y1)
+        sse += tile_sse
+        count += tile_count
+        del planes
     return sse, count
 
 
