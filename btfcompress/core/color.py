@@ -39,15 +39,25 @@ def srgb_to_linear(encoded: torch.Tensor) -> torch.Tensor:
     tensor([0.0000, 0.2140, 1.0000], dtype=torch.float64)
     """
     x = encoded
-    return torch.where(x > 0.04045, ((x.clamp(min=0.0) + 0.055) / 1.055) ** 2.4, x / 12.92)
+    if not x.is_floating_point() or (x.requires_grad and torch.is_grad_enabled()):
+        # integers (promoted) or differentiable: no in-place steps
+        return torch.where(x > 0.04045, ((x.clamp(min=0.0) + 0.055) / 1.055) ** 2.4, x / 12.92)
+    # the same operations in the same order (the same bits), in one buffer: half the time
+    out = x.clamp(min=0.0).add_(0.055).div_(1.055).pow_(2.4)
+    return torch.where(x > 0.04045, out, x / 12.92, out=out)
 
 
 def linear_to_srgb(linear: torch.Tensor) -> torch.Tensor:
     """Encode linear values in [0, 1] to sRGB (inverse of :func:`srgb_to_linear`)."""
     x = linear
-    return torch.where(
-        x > 0.0031308, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055, 12.92 * x
-    )
+    if not x.is_floating_point() or (x.requires_grad and torch.is_grad_enabled()):
+        # integers (promoted) or differentiable: no in-place steps
+        return torch.where(
+            x > 0.0031308, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055, 12.92 * x
+        )
+    # the same operations in the same order (the same bits), in one buffer: half the time
+    out = x.clamp(min=0.0031308).pow_(1 / 2.4).mul_(1.055).sub_(0.055)
+    return torch.where(x > 0.0031308, out, x * 12.92, out=out)
 
 
 def _kornia_channels_last(fn, x: torch.Tensor) -> torch.Tensor:
