@@ -66,6 +66,7 @@ TARGETS = [
     ("allocate", "btfcompress.codec.planes.search", "allocate"),
     ("code", "btfcompress.codec.planes.coder", "PlaneCoder.encode_tile"),
     ("check", "btfcompress.codec.decode", "CompressedStack._tile_planes"),
+    ("check", "btfcompress.codec.planes.coder", "PlaneCoder.decode_tile"),
     ("unquant", "btfcompress.codec.encode", "_Unquantised.add"),
     ("psnr", "btfcompress.codec.encode", "reconstruct_planes"),
     ("psnr", "btfcompress.codec.encode", "stored_scale"),
