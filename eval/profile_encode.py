@@ -23,7 +23,8 @@ around the functions of each stage and prints a table (and ``--json``):
   (reconstruction and the stored-scale transfer of both sides);
 * ``other``: the rest of ``encode`` (sampling, bookkeeping).
 
-Times are exclusive (a stage's time excludes the stages it calls), wall clock,
+Times are exclusive (a stage's time excludes the stages it calls), wall clock
+(``--cpu``: the process's CPU seconds, every thread: steadier on a loaded machine),
 best of ``--repeats`` (per stage, from the fastest whole run). The whole-process
 cost (``python -m btfcompress encode``) adds the interpreter and imports, printed
 as ``import_seconds`` (``python -c "import btfcompress.cli, torch"`` timed as
@@ -100,7 +101,8 @@ STAGES = [
 class _Clock:
     """Exclusive wall time per stage, for nested wrapped calls."""
 
-    def __init__(self):
+    def __init__(self, timer=time.perf_counter):
+        self.timer = timer
         self.totals = dict.fromkeys(STAGES, 0.0)
         self.calls = dict.fromkeys(STAGES, 0)
         self._stack: list[list] = []  # [stage, start, child_time]
@@ -109,12 +111,12 @@ class _Clock:
         clock = self
 
         def timed(*args, **kwargs):
-            clock._stack.append([stage, time.perf_counter(), 0.0])
+            clock._stack.append([stage, clock.timer(), 0.0])
             try:
                 return fn(*args, **kwargs)
             finally:
                 st, start, child = clock._stack.pop()
-                spent = time.perf_counter() - start
+                spent = clock.timer() - start
                 clock.totals[st] += spent - child
                 clock.calls[st] += 1
                 if clock._stack:
@@ -168,12 +170,21 @@ def import_seconds(repeats: int = 3, engine: str = "torch") -> float:
     return best
 
 
-def profile(input_path: str, *, repeats: int = 1, engine: str = "torch", **encode_args) -> dict:
+def profile(
+    input_path: str,
+    *,
+    repeats: int = 1,
+    engine: str = "torch",
+    cpu: bool = False,
+    **encode_args,
+) -> dict:
     """One profiled encode per repeat; the fastest run's stage table.
 
     ``engine="numpy"``: :func:`btfcompress.codec.numpy_engine.encode_numpy` (``basis`` pca,
-    ``quant`` u8 only).
+    ``quant`` u8 only). ``cpu``: the process's CPU seconds (``time.process_time``, every
+    thread) instead of wall seconds: the work done, steadier on a loaded machine.
     """
+    timer = time.process_time if cpu else time.perf_counter
     from btfcompress import codec
     from btfcompress.io import open_stack
 
@@ -193,13 +204,13 @@ def profile(input_path: str, *, repeats: int = 1, engine: str = "torch", **encod
 
     best = None
     for _ in range(repeats):
-        clock = _Clock()
+        clock = _Clock(timer)
         with tempfile.TemporaryDirectory() as tmp, _instrumented(clock):
-            t0 = time.perf_counter()
+            t0 = timer()
             source = open_stack(input_path)
-            t1 = time.perf_counter()
+            t1 = timer()
             report = run_encode(source, Path(tmp) / "x.btfc", True)
-            total = time.perf_counter() - t0
+            total = timer() - t0
         clock.totals["open"] = t1 - t0
         clock.totals["other"] = total - sum(v for k, v in clock.totals.items() if k != "other")
         run = {"total_seconds": total, "encode_seconds": report["encode_seconds"]}
@@ -221,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="the thread budget")
     parser.add_argument("--engine", default="torch", choices=["torch", "numpy"])
+    parser.add_argument("--cpu", action="store_true", help="CPU seconds instead of wall")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     from btfcompress.infra.threads import get_threads, set_threads
@@ -231,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         args.input,
         repeats=args.repeats,
         engine=args.engine,
+        cpu=args.cpu,
         basis=args.basis,
         coeffs=None if args.order else args.coeffs,
         order=args.order,
@@ -244,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
             "coeffs": args.coeffs,
             "quant": args.quant,
             "engine": args.engine,
+            "cpu_seconds": args.cpu,
             "threads": get_threads(),
             "torch_threads": get_threads() if args.engine == "torch" else None,
             "import_seconds": import_seconds(engine=args.engine),
