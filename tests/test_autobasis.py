@@ -18,6 +18,7 @@ from btfcompress.io import write_native
 from btfcompress.settings import EncodeSettings
 from btfcompress.simulate.ensemble import vgroove_btf
 from btfcompress.strategies import auto as autobasis
+from btfcompress.strategies import cv
 
 
 @pytest.fixture(scope="module")
@@ -306,7 +307,13 @@ def test_pca_loo_matches_refits_with_the_components_held(grooves):
     model = build_light_model("pca", channels=3, coeffs=k)
     model.learn(grooves.light_dirs, x.permute(1, 2, 0).float())
     cs, bd = grooves.color_space, 32
-    err, fit_mse = autobasis._pca_loo(model, k, x, x, "linear", cs, bd)
+
+    def loo(m, size):  # the NumPy leave-one-out of the model's first ``size`` components
+        mean, comps = m.mean[0, 0].numpy(), m.components[0, 0, :size].numpy()
+        got = cv.pca_loo(mean, comps, m.light_dirs.numpy(), x.numpy(), x.numpy(), "linear", cs, bd)
+        return torch.from_numpy(got[0]), got[1]
+
+    err, fit_mse = loo(model, k)
     mu = model.mean[0, 0].reshape(3, n)
     v = model.components[0, 0].reshape(k, 3, n)
     z_all = torch.einsum("ltc,kcl->tk", x - mu.T[:, None, :], v)
@@ -328,8 +335,8 @@ def test_pca_loo_matches_refits_with_the_components_held(grooves):
     # the prefix of the k = 5 PCA is the k = 3 PCA learned on its own
     small = build_light_model("pca", channels=3, coeffs=3)
     small.learn(grooves.light_dirs, x.permute(1, 2, 0).float())
-    e3, f3 = autobasis._pca_loo(small, 3, x, x, "linear", cs, bd)
-    p3, pf3 = autobasis._pca_loo(model, 3, x, x, "linear", cs, bd)
+    e3, f3 = loo(small, 3)
+    p3, pf3 = loo(model, 3)
     assert torch.allclose(e3, p3, rtol=1e-6, atol=1e-10) and f3 == pytest.approx(pf3, rel=1e-6)
 
 

@@ -160,50 +160,20 @@ class LegendreFourier(Basis):
 
 
 def _orthogonal_completion(order: int, wanted: list[tuple[int, int]]) -> list[np.ndarray]:
-    """Coefficients of the orthonormalised extra terms in the shifted Legendre basis.
+    """:func:`btfcompress.core.design.orthogonal_completion` on this module's Legendre
+    tables."""
+    from ..core.design import orthogonal_completion
 
-    For azimuth ``n`` every function is ``f(cos theta) az_n(phi) / sqrt(pi)``
-    with ``integral_0^1 f^2 dx = 1``, and different ``n`` are orthogonal, so
-    Gram-Schmidt runs per ``n`` in one variable. It runs in the coordinates of
-    the *shifted* Legendre polynomials ``sqrt(2j + 1) P_j(2x - 1)``, which are
-    orthonormal on ``[0, 1]``: the odd terms are orthonormal vectors there too,
-    so the completion is computed and evaluated without cancellation, even
-    though odd and even Legendre polynomials are nearly dependent on ``[0, 1]``.
-    Coordinates come from a Gauss-Legendre rule on ``[0, 1]`` exact for the
-    degree-``2(2K+1)`` products.
-    """
-    degree = 2 * order + 1
-    nodes, w = np.polynomial.legendre.leggauss(degree + 2)
-    x, w = 0.5 * (nodes + 1.0), 0.5 * w
-    plain = legendre_table(torch.as_tensor(x), degree).numpy()  # P_l(x)
-    shifted = _shifted_table(torch.as_tensor(x), degree).numpy()  # orthonormal on [0, 1]
+    def table(x: np.ndarray, degree: int) -> np.ndarray:
+        return legendre_table(torch.as_tensor(x), degree).numpy()
 
-    def coords(values: np.ndarray) -> np.ndarray:
-        return (shifted.T * w) @ values
+    def shifted(x: np.ndarray, degree: int) -> np.ndarray:
+        return _shifted_table(torch.as_tensor(x), degree).numpy()
 
-    done: dict[int, list[np.ndarray]] = {}
-    out = []
-    for m, n in wanted:
-        if n not in done:
-            done[n] = [
-                coords(math.sqrt(4 * mo + 3) * plain[:, 2 * mo + 1])
-                for mo in range(order - abs(n) + 1)
-            ]
-        v = coords(plain[:, 2 * m])
-        start = float(np.linalg.norm(v))
-        for _ in range(2):  # Gram-Schmidt, twice for float64 orthogonality
-            for u in done[n]:
-                v = v - (u @ v) * u
-        norm = float(np.linalg.norm(v))
-        if norm < 1e-12 * start:
-            raise BtfError(
-                f"legendre-fourier: even term (m={m}, n={n}) is numerically "
-                f"dependent on the others at order {order}"
-            )
-        v = v / norm
-        done[n].append(v)
-        out.append(v / math.sqrt(math.pi))
-    return out
+    try:
+        return orthogonal_completion(order, wanted, legendre=table, shifted_legendre=shifted)
+    except ValueError as exc:
+        raise BtfError(str(exc)) from None
 
 
 def _shifted_table(x: torch.Tensor, degree: int) -> torch.Tensor:

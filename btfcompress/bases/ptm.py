@@ -20,19 +20,11 @@ from __future__ import annotations
 
 import torch
 
+from ..core.design import ptm_terms
 from ..core.directions import UnitFrame
 from .base import Basis, check_order, register_basis
 
 __all__ = ["PTM", "ptm_terms"]
-
-
-def ptm_terms(order: int) -> list[tuple[int, int]]:
-    """The ``(i, j)`` exponents of ``u^i v^j``, in column order.
-
-    >>> ptm_terms(2)
-    [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
-    """
-    return [(i, k - i) for k in range(order + 1) for i in range(k, -1, -1)]
 
 
 @register_basis

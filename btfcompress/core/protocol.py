@@ -118,16 +118,16 @@ DEFAULT_HOLDOUT: dict[str, Any] = {"scheme": "stratified", "folds": 5}
 Fold = tuple[list[int], list[int]]
 
 
-def _angles(dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    import torch
+def _angles(dirs) -> tuple[Any, Any]:
+    """Elevation (degrees) and azimuth of ``dirs`` ``(N, 3)`` (a tensor or an array), in
+    NumPy: both engines fold the lights alike."""
+    import numpy as np
 
-    from .directions import dirs_to_angles, elevation_deg
-
-    d = torch.as_tensor(dirs, dtype=torch.float64)
+    d = np.asarray(dirs, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != 3:
         raise BtfError(f"light directions: expected shape (N, 3), got {tuple(d.shape)}")
-    _, phi = dirs_to_angles(d)
-    return elevation_deg(d), phi
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    return 90.0 - np.rad2deg(np.arctan2(np.hypot(x, y), z)), np.arctan2(y, x)
 
 
 def stratified_folds(dirs: torch.Tensor, k: int = 5) -> list[Fold]:
@@ -135,7 +135,7 @@ def stratified_folds(dirs: torch.Tensor, k: int = 5) -> list[Fold]:
 
     Parameters
     ----------
-    dirs : (L, 3) torch.Tensor
+    dirs : (L, 3) torch.Tensor or ndarray
         Light directions.
     k : int
         Number of folds, ``2 <= k <= L``.

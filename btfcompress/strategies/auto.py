@@ -54,9 +54,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from ..core.color import color_matrix
 from ..infra.errors import BtfError, CodingLossWarning
 from ..infra.progress import progress
 
@@ -136,61 +133,16 @@ class Candidate:
         return {"label": self.label(), **asdict(self)}
 
 
-def _family_design(basis: str, options: dict, orders: list[int]):
-    """``design(dirs) -> (L, K)`` for the largest order, and the prefix length per order."""
-    from ..bases import get_basis
+def _sample(source, texels: int):
+    """``(L, T, C)`` float64 linear values of the even sample of at most ``texels`` texels
+    (:func:`btfcompress.strategies.cv.sample_layout`), as a NumPy array."""
+    import numpy as np
 
-    top = max(orders)
-    if basis == "legendre-fourier" and options.get("constant"):
-        core = get_basis(basis, order=top)
+    from .cv import sample_layout
 
-        def design(d):
-            return torch.cat([torch.ones(d.shape[0], 1, dtype=d.dtype), core.evaluate(d)], 1)
-
-        prefixes = [1 + (k + 1) ** 2 for k in orders]
-        return design, prefixes
-    fn = get_basis(basis, order=top, **options)
-    if basis == "ptm":
-        from ..bases.ptm import ptm_terms
-
-        prefixes = [len(ptm_terms(k)) for k in orders]
-    else:
-        prefixes = [get_basis(basis, order=k, **options).num_coeffs for k in orders]
-    return fn.evaluate, prefixes
-
-
-def _sample(source, texels: int) -> torch.Tensor:
-    """``(L, T, C)`` linear values of an even sample of at most ``texels`` texels."""
-    h, w = source.height, source.width
-    n = h * w
-    if n <= texels:
-        rows = list(range(h))
-        step = 1
-    else:
-        rows_wanted = max(1, min(h, int(math.sqrt(texels * h / w))))
-        rows = sorted({int(round(v)) for v in torch.linspace(0, h - 1, rows_wanted).tolist()})
-        step = max(1, math.ceil(w * len(rows) / texels))
-    parts = [source.read_rows(y, y + 1)[:, 0, ::step] for y in rows]
-    return torch.cat(parts, dim=1).to(torch.float64)  # (L, T, C)
-
-
-def _to_stored(pred: torch.Tensor, color: str, transfer: str, cs: str, bd: int) -> torch.Tensor:
-    """Fitting-domain values ``(..., C)`` to the stored scale, as decoding + metrics do."""
-    from ..codec import color_inverse, transfer_inverse
-    from ..core.protocol import stored_scale as to_stored_scale
-
-    fitted = pred if color == "rgb" else pred @ color_matrix(color).T.to(pred.dtype)
-    if (transfer == "srgb") == (cs == "srgb"):  # the fitting domain is the stored scale
-        return fitted.clamp(0.0, 1.0) if bd in (8, 16) else fitted
-    lin = transfer_inverse(color_inverse(pred, color), transfer)
-    return to_stored_scale(lin, color_space=cs, bit_depth=bd)
-
-
-def _color_gain(color: str) -> torch.Tensor:
-    """``(C',)``: squared-error gain from decorrelated channel ``c'`` to the RGB sum."""
-    if color == "rgb":
-        return torch.ones(3, dtype=torch.float64)
-    return color_matrix(color).square().sum(0)
+    rows, step = sample_layout(source.height, source.width, texels)
+    parts = [source.read_rows(y, y + 1)[:, 0, ::step].numpy() for y in rows]
+    return np.concatenate(parts, axis=1).astype(np.float64)  # (L, T, C)
 
 
 def cross_validate(
@@ -208,6 +160,9 @@ def cross_validate(
 ) -> tuple[list[Candidate], dict[str, Any]]:
     """Score every candidate; return them (unsorted) and facts about the run.
 
+    The numerics are :func:`btfcompress.strategies.cv.cross_validate_sample` (NumPy, the
+    one implementation both engines call), on the texel sample read from ``data``.
+
     Parameters
     ----------
     data : BTF or StackSource
@@ -216,174 +171,62 @@ def cross_validate(
         How the analytic candidates are scored: exact leave-one-out (the
         default) or stratified K-fold. Data-driven candidates always use K-fold.
     """
-    from ..codec import as_source, color_forward, resolve_transfer, transfer_forward
-    from ..core.protocol import stratified_folds
+    from ..codec import as_source
+    from .cv import cross_validate_sample, stratified_folds
 
     if method not in ("loo", "kfold"):
         raise BtfError(f"cross-validation method {method!r}: expected 'loo' or 'kfold'")
     start = time.perf_counter()
     source = as_source(data)
-    dirs = source.light_dirs.to(torch.float64)
-    n_lights = dirs.shape[0]
-    k = min(folds, n_lights)
-    if k < 2:
-        raise BtfError(f"basis=auto: needs at least 2 lights for cross-validation, got {n_lights}")
-    transfer = resolve_transfer(domain, source.color_space)
-    cs, bd = source.color_space, source.bit_depth
-    values = _sample(source, texels)  # (L, T, C) linear
-    channels = values.shape[2]
-    truth = _to_stored(transfer_forward(values, transfer), "rgb", transfer, cs, bd).float()
-    color_list = [
-        c for c in (COLORS if colors is None else colors) if channels == 3 or c[0] == "rgb"
-    ]
-    fam_list = FAMILIES if families is None else families
-    fold_list = stratified_folds(dirs, k)
-    all_fold = (list(range(n_lights)), list(range(n_lights)))
-    fitted_y = {c: color_forward(transfer_forward(values, transfer), c) for c, _ in color_list}
-    cands: list[Candidate] = []
-    for basis, options, orders in progress(fam_list, desc="choose (analytic)", quiet=quiet):
-        design, prefixes = _family_design(basis, options, orders)
-        b_all = design(dirs)
-        # per fold (the last entry: every light fitted and scored)
-        fam_sse: dict[tuple, list[float]] = {}
-        fam_counts: list[int] = []
-        valid_prefix = set(prefixes)
-        ranges: dict[tuple[str, int], torch.Tensor] = {}
-        passes = [*fold_list, all_fold] if method == "kfold" else [all_fold]
-        for fi, (fit_idx, held_idx) in enumerate(passes):
-            last = fi == len(passes) - 1  # every light fitted and scored
-            bf, bh = b_all[fit_idx], b_all[held_idx]
-            top = (
-                max(p for p in prefixes if p <= len(fit_idx))
-                if any(p <= len(fit_idx) for p in prefixes)
-                else 0
-            )
-            if top == 0:
-                valid_prefix = set()
-                break
-            q, r = torch.linalg.qr(bf[:, :top], mode="reduced")
-            diag = r.diagonal().abs()
-            ok = diag > RANK_TOL * float(diag.max())
-            good = int(ok.cumprod(0).sum())
-            valid_prefix &= {p for p in prefixes if p <= good}
-            if not valid_prefix:
-                break
-            use = max(valid_prefix)
-            q, r = q[:, :use], r[:use, :use]
-            hmat = torch.linalg.solve_triangular(r, bh[:, :use], upper=True, left=False)
-            if method == "loo":  # hat diagonal per prefix: leave-one-out needs h_ii < 1
-                lev = {p: q[:, :p].square().sum(1) for p in valid_prefix}
-                valid_prefix = {p for p in valid_prefix if float(lev[p].max()) < 1 - LOO_TOL}
-                if not valid_prefix:
-                    break
-            preds: dict[tuple[str, int], torch.Tensor] = {}
-            loo: dict[tuple[str, int], torch.Tensor] = {}
-            for col, _ in color_list:
-                if (col, 0) in preds:
-                    continue
-                y = fitted_y[col][fit_idx]  # (Lf, T, C)
-                lf, t, c = y.shape
-                qty = q.T @ y.reshape(lf, t * c)  # (use, T C)
-                acc = torch.zeros(len(held_idx), t * c, dtype=torch.float64)
-                done = 0
-                for p in sorted(valid_prefix):
-                    acc += hmat[:, done:p] @ qty[done:p]
-                    done = p
-                    preds[(col, p)] = acc.to(torch.float32).reshape(len(held_idx), t, c)
-                    if last and method == "loo":  # y_i - e_i / (1 - h_ii): refit without i
-                        yl = y.reshape(lf, t * c)
-                        e = (yl - acc) / (1.0 - lev[p])[:, None]
-                        loo[(col, p)] = (yl - e).to(torch.float32).reshape(lf, t, c)
-                    if last:  # all lights: coefficient ranges for quantisation
-                        coef = torch.linalg.solve_triangular(r[:p, :p], qty[:p], upper=True)
-                        coef = coef.reshape(p, t, c)
-                        ranges[(col, p)] = coef.amax(1) - coef.amin(1)  # (p, C)
-                preds[(col, 0)] = torch.empty(0)
-            held_truth = truth[held_idx]
-            for col, chroma in color_list:
-                for p in sorted(valid_prefix):
-                    pc = _chroma_prefix(chroma, p, options, orders, prefixes, valid_prefix)
-                    if pc is None:
-                        continue
-                    if loo:  # per-light leave-one-out errors, pooled by the stratified folds
-                        err = _light_sse(loo, col, p, pc, transfer, cs, bd, held_truth)
-                        for _, held in fold_list:
-                            fam_sse.setdefault((col, chroma, p), []).append(float(err[held].sum()))
-                    err = _light_sse(preds, col, p, pc, transfer, cs, bd, held_truth)
-                    fam_sse.setdefault((col, chroma, p), []).append(float(err.sum()))
-            if loo:
-                per_light = held_truth[0].numel()
-                fam_counts += [len(held) * per_light for _, held in fold_list]
-            fam_counts.append(held_truth.numel())
-        if not valid_prefix:
-            continue
-        for (col, chroma, p), sses in fam_sse.items():
-            if len(sses) != len(fold_list) + 1:
-                continue
-            order = orders[prefixes.index(p)]
-            pc = _chroma_prefix(chroma, p, options, orders, prefixes, valid_prefix)
-            nco = p + (channels - 1) * pc
-            cand = Candidate(basis, order, dict(options), col, None if chroma is None else pc, nco)
-            cv = sum(sses[:-1]) / sum(fam_counts[:-1])
-            fit = sses[-1] / fam_counts[-1]
-            qm = _quant_mse(quant, ranges, col, p, pc, b_all, channels)
-            cand.quant_mse = qm
-            cand.cv_psnr_db = _psnr(cv + qm)
-            cand.fit_psnr_db = _psnr(fit + qm)
-            cand.cv_fold_psnr_db = [_psnr(s / n + qm) for s, n in zip(sses[:-1], fam_counts[:-1])]
-            cands.append(cand)
-    cands += _data_driven_candidates(
+    dirs = source.light_dirs.double().numpy()
+    if dirs.shape[0] < 2:
+        raise BtfError(
+            f"basis=auto: needs at least 2 lights for cross-validation, got {dirs.shape[0]}"
+        )
+    values = _sample(source, texels)
+    models = DATA_DRIVEN if data_driven is None else data_driven
+    cands, info = cross_validate_sample(
         values,
         dirs,
-        fold_list,
-        cs,
-        bd,
-        domain,
-        quant,
-        DATA_DRIVEN if data_driven is None else data_driven,
-        method,
-        quiet,
+        color_space=source.color_space,
+        bit_depth=source.bit_depth,
+        folds=folds,
+        domain=domain,
+        quant=quant,
+        families=families,
+        colors=colors,
+        data_driven=models,
+        method=method,
+        quiet=quiet,
     )
+    if method == "kfold":  # data-driven candidates scored by real encodes of the sample
+        fold_list = stratified_folds(dirs, min(folds, dirs.shape[0]))
+        cands += _data_driven_kfold(
+            values, source.light_dirs.double(), fold_list, source, domain, quant, models, quiet
+        )
     if not cands:
         raise BtfError(
-            f"basis=auto: no candidate can be fitted to {n_lights} lights "
+            f"basis=auto: no candidate can be fitted to {dirs.shape[0]} lights "
             "(every design is rank-deficient)"
         )
-    info = {
-        "folds": k,
-        "method": method,
-        "texels": int(values.shape[1]),
-        "candidates": len(cands),
-        "seconds": time.perf_counter() - start,
-        "quant": quant,
-        "domain": domain,
-    }
+    info["candidates"] = len(cands)
+    info["seconds"] = time.perf_counter() - start
     return cands, info
 
 
-def _light_sse(preds, col, p, pc, transfer, cs, bd, truth) -> torch.Tensor:
-    """``(L,)`` squared error per light on the stored scale; chroma from prefix ``pc``."""
-    pr = preds[(col, p)]
-    if pc != p:
-        pr = pr.clone()
-        pr[..., 1:] = preds[(col, pc)][..., 1:]
-    stored = _to_stored(pr, col, transfer, cs, bd)
-    return (stored - truth).square().sum(dim=(1, 2), dtype=torch.float64)
+def _data_driven_kfold(values, dirs, fold_list, source, domain, quant, models, quiet):
+    """K-fold candidates of data-driven models: encode the texel sample per fold, decode
+    the held lights."""
+    import torch
 
-
-def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, models, method, quiet):
-    """Candidates of data-driven models: encode the texel sample per fold, decode held lights.
-
-    ``method="loo"``: one encode of every light; the model it learned is held
-    fixed and each light is predicted from the others (:func:`_pca_loo`).
-    """
     from .. import codec
     from ..core.btf import BTF
     from ..core.protocol import stored_scale
 
+    cs, bd = source.color_space, source.bit_depth
     out = []
     n = dirs.shape[0]
-    sample = values.to(torch.float32)[:, :, None, :]  # (L, T, 1, C)
+    sample = torch.from_numpy(values).to(torch.float32)[:, :, None, :]  # (L, T, 1, C)
     truth = stored_scale(sample, color_space=cs, bit_depth=bd).to(torch.float64)
     every = (list(range(n)), list(range(n)))
     with tempfile.TemporaryDirectory() as tmp:
@@ -400,25 +243,10 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
             return codec.open_compressed(path)
 
         jobs = [(basis, k) for basis, sizes in models for k in sizes]
-        loo_all = {}
-        if method == "loo":  # one PCA of the largest size: the smaller ones are its prefixes
-            sizes = sorted(k for basis, k in jobs if basis == "pca")
-            if sizes:
-                loo_all = _pca_loo_sizes(values, dirs, sizes, cs, bd, domain, quant)
         for basis, k in progress(jobs, desc="choose (data-driven)", quiet=quiet):
             sses, counts = [], []
             try:
-                if method == "loo":
-                    if (basis, k) not in loo_all:
-                        raise BtfError(f"leave-one-out: not defined for {basis!r}")
-                    loo, real = loo_all[basis, k]
-                    per_light = truth[0].numel()
-                    sses = [float(loo[h].sum()) for _, h in fold_list]
-                    counts = [len(h) * per_light for _, h in fold_list]
-                    sses.append(real * truth.numel())
-                    counts.append(truth.numel())
-                folds_to_run = [*fold_list, every] if method == "kfold" else []
-                for fit_idx, held_idx in folds_to_run:
+                for fit_idx, held_idx in [*fold_list, every]:
                     dec = encode(fit_idx, basis, k).decode(dirs[held_idx]).values
                     got = stored_scale(dec, color_space=cs, bit_depth=bd).to(torch.float64)
                     sses.append(float((got - truth[held_idx]).square().sum()))
@@ -431,141 +259,6 @@ def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, mode
             cand.cv_fold_psnr_db = [_psnr(a / b) for a, b in zip(sses[:-1], counts[:-1])]
             out.append(cand)
     return out
-
-
-def _pca_loo_sizes(values, dirs, sizes, cs, bd, domain, quant) -> dict:
-    """Leave-one-out of joint RGB PCA of every size in ``sizes``, from one learned PCA.
-
-    The PCA of the largest size is learned once on the sample (``values`` ``(L, T, C)``
-    linear, as the encoder's ``pca`` model learns it); a smaller size's mean and
-    components are its prefix. Returns ``{("pca", k): (per-light squared errors (L,)
-    on the stored scale, fitted-light MSE)}`` with the ``quant`` rounding's MSE added
-    (:func:`_pca_quant_mse`). Sizes the sample cannot support are left out.
-    """
-    from ..codec import resolve_transfer, transfer_forward
-    from ..core.protocol import stored_scale
-    from ..models import build_light_model
-
-    n, t, c = values.shape
-    top = [k for k in sizes if k <= min(t, c * n) and k < n]
-    if not top:
-        return {}
-    transfer = resolve_transfer(domain, cs)
-    x = transfer_forward(values, transfer)  # (L, T, C) fitting domain
-    model = build_light_model("pca", channels=c, coeffs=max(top))
-    model.learn(dirs, x.permute(1, 2, 0).to(torch.float32))
-    truth = stored_scale(values, color_space=cs, bit_depth=bd)
-    out = {}
-    for k in top:
-        try:
-            sse, fit_mse = _pca_loo(model, k, x, truth, transfer, cs, bd)
-        except BtfError:
-            continue
-        qm = _pca_quant_mse(model, k, x, quant)
-        out["pca", k] = (sse + qm * t * c, fit_mse + qm)
-    return out
-
-
-def _pca_quant_mse(model, k, x, quant) -> float:
-    """The ``u8``/``u16`` rounding's MSE of ``k`` latents: a latent of range ``r`` has
-    error variance ``(r / levels)^2 / 12``, spread by its unit-norm component over the
-    ``C L`` values of a texel."""
-    if quant not in ("u8", "u16"):
-        return 0.0
-    levels = 255 if quant == "u8" else 65535
-    n, _, c = x.shape
-    mu = model.mean[0, 0].reshape(c, n)
-    v = model.components[0, 0, :k].reshape(k, c, n)
-    z = torch.einsum("ltc,kcl->tk", x.to(torch.float64) - mu.T[:, None, :], v)
-    var = ((z.amax(0) - z.amin(0)) / levels).square() / 12.0
-    return float(var.sum()) / (c * n)
-
-
-def _pca_loo(model, k, x, truth, transfer, cs, bd) -> tuple[torch.Tensor, float]:
-    """Leave-one-out of the first ``k`` components of a learned (joint, unclustered) PCA,
-    its components held fixed.
-
-    For light ``i``: the latents are the least-squares fit to the other lights
-    (``z_-i = (I - W W^T)^-1 (z - W r_i)``, ``W`` the components at light ``i``,
-    ``r_i`` the centred values there), and the mean and components at ``i``
-    are the extension's ridge fit to the other lights (``(g_i - G_ii f_i) / (1 - G_ii)``
-    for the extension's hat matrix ``G``), as decoding at a light the model
-    never saw. ``x`` ``(L, T, C)`` is the sample in the fitting domain, ``truth`` on the
-    stored scale. Returns the per-light squared errors ``(L,)`` on the stored scale
-    and the fitted-light MSE of the reconstruction. :class:`BtfError` when a light
-    alone fixes a latent (``I - W W^T`` singular).
-    """
-    from ..fit import FitOperator
-
-    n, _, c = x.shape
-    dirs = model.light_dirs
-    mu = model.mean[0, 0].reshape(c, n)
-    v = model.components[0, 0, :k].reshape(k, c, n)
-    op = FitOperator(model._ext_basis, dirs, ridge=model.extension_ridge)
-    hat = model._ext_basis.evaluate(dirs) @ op.matrix  # (L, L)
-    g = hat.diagonal()
-    if float(g.max()) >= 1 - LOO_TOL:
-        raise BtfError("leave-one-out: a light alone fixes the extension")
-
-    def held(f):  # (..., L): each light's value from the ridge fit to the others
-        return (f @ hat.T - g * f) / (1.0 - g)
-
-    mu_x, v_x = held(mu), held(v)
-    r = x.to(torch.float64) - mu.T[:, None, :]  # (L, T, C) centred
-    z = torch.einsum("ltc,kcl->tk", r, v)  # the projection: latents from every light
-    w = v.permute(2, 0, 1)  # (L, k, C): the components at each light
-    # (I_k - W W^T)^-1 = I_k + W (I_C - W^T W)^-1 W^T (Woodbury): a C x C solve per light
-    small = torch.eye(c, dtype=torch.float64) - w.transpose(1, 2) @ w  # (L, C, C)
-    if float(torch.linalg.eigvalsh(small).min()) <= LOO_TOL:
-        raise BtfError("leave-one-out: a light alone fixes a latent")
-    inner = torch.linalg.inv(small)  # (L, C, C)
-    err = torch.empty(n, dtype=torch.float64)
-    step = max(1, (1 << 22) // max(1, z.numel()))  # lights per batch: bounded memory
-    for i0 in range(0, n, step):
-        i1 = min(n, i0 + step)
-        wb = w[i0:i1]  # (B, k, C)
-        rhs = z[None] - r[i0:i1] @ wb.transpose(1, 2)  # (B, T, k)
-        zi = rhs + ((rhs @ wb) @ inner[i0:i1].transpose(1, 2)) @ wb.transpose(1, 2)
-        pred = mu_x[:, i0:i1].T[:, None, :] + zi @ v_x[:, :, i0:i1].permute(2, 0, 1)
-        got = _to_stored(pred, "rgb", transfer, cs, bd)  # (B, T, C)
-        err[i0:i1] = (got - truth[i0:i1]).square().sum(dim=(1, 2))
-    recon = mu.T[:, None, :] + torch.einsum("tk,kcl->ltc", z, v)
-    fit_mse = float((_to_stored(recon, "rgb", transfer, cs, bd) - truth).square().mean())
-    return err, fit_mse
-
-
-def _chroma_prefix(chroma, p, options, orders, prefixes, valid) -> int | None:
-    """Chroma coefficient count for a luma prefix ``p``; None if the variant does not apply.
-
-    ``chroma`` is None (chroma keeps ``p``) or a chroma *order* below luma's. The
-    codec keeps the first K functions for chroma, which is a prefix here only
-    without the constant (the file's constant is its last function).
-    """
-    if chroma is None:
-        return p
-    if options.get("constant") or chroma not in orders:
-        return None
-    pc = prefixes[orders.index(chroma)]
-    return pc if pc < p and pc in valid else None
-
-
-def _quant_mse(quant, ranges, col, p, pc, b_all, channels) -> float:
-    # None: image-coded planes, whose coding loss is allocated to a small fixed budget
-    # (--coding-loss) on every candidate alike, so it does not change their ranking.
-    if quant in (None, "f32", "f16"):
-        return 0.0
-    levels = 255 if quant == "u8" else 65535
-    r = ranges.get((col, p))
-    if r is None:
-        return 0.0
-    msq = b_all[:, :p].square().mean(0)  # (p,)
-    var = (r / levels).square() / 12.0  # (p, C)
-    gain = _color_gain(col) if channels == 3 else torch.ones(channels, dtype=torch.float64)
-    total = 0.0
-    for ch in range(channels):
-        n = p if ch == 0 or col == "rgb" else pc
-        total += float(gain[ch] * (var[:n, ch] * msq[:n]).sum())
-    return total / channels
 
 
 def _psnr(mse: float) -> float | None:
