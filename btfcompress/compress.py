@@ -276,9 +276,11 @@ def compress(
 
 
 def _numpy_runs(settings: EncodeSettings) -> bool:
-    from .codec.numpy_engine import refusal
+    """Whether ``engine="auto"`` hands the request to the NumPy engine: a fixed ``pca``
+    encode it runs whole, or the default ``basis="auto"`` encode, whose search it runs."""
+    from .codec.numpy_engine import auto_refusal, refusal
 
-    return refusal(settings) is None
+    return refusal(settings) is None or auto_refusal(settings) is None
 
 
 def _open_single(source, read_options):
@@ -292,9 +294,18 @@ def _open_single(source, read_options):
 def _run_single(source, path, settings, engine, quiet, read_options) -> dict[str, Any]:
     stack = _open_single(source, read_options)
     if engine == "numpy":
-        from .codec.numpy_engine import encode_numpy, refusal, source_refusal
+        from .codec.numpy_engine import (
+            auto_refusal,
+            encode_numpy,
+            encode_numpy_auto,
+            refusal,
+            source_refusal,
+        )
 
-        why = refusal(settings) or source_refusal(stack)
+        why = source_refusal(stack)
+        if why is None and settings.engine == "auto" and auto_refusal(settings) is None:
+            return encode_numpy_auto(stack, path, settings, quiet=quiet)
+        why = refusal(settings) or why
         if why is None:
             return encode_numpy(stack, path, coeffs=settings.coeffs, quiet=quiet)
         if settings.engine == "numpy":

@@ -277,7 +277,7 @@ def flag_message(message: str) -> str:
 
 def _may_run_numpy(args) -> bool:
     """Whether the NumPy engine may run (so ``--threads`` need not import torch)."""
-    from ..codec.numpy_engine import refusal
+    from ..codec.numpy_engine import auto_refusal, refusal
     from ..compress import layout_of
 
     try:
@@ -286,7 +286,7 @@ def _may_run_numpy(args) -> bool:
         return False
     if settings.engine == "torch" or layout_of(args.input, settings) != "single":
         return False
-    return refusal(settings) is None
+    return refusal(settings) is None or auto_refusal(settings) is None
 
 
 def run(args) -> dict:

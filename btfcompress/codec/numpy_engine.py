@@ -55,7 +55,14 @@ from ..infra.threads import get_threads
 from .container import ContainerWriter, encoded_tensor
 from .header import FileHeader, SourceInfo
 
-__all__ = ["MEMORY_BYTES", "encode_numpy", "refusal", "source_refusal"]
+__all__ = [
+    "MEMORY_BYTES",
+    "auto_refusal",
+    "encode_numpy",
+    "encode_numpy_auto",
+    "refusal",
+    "source_refusal",
+]
 
 #: The planar stack (stored samples) must fit in this many bytes; larger stacks stream
 #: through the torch encoder.
@@ -109,6 +116,17 @@ def refusal(settings) -> str | None:
     for bad, what in checks:
         if bad:
             return what
+    return None
+
+
+def auto_refusal(settings) -> str | None:
+    """Why the request is not the default encode (``basis=auto``, every other setting at
+    its default) whose search the NumPy engine runs (:func:`encode_numpy_auto`), or None."""
+    if settings.strategy != "auto":
+        return f"basis={settings.basis} (the default encode is basis=auto)"
+    changed = sorted(set(settings.changed()) - {"basis", "engine"})
+    if changed:
+        return f"{changed[0]}={getattr(settings, changed[0])} (only the default encode)"
     return None
 
 
@@ -291,6 +309,84 @@ def encode_numpy(source, path: str | Path, *, coeffs: int, quiet: bool | None = 
         mean, comps, eig, total = _learn(planar, coeffs, threads)
         report = _encode_learned(source, path, planar, mean, comps, eig, total, threads)
     report["encode_seconds"] = time.perf_counter() - start
+    return report
+
+
+def _linear_sample(source, planar: _Planar, texels: int) -> np.ndarray:
+    """``(L, T, C)`` float32 linear values of the texel sample the torch search reads
+    (:func:`btfcompress.strategies.cv.sample_layout`), from the planar stack: the
+    source's own conversion (its sRGB table, ``q / 255``, ``q * (1 / 65535)``)."""
+    from ..strategies.cv import sample_layout, srgb_to_linear
+
+    n, h, w, c = source.num_lights, source.height, source.width, source.channels
+    rows, step = sample_layout(h, w, texels)
+    cols = np.arange(0, w, step)
+    index = (np.asarray(rows)[:, None] * w + cols[None, :]).reshape(-1)
+    raw = planar.raw[:, index]  # (C L, T)
+    if not planar.integer:
+        lin = raw.astype(np.float32)
+    elif source.color_space == "srgb":
+        levels = 256 if planar.exact else 65536
+        table = srgb_to_linear(np.arange(levels, dtype=np.float64) / (levels - 1))
+        lin = table.astype(np.float32)[raw]
+    elif planar.exact:
+        lin = (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)[raw]
+    else:
+        lin = raw * np.float32(1.0 / 65535.0)
+    return np.ascontiguousarray(lin.reshape(c, n, -1).transpose(1, 2, 0))
+
+
+def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None = None) -> dict:
+    """The default encode (``basis=auto``) of ``source`` (one :func:`source_refusal`
+    accepts): the stack read once, the search (:func:`btfcompress.strategies.cv.
+    cross_validate_sample`, NumPy) on its texel sample, :func:`~btfcompress.strategies.
+    auto.choose`, then the chosen model's file.
+
+    The chosen file is written by the torch encoder, handed the scored candidates (no
+    second search): ``report["auto"]["search_engine"]`` says ``"numpy"``, and
+    ``search_seconds`` covers the read and the search.
+    """
+    start = time.perf_counter()
+    from threadpoolctl import threadpool_limits
+
+    from ..infra.outputs import check_writable
+    from ..strategies.auto import DATA_DRIVEN, SAMPLE_TEXELS
+    from ..strategies.cv import cross_validate_sample
+
+    path = Path(path)
+    why = source_refusal(source)
+    if why is not None:
+        raise BtfError(f"engine=numpy: {why}")
+    check_writable(path)
+    threads = get_threads()
+    with threadpool_limits(limits=1, user_api="blas"):
+        planar = _Planar(source)
+        values = _linear_sample(source, planar, SAMPLE_TEXELS)
+        scored = cross_validate_sample(
+            values,
+            np.asarray(source.light_dirs_array, dtype=np.float64),
+            color_space=source.color_space,
+            bit_depth=source.bit_depth,
+            domain=settings.domain,
+            quant=settings.quant,
+            data_driven=DATA_DRIVEN,
+            quiet=quiet,
+        )
+    search_seconds = time.perf_counter() - start
+    del planar, threads
+    return _torch_file(source, path, settings, scored, search_seconds, start, quiet)
+
+
+def _torch_file(source, path, settings, scored, search_seconds, start, quiet) -> dict:
+    """The torch encoder's file of the choice among ``scored`` (no second search)."""
+    from ..infra.threads import give_torch
+    from ..strategies.auto import encode_auto
+
+    give_torch()
+    report = encode_auto(source, path, settings, scored=scored, quiet=quiet)
+    report["encode_seconds"] = time.perf_counter() - start
+    report["auto"]["search_engine"] = "numpy"
+    report["auto"]["search_seconds"] = report["auto"]["seconds"] = search_seconds
     return report
 
 
