@@ -166,7 +166,7 @@ class _Planar:
         from ..io.native import NativeSource
 
         n, h, w, c = source.num_lights, source.height, source.width, source.channels
-        self.texels = h * w
+        self.texels, self.height = h * w, h
         if isinstance(source, NativeSource):
             values = source._values  # (L, H, W, C) float32, memory-mapped
             self.raw = np.ascontiguousarray(
@@ -342,15 +342,17 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
     cross_validate_sample`, NumPy) on its texel sample, :func:`~btfcompress.strategies.
     auto.choose`, then the chosen model's file.
 
-    The chosen file is written by the torch encoder, handed the scored candidates (no
-    second search): ``report["auto"]["search_engine"]`` says ``"numpy"``, and
-    ``search_seconds`` covers the read and the search.
+    A ``pca`` choice is learned (every texel, as the torch model), projected and coded
+    here (:func:`btfcompress.codec.coded.encode_planes`, the torch encoder's coding
+    stage): no torch. Any other choice is written by the torch encoder, handed the
+    scored candidates (no second search; ``report["auto"]["search_engine"]`` says
+    ``"numpy"``). ``search_seconds`` covers the read and the search.
     """
     start = time.perf_counter()
     from threadpoolctl import threadpool_limits
 
     from ..infra.outputs import check_writable
-    from ..strategies.auto import DATA_DRIVEN, SAMPLE_TEXELS
+    from ..strategies.auto import DATA_DRIVEN, SAMPLE_TEXELS, choose
     from ..strategies.cv import cross_validate_sample
 
     path = Path(path)
@@ -373,7 +375,14 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
             quiet=quiet,
         )
     search_seconds = time.perf_counter() - start
-    del planar, threads
+    chosen, runner = choose(scored[0])
+    if chosen.basis == "pca" and _coded_pca_runs(source, planar, settings):
+        with threadpool_limits(limits=1, user_api="blas"):
+            report = _pca_coded(source, path, planar, chosen.num_coeffs, settings, threads)
+        report["encode_seconds"] = time.perf_counter() - start
+        report["auto"] = _auto_section(chosen, runner, report, scored[1], search_seconds)
+        return report
+    del planar
     return _torch_file(source, path, settings, scored, search_seconds, start, quiet)
 
 
@@ -388,6 +397,221 @@ def _torch_file(source, path, settings, scored, search_seconds, start, quiet) ->
     report["auto"]["search_engine"] = "numpy"
     report["auto"]["search_seconds"] = report["auto"]["seconds"] = search_seconds
     return report
+
+
+def _coded_pca_runs(source, planar: _Planar, settings) -> bool:
+    """Whether the chosen PCA's image-coded file is written here: integer samples (their
+    stored scale is the fitting domain) or linear float ones, and the coding stage
+    importable without torch."""
+    if not (planar.integer or source.color_space == "linear"):
+        return False
+    try:
+        from . import coded  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _stored_values(planar: _Planar, rows: slice) -> np.ndarray:
+    """Planar rows as float32 values on the stored scale, as the source reads them (the
+    8-bit table ``q / 255``, ``q * (1 / 65535)``, float samples as they are)."""
+    raw = planar.raw[rows]
+    if not planar.integer:
+        return raw.astype(np.float32, copy=False)
+    if planar.exact:
+        return (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)[raw]
+    return raw * np.float32(1.0 / 65535.0)
+
+
+def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: int) -> dict:
+    """The torch encoder's file of ``encode(source, path, basis="pca", coeffs=k)`` with
+    image-coded planes (the default coding): the model on the stored light directions,
+    its tables rounded as a compact file stores them (float16 for integer samples), the
+    planes projected with those tables, coded by :func:`btfcompress.codec.coded.
+    encode_planes`; the PSNR of what the file decodes to."""
+    from .. import __version__ as version
+    from . import coded
+    from .header import SourceInfo, pack_dirs, unpack_dirs
+    from .loss import warn_loss
+    from .planes import plane_setup
+
+    n, h, w, c = source.num_lights, source.height, source.width, source.channels
+    t = h * w
+    dirs = unpack_dirs(pack_dirs(source.light_dirs_array))  # as the compact file stores them
+    mean, comps, eig, total = _learn(planar, k, threads)
+    half = source.bit_depth in (8, 16) and max(np.abs(mean).max(), np.abs(comps).max()) <= 1e4
+    table = np.float16 if half else np.float32
+    mean_t, comps_t = mean.astype(table), comps.astype(table)
+    tensors = {
+        "light_dirs": dirs,
+        "mean": mean_t.reshape(1, 1, -1),
+        "components": comps_t.reshape(1, 1, k, -1),
+        "explained_variance": (eig[:k] / (t - 1)).astype(np.float32).reshape(1, 1, k),
+        "total_variance": np.array([[total / (t - 1)]], dtype=np.float32),
+    }
+    planes, base_sse = _project_compact(planar, mean_t, comps_t, c, n)
+    count = planar.raw.size
+    rows = _tile_rows(source)
+    block_tiles = [[y0, min(h, y0 + rows)] for y0 in range(0, h, rows)]
+    parts = coded.FileParts(
+        source=SourceInfo.of(source, dirs),
+        color="rgb",
+        transfer="srgb" if source.color_space == "srgb" else "linear",
+        model_config=_pca_config(source, k),
+        model_tensors=tensors,
+        from_source=["light_dirs"],
+        num_latents=k,
+        per_channel=None,
+        encoder={
+            "btfcompress": version,
+            "basis": "pca",
+            "order": None,
+            "coeffs": k,
+            "chroma_coeffs": None,
+            "ridge": 0.0,
+        },
+        tiles=coded.coded_tiles(h, rows),
+    )
+    setup = plane_setup(k, num_lights=n, channels=c)
+    base_mse = base_sse / count
+    result = coded.encode_planes(
+        path,
+        planes.reshape(k, h, w),
+        parts,
+        setup,
+        base_mse=base_mse,
+        codec=settings.codec,
+        effort=settings.codec_effort,
+        coding_loss=settings.coding_loss,
+    )
+    sse = _decoded_sse(path, planar, mean_t, comps_t, c, n)
+    mse = sse / count
+    size = path.stat().st_size
+    raw, files = source.raw_bytes(), source.files_bytes()
+    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(base_mse)
+    report = {
+        "basis": "pca",
+        "num_coeffs": k,
+        "counts": None,
+        "bytes": size,
+        "raw_bytes": raw,
+        "ratio": compression_ratio(raw, size),
+        "files_bytes": files,
+        "ratio_vs_files": compression_ratio(files, size) if files else None,
+        "psnr_db": psnr,
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": None,
+        "quant": None,
+        "codec": "image",
+        "color": "rgb",
+        "spatial_rank": None,
+        "spatial_energy": None,
+        "tiles": len(block_tiles),
+        "path": str(path),
+        "psnr_unquantised_db": psnr_unq,
+        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
+        "texel_orders": result.texel_orders,
+        "coding": result.coding,
+        "engine": "numpy",
+    }
+    warn_loss(path, report, result.plane_mse)
+    return report
+
+
+def _pca_config(source, k: int) -> dict[str, Any]:
+    """The ``pca`` model's config as :meth:`btfcompress.models.pca.PCAModel.state_config`."""
+    return {
+        "kind": "pca",
+        "channels": source.channels,
+        "num_coeffs": k,
+        "joint": _PCA_DEFAULTS["joint"],
+        "clusters": _PCA_DEFAULTS["clusters"],
+        "method": _PCA_DEFAULTS["method"],
+        "extension": _extension(source.num_lights),
+        "extension_ridge": _PCA_DEFAULTS["extension_ridge"],
+        "kmeans_iters": _PCA_DEFAULTS["kmeans_iters"],
+        "seed": _PCA_DEFAULTS["seed"],
+    }
+
+
+def _reconstruct(mean32, comps32, z, x, integer: bool) -> float:
+    """``sum((clip(mean + comps^T z) - x)^2)`` in float32 (runs summed in float64)."""
+    rec = comps32.T @ z
+    rec += mean32[:, None]
+    if integer:
+        np.clip(rec, 0.0, 1.0, out=rec)
+    rec -= x
+    return _sum_squares(rec)
+
+
+def _project_compact(planar: _Planar, mean_t, comps_t, c: int, n: int):
+    """Planes ``(k, T)`` float32 with the stored tables, as the torch model's
+    ``encode_planes`` (per channel ``(k, L) @ (L, T)`` float32, summed over channels, less
+    the folded centring), and the unquantised squared error on the stored scale."""
+    k = comps_t.shape[0]
+    comps = comps_t.astype(np.float64)
+    bias = (comps * mean_t.astype(np.float64)[None, :]).sum(-1).astype(np.float32)
+    weights = comps.reshape(k, c, n).astype(np.float32)
+    mean32, comps32 = mean_t.astype(np.float32), comps_t.astype(np.float32)
+    t = planar.raw.shape[1]
+    planes = np.empty((k, t), np.float32)
+    sse = 0.0
+    for t0 in range(0, t, CHUNK):
+        t1 = min(t, t0 + CHUNK)
+        x = _stored_values(planar, (slice(None), slice(t0, t1)))  # (C L, chunk)
+        z = planes[:, t0:t1]
+        np.matmul(weights[:, 0], x[:n], out=z)
+        for ch in range(1, c):
+            z += weights[:, ch] @ x[ch * n : (ch + 1) * n]
+        z -= bias[:, None]
+        sse += _reconstruct(mean32, comps32, z, x, planar.integer)
+    if not np.isfinite(planes).all():
+        raise BtfError("input values: the projection overflowed float32")
+    return planes, sse
+
+
+def _decoded_sse(path: Path, planar: _Planar, mean_t, comps_t, c: int, n: int) -> float:
+    """Squared error on the stored scale of what the written file decodes to."""
+    from . import coded
+
+    mean32, comps32 = mean_t.astype(np.float32), comps_t.astype(np.float32)
+    w = planar.raw.shape[1] // max(1, planar.height)
+    sse = 0.0
+    for y0, y1, dec in coded.decoded_planes(path):
+        z = np.ascontiguousarray(dec, dtype=np.float32).reshape(dec.shape[0], -1)
+        x = _stored_values(planar, (slice(None), slice(y0 * w, y1 * w)))
+        sse += _reconstruct(mean32, comps32, z, x, planar.integer)
+    return sse
+
+
+def _auto_section(chosen, runner, report, info, search_seconds) -> dict[str, Any]:
+    """``report["auto"]`` as :func:`btfcompress.strategies.auto.encode_auto` writes it
+    for the default encode (one encode: the choice)."""
+    from ..strategies.auto import KNEE_DB, file_cv_mse
+
+    estimate = psnr_from_mse(file_cv_mse(chosen, report))
+    return {
+        "choice": chosen.to_dict(),
+        "cv_psnr_db": chosen.cv_psnr_db,
+        "file_cv_estimate_db": estimate,
+        "fit_psnr_estimate_db": chosen.fit_psnr_db,
+        "runner_up": None if runner is None else runner.to_dict(),
+        "rule": f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR",
+        "encodes": 1,
+        "tried": [
+            {
+                "label": chosen.label(),
+                "bytes": report["bytes"],
+                "psnr_db": report["psnr_db"],
+                "cv_estimate_db": estimate,
+            }
+        ],
+        **info,
+        "search_seconds": search_seconds,
+        "seconds": search_seconds,
+        "search_engine": "numpy",
+    }
 
 
 def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> dict:
