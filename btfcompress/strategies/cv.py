@@ -270,7 +270,7 @@ def cross_validate_sample(
         )  # fmt: skip
     if method == "loo":
         cands += _data_driven_candidates(
-            values, dirs, fold_list, cs, bd, domain, quant,
+            forward, values, dirs, fold_list, cs, bd, domain, quant,
             DATA_DRIVEN if data_driven is None else data_driven, quiet,
         )  # fmt: skip
     info = {
@@ -340,7 +340,7 @@ def _analytic(
                 if last and method == "loo":  # y_i - e_i / (1 - h_ii): refit without i
                     e = (yl - acc) / (1.0 - lev[p])[:, None]
                     loo[(col, p)] = (yl - e).astype(np.float32).reshape(lf, t, c)
-                if last:  # all lights: coefficient ranges for quantisation
+                if last and quant in ("u8", "u16"):  # coefficient ranges for quantisation
                     coef = _solve_upper(r[:p, :p], qty[:p]).reshape(p, t, c)
                     ranges[(col, p)] = coef.max(1) - coef.min(1)  # (p, C)
         held_truth = truth[held_idx]
@@ -429,13 +429,15 @@ def _psnr(mse: float) -> float | None:
 # --------------------------------------------------------------------------- PCA
 
 
-def _data_driven_candidates(values, dirs, fold_list, cs, bd, domain, quant, models, quiet):
+def _data_driven_candidates(
+    forward, values, dirs, fold_list, cs, bd, domain, quant, models, quiet
+):  # fmt: skip
     """Leave-one-out candidates of data-driven models: one PCA of the largest size, each
     light predicted from the others with its components held (:func:`pca_loo`)."""
     out = []
     jobs = [(basis, k) for basis, sizes in models for k in sizes]
     sizes = sorted(k for basis, k in jobs if basis == "pca")
-    loo_all = _pca_loo_sizes(values, dirs, sizes, cs, bd, domain, quant) if sizes else {}
+    loo_all = _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant) if sizes else {}
     per_light = values.shape[1] * values.shape[2]
     for basis, k in progress(jobs, desc="choose (data-driven)", quiet=quiet):
         if (basis, k) not in loo_all:
@@ -481,25 +483,26 @@ def pca_learn(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, comps
 
 
-def _pca_loo_sizes(values, dirs, sizes, cs, bd, domain, quant) -> dict:
+def _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant) -> dict:
     """Leave-one-out of joint RGB PCA of every size in ``sizes``, from one learned PCA.
 
     The PCA of the largest size is learned once on the sample (``values`` ``(L, T, C)``
-    linear; the sample's float32 fitting-domain values, channel-major per texel, as the
-    encoder's ``pca`` model learns them); a smaller size's mean and components are its
-    prefix. Returns ``{("pca", k): (per-light squared errors (L,) on the stored scale,
-    fitted-light MSE)}`` with the ``quant`` rounding's MSE added (:func:`_pca_quant_mse`).
-    Sizes the sample cannot support are left out.
+    linear, ``forward`` the same in the fitting domain, whose float32 values, channel-major
+    per texel, it learns from, as the encoder's ``pca`` model does); a smaller size's mean
+    and components are its prefix. Returns ``{("pca", k): (per-light squared errors (L,)
+    on the stored scale, fitted-light MSE)}`` with the ``quant`` rounding's MSE added
+    (:func:`_pca_quant_mse`). Sizes the sample cannot support are left out.
     """
     n, t, c = values.shape
     top = [k for k in sizes if k <= min(t, c * n) and k < n]
     if not top:
         return {}
     transfer = resolve_transfer(domain, cs)
-    x = transfer_forward(values, transfer)  # (L, T, C) fitting domain
+    x = forward  # (L, T, C) fitting domain
     x32 = np.ascontiguousarray(x.astype(np.float32).transpose(1, 2, 0)).reshape(t, c * n)
     mean, comps = pca_learn(x32, max(top))
-    truth = stored_scale(values, cs, bd)
+    # the stored scale: the fitting domain under the sRGB transfer (only for an sRGB capture)
+    truth = stored_scale(values, cs, bd) if transfer != "srgb" else stored_scale(x, "linear", bd)
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     out = {}
     for k in top:

@@ -1,0 +1,252 @@
+"""auto's cross-validation in NumPy (:mod:`btfcompress.strategies.cv`): leave-one-out against
+brute-force refits, the texel sample both engines take, and the default encode in the NumPy
+engine (the same choice and estimates as the torch engine; no torch imported)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from btfcompress import BTF
+from btfcompress.codec import open_compressed
+from btfcompress.codec.numpy_engine import _linear_sample, _Planar
+from btfcompress.core import directions
+from btfcompress.core.design import design_matrix
+from btfcompress.io import open_stack, write_native, write_stack
+from btfcompress.models import build_light_model
+from btfcompress.models.pca import PCAModel, auto_extension, pca_fit
+from btfcompress.strategies import auto, cv
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _values(lights: int, h: int, w: int, rank: int = 4, seed: int = 0):
+    """A low-rank light stack in [0, 1] plus noise: (L, H, W, 3) float64, and its lights."""
+    gen = torch.Generator().manual_seed(seed)
+    dirs = directions.fibonacci_hemisphere(lights)
+    shade = torch.stack([dirs[:, 2], dirs[:, 0], dirs[:, 1], dirs[:, 2] ** 3], 1)[:, :rank]
+    albedo = torch.rand(h, w, 3, rank, generator=gen, dtype=torch.float64)
+    v = 0.15 + 0.2 * torch.einsum("lk,hwck->lhwc", shade, albedo)
+    v += 0.02 * torch.randn(lights, h, w, 3, generator=gen, dtype=torch.float64)
+    return v.clamp(0, 1), dirs
+
+
+def _stack(tmp_path: Path, kind: str, lights: int = 24, h: int = 30, w: int = 26) -> Path:
+    values, dirs = _values(lights, h, w)
+    btf = BTF(values.float(), dirs)
+    if kind == "btfd":
+        return write_native(btf, tmp_path / "s.btfd")
+    fmt, transfer = {"png8": ("png8", "srgb"), "png16": ("png16", "linear")}[kind]
+    return write_stack(btf, tmp_path / kind, format=fmt, transfer=transfer, quiet=True)
+
+
+# --------------------------------------------------------------------------- conventions
+
+
+def test_linspace_is_torchs_float32_linspace():
+    for h in range(1, 500, 7):
+        for n in range(1, h + 1, 3):
+            want = torch.linspace(0, h - 1, n).tolist()
+            assert cv._linspace32(0.0, h - 1.0, n) == want, (h, n)
+
+
+@pytest.mark.parametrize("kind", ["png8", "png16", "btfd"])
+def test_the_numpy_engines_sample_is_the_torch_sample(tmp_path, kind):
+    src = open_stack(_stack(tmp_path, kind))
+    for texels in (40, 300, 10_000):
+        want = auto._sample(src, texels)
+        got = _linear_sample(src, _Planar(src), texels)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got.astype(np.float64), want)
+
+
+def test_colour_and_transfer_are_the_torch_stages():
+    from btfcompress.codec.stages import Colour, Transfer
+    from btfcompress.core.color import color_matrix
+
+    x = torch.rand(50, 3, dtype=torch.float64)
+    for mode in ("ycbcr", "ycocg"):
+        y = Colour(mode).forward(x)
+        np.testing.assert_allclose(cv.color_forward(x.numpy(), mode), y.numpy(), atol=1e-15)
+        back = Colour(mode).inverse(y * 1.3)
+        np.testing.assert_allclose(cv.color_inverse(y.numpy() * 1.3, mode), back, atol=1e-12)
+        np.testing.assert_allclose(cv.color_matrix(mode), color_matrix(mode), atol=1e-14)
+    for name in ("srgb", "linear"):
+        t = Transfer(name)
+        np.testing.assert_allclose(cv.transfer_forward(x.numpy(), name), t.forward(x), atol=1e-15)
+        np.testing.assert_allclose(cv.transfer_inverse(x.numpy(), name), t.inverse(x), atol=1e-15)
+
+
+def test_pca_learn_and_extension_are_the_models():
+    gen = torch.Generator().manual_seed(1)
+    for t in (40, 400):  # the SVD path (T < 4 D) and the Gram path
+        x = torch.rand(t, 30, generator=gen)
+        mean, comps, _, _ = pca_fit(x, 5)
+        m, c = cv.pca_learn(x.numpy(), 5)
+        np.testing.assert_allclose(m, mean.numpy(), atol=1e-12)
+        np.testing.assert_allclose(c, comps.numpy(), atol=1e-9)
+    for n in range(1, 400):
+        assert auto_extension(n)["order"] == cv.extension_order(n)
+    assert PCAModel(channels=3, num_coeffs=2).extension_ridge == cv.EXTENSION_RIDGE
+
+
+# --------------------------------------------------------------------------- the estimates
+
+
+def test_analytic_loo_is_a_refit_without_each_light():
+    """Every analytic candidate's CV error is the error of least-squares refits that
+    leave each light out in turn (brute force, NumPy lstsq), luma and chroma prefixes
+    included; the fitted-light error is the fit to every light."""
+    values, dirs = _values(30, 6, 5)
+    vals = values.reshape(30, -1, 3).numpy()
+    d = dirs.numpy()
+    fams = [("hsh", {}, [1, 2]), ("legendre-fourier", {"constant": True}, [1, 2])]
+    cands, _ = cv.cross_validate_sample(
+        vals, d, color_space="linear", bit_depth=32, quant="f32", families=fams, data_driven=[]
+    )
+    assert len(cands) == 5  # hsh 1, 2, 2 with ycbcr chroma 1; lf+const 1, 2 (rgb)
+    for cand in cands:
+        if cand.options.get("constant"):
+            b = np.concatenate([np.ones((30, 1)), design_matrix(cand.basis, cand.order, d)], 1)
+        else:
+            b = design_matrix(cand.basis, cand.order, d)
+        y = cv.color_forward(vals, cand.color)
+        m = cv.color_matrix(cand.color)
+        chroma = cand.chroma_coeffs or b.shape[1]
+        sse = fit_sse = 0.0
+        for i in range(31):  # light i left out; i = 30: every light fitted and scored
+            at = list(range(30)) if i == 30 else [i]
+            fit = at if i == 30 else [j for j in range(30) if j != i]
+            pred = np.empty((len(at), y.shape[1], 3))
+            for ch in range(3):
+                cols = b.shape[1] if ch == 0 else chroma
+                coef = np.linalg.lstsq(b[fit][:, :cols], y[fit][..., ch], rcond=None)[0]
+                pred[..., ch] = b[at][:, :cols] @ coef
+            err = float(np.square(pred @ m.T - vals[at]).sum())
+            if i < 30:
+                sse += err
+            else:
+                fit_sse = err
+        count = vals.size
+        assert cand.cv_psnr_db == pytest.approx(10 * np.log10(count / sse), abs=1e-4)
+        assert cand.fit_psnr_db == pytest.approx(10 * np.log10(count / fit_sse), abs=1e-4)
+
+
+def test_pca_loo_is_a_refit_without_each_light():
+    """The PCA candidates: each light's latents refitted on the others, its mean and
+    components from the extension's ridge fit to the others (brute force)."""
+    from btfcompress.fit import FitOperator
+
+    values, dirs = _values(26, 8, 8, rank=3)
+    x = values.reshape(26, -1, 3).numpy()
+    n, k = 26, 3
+    model = build_light_model("pca", channels=3, coeffs=k)
+    model.learn(dirs, torch.from_numpy(x).permute(1, 2, 0).float())
+    mean, comps = cv.pca_learn(x.astype(np.float32).transpose(1, 2, 0).reshape(-1, 3 * n), k)
+    np.testing.assert_allclose(comps, model.components[0, 0].numpy(), atol=1e-9)
+    unit = model.light_dirs.numpy()
+    err, _ = cv.pca_loo(mean, comps, unit, x, x, "linear", "linear", 32)
+    mu, v = mean.reshape(3, n), comps.reshape(k, 3, n)
+    for i in (0, 7, 25):
+        keep = [j for j in range(n) if j != i]
+        op = FitOperator(model._ext_basis, model.light_dirs[keep], ridge=model.extension_ridge)
+        at_i = model._ext_basis.evaluate(model.light_dirs[i : i + 1])[0].numpy()
+        m = op.matrix.numpy()
+        mu_i = (mu[:, keep] @ m.T) @ at_i
+        v_i = (v[:, :, keep] @ m.T) @ at_i
+        a = v[:, :, keep].reshape(k, -1).T
+        rhs = (x[keep] - mu[:, keep].T[:, None, :]).transpose(1, 2, 0).reshape(x.shape[1], -1)
+        z = np.linalg.lstsq(a, rhs.T, rcond=None)[0].T
+        want = float(np.square(mu_i + z @ v_i - x[i]).sum())
+        assert err[i] == pytest.approx(want, rel=1e-8)
+
+
+# --------------------------------------------------------------------------- the engines
+
+
+def _choice(report: dict) -> tuple:
+    a = report["auto"]
+    return a["choice"]["label"], a["cv_psnr_db"], a["fit_psnr_estimate_db"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rank", [4, 1])
+def test_both_engines_make_the_same_choice(tmp_path, rank):
+    """The default encode in the NumPy engine and in the torch engine: the same choice and
+    estimates, and files that decode to the same values within one code step."""
+    from btfcompress.compress import compress
+
+    values, dirs = _values(24, 30, 26, rank=rank, seed=rank)
+    src = write_stack(BTF(values.float(), dirs), tmp_path / "s", format="png8", quiet=True)
+    a = compress(src, tmp_path / "a.btfc", quiet=True)
+    t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
+    assert a["auto"]["search_engine"] == "numpy" and "search_engine" not in t["auto"]
+    assert _choice(a)[0] == _choice(t)[0]
+    assert _choice(a)[1:] == pytest.approx(_choice(t)[1:], abs=1e-6)
+    assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
+    da = open_compressed(tmp_path / "a.btfc").decode().values
+    dt = open_compressed(tmp_path / "t.btfc").decode().values
+    assert float((da - dt).abs().max()) <= 1.5 / 255
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["loewenkopf_rti", "realrti/item3"])
+def test_same_estimates_as_the_torch_search_on_real_captures(shared_data, name):
+    src = open_stack(shared_data / name)
+    want, _ = auto.cross_validate(src, quant=None, quiet=True)
+    values = _linear_sample(src, _Planar(src), auto.SAMPLE_TEXELS)
+    got, _ = cv.cross_validate_sample(
+        values,
+        src.light_dirs_array,
+        color_space=src.color_space,
+        bit_depth=src.bit_depth,
+        quant=None,
+        data_driven=auto.DATA_DRIVEN,
+        quiet=True,
+    )
+    by = {c.label(): c for c in want}
+    assert sorted(by) == sorted(c.label() for c in got)
+    for c in got:
+        assert c.cv_psnr_db == pytest.approx(by[c.label()].cv_psnr_db, abs=1e-9)
+        assert c.fit_psnr_db == pytest.approx(by[c.label()].fit_psnr_db, abs=1e-9)
+    assert auto.choose(got)[0].label() == auto.choose(want)[0].label()
+    expected = {"loewenkopf_rti": "hsh K=5 ycbcr chroma=9", "realrti/item3": "pca k=9"}[name]
+    assert auto.choose(got)[0].label() == expected
+
+
+def _run(*argv: str) -> tuple[int, dict | None, str, list[str]]:
+    """The CLI in a fresh process: exit code, JSON report, stderr, torch modules loaded."""
+    script = (
+        "import json, sys\n"
+        "from btfcompress.cli import main\n"
+        "rc = main(sys.argv[1:])\n"
+        "print('@@' + json.dumps({'rc': rc, 'torch': sorted(m for m in sys.modules "
+        "if m.split('.')[0] == 'torch')}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(
+        [sys.executable, "-c", script, *argv], capture_output=True, text=True, env=env, timeout=900
+    )
+    lines = proc.stdout.splitlines()
+    tail = json.loads(lines[-1][2:]) if lines and lines[-1].startswith("@@") else None
+    report = json.loads(lines[0]) if len(lines) > 1 and lines[0].startswith("{") else None
+    return (tail or {}).get("rc", proc.returncode), report, proc.stderr, (tail or {}).get("torch")
+
+
+def test_the_default_encode_of_a_pca_choice_imports_no_torch(tmp_path):
+    """A stack whose choice is PCA: the plain ``encode`` runs in the NumPy engine whole."""
+    values, dirs = _values(24, 30, 26, rank=4)
+    src = write_stack(BTF(values.float(), dirs), tmp_path / "s", format="png8", quiet=True)
+    out = tmp_path / "o.btfc"
+    code, report, err, loaded = _run("encode", str(src), "-o", str(out), "--json", "--quiet")
+    assert code == 0, err
+    assert report["auto"]["choice"]["basis"] == "pca", report["auto"]["choice"]
+    assert report["engine"] == "numpy" and loaded == []
+    assert open_compressed(out).decode().values.shape == (24, 30, 26, 3)
