@@ -67,6 +67,17 @@ def test_the_numpy_engines_sample_is_the_torch_sample(tmp_path, kind):
         np.testing.assert_array_equal(got.astype(np.float64), want)
 
 
+def test_stored_bytes_divide_as_the_readers_table():
+    from btfcompress.codec.numpy_engine import _stored_values
+
+    class _Raw:
+        raw = np.arange(256, dtype=np.uint8)[None, :]
+        integer = exact = True
+
+    table = (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)
+    np.testing.assert_array_equal(_stored_values(_Raw, slice(None)), table[None, :])
+
+
 def test_colour_and_transfer_are_the_torch_stages():
     from btfcompress.codec.stages import Colour, Transfer
     from btfcompress.core.color import color_matrix

@@ -418,8 +418,8 @@ def _stored_values(planar: _Planar, rows: slice) -> np.ndarray:
     raw = planar.raw[rows]
     if not planar.integer:
         return raw.astype(np.float32, copy=False)
-    if planar.exact:
-        return (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)[raw]
+    if planar.exact:  # float32 q / 255 is the rounded q / 255 for every byte (a test checks)
+        return np.divide(raw, np.float32(255.0), dtype=np.float32)
     return raw * np.float32(1.0 / 65535.0)
 
 
