@@ -18,10 +18,13 @@ the coding):
   default a user runs (``--basis auto``: the search, then the image-coded planes).
 
 Reported: both wall times and ``speedup`` = relight wall / ours (the target is
-``>= 1/3``: within 3x), our ``encode_seconds`` and ``search_seconds`` (inside
-the process), what auto chose, both outputs' bytes, and PSNR on every captured
-light on the stored 8-bit scale: ours from the encode report (every light is
-fitted, so this equals ``btfcompress eval``), relight's from
+``>= 1/3``: within 3x), both processes' CPU seconds (user + system, best of the
+repeats: less sensitive to a loaded machine than wall time), our ``encode_seconds``
+and ``search_seconds`` (inside the process), the engine that wrote our file and the
+one that ran the search (``ours_engine``, ``ours_search_engine``), what auto chose,
+both outputs' bytes, and PSNR on every captured light on the stored 8-bit scale:
+ours from the encode report (every light is fitted, so this equals ``btfcompress eval``),
+relight's from
 :mod:`eval.relight_format`, which renders its folder as the web viewer does
 (``relight-cli -e`` prints NaN at the commit this was written against).
 """
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -60,10 +64,16 @@ def find_relight() -> tuple[str | None, str]:
     return None, "relight-cli not found: set RELIGHT_CLI to the binary or put it on PATH"
 
 
-def _timed(cmd: list[str], **kwargs) -> tuple[float, subprocess.CompletedProcess]:
+def _timed(cmd: list[str], **kwargs) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall seconds, CPU seconds (user + system, the process and its children) and the
+    result of one run."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     done = subprocess.run(cmd, capture_output=True, text=True, **kwargs)
-    return time.perf_counter() - t, done
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, done
 
 
 def run(args) -> dict:
@@ -78,21 +88,24 @@ def run(args) -> dict:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     ours_cmd = [sys.executable, "-m", "btfcompress", "encode", args.input]
     relight_times, ours_times, encode_seconds, search_seconds = [], [], [], []
+    relight_cpu, ours_cpu = [], []
     with tempfile.TemporaryDirectory(prefix="btfc-peer-") as tmp:
         tmp = Path(tmp)
         for k in range(args.repeats):
             out_dir = tmp / f"relight{k}"
-            seconds, done = _timed([relight, *RELIGHT_ARGS, args.input, str(out_dir)])
+            seconds, cpu, done = _timed([relight, *RELIGHT_ARGS, args.input, str(out_dir)])
             if done.returncode != 0 or not (out_dir / "info.json").is_file():
                 tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
                 return {"skipped": True, "reason": f"relight-cli failed: {tail}", "speedup": None}
             relight_times.append(seconds)
+            relight_cpu.append(cpu)
             out_file = tmp / f"ours{k}.btfc"
             cmd = [*ours_cmd, "-o", str(out_file), "--json", "--quiet"]
-            seconds, done = _timed(cmd, env=env, cwd=REPO)
+            seconds, cpu, done = _timed(cmd, env=env, cwd=REPO)
             if done.returncode != 0:
                 raise RuntimeError(f"btfcompress encode failed: {done.stderr.strip()}")
             ours_times.append(seconds)
+            ours_cpu.append(cpu)
             report = json.loads(done.stdout)
             encode_seconds.append(report["encode_seconds"])
             search_seconds.append((report.get("auto") or {}).get("search_seconds"))
@@ -109,6 +122,10 @@ def run(args) -> dict:
         else None,
         "relight_seconds_all": relight_times,
         "ours_seconds_all": ours_times,
+        "relight_cpu_seconds": min(relight_cpu),
+        "ours_cpu_seconds": min(ours_cpu),
+        "ours_engine": report.get("engine"),
+        "ours_search_engine": (report.get("auto") or {}).get("search_engine", "torch"),
         "ours_choice": ((report.get("auto") or {}).get("choice") or {}).get("label"),
         "relight_bytes": relight_score["bytes"],
         "ours_bytes": report["bytes"],

@@ -27,12 +27,25 @@ from btfcompress.strategies import auto, cv
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _values(lights: int, h: int, w: int, rank: int = 4, seed: int = 0):
-    """A low-rank light stack in [0, 1] plus noise: (L, H, W, 3) float64, and its lights."""
+def _values(lights: int, h: int, w: int, rank: int = 4, seed: int = 0, pca: bool = False):
+    """A low-rank light stack in [0, 1] plus noise: (L, H, W, 3) float64, and its lights.
+
+    The shading functions are low-order polynomials (auto chooses ptm), or with ``pca``
+    three random functions of legendre-fourier order 3 (+ the constant), which PCA's
+    extension spans and which every texel mixes: auto chooses PCA."""
     gen = torch.Generator().manual_seed(seed)
     dirs = directions.fibonacci_hemisphere(lights)
     shade = torch.stack([dirs[:, 2], dirs[:, 0], dirs[:, 1], dirs[:, 2] ** 3], 1)[:, :rank]
+    if pca:
+        rank = 3
+        b = torch.from_numpy(design_matrix("legendre-fourier", 3, dirs.numpy(), constant=True))
+        shade = b @ torch.randn(b.shape[1], rank, generator=gen, dtype=torch.float64)
+        shade = (shade - shade.min(0).values) / (shade.max(0).values - shade.min(0).values)
     albedo = torch.rand(h, w, 3, rank, generator=gen, dtype=torch.float64)
+    if pca:
+        v = 0.05 + 0.3 * torch.einsum("lk,hwck->lhwc", shade, albedo)
+        v += 0.01 * torch.randn(lights, h, w, 3, generator=gen, dtype=torch.float64)
+        return v.clamp(0, 1), dirs
     v = 0.15 + 0.2 * torch.einsum("lk,hwck->lhwc", shade, albedo)
     v += 0.02 * torch.randn(lights, h, w, 3, generator=gen, dtype=torch.float64)
     return v.clamp(0, 1), dirs
@@ -188,18 +201,20 @@ def _choice(report: dict) -> tuple:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("rank", [4, 1])
-def test_both_engines_make_the_same_choice(tmp_path, rank):
+@pytest.mark.parametrize(("pca", "basis"), [(True, "pca"), (False, "ptm")])
+def test_both_engines_make_the_same_choice(tmp_path, pca, basis):
     """The default encode in the NumPy engine and in the torch engine: the same choice and
-    estimates, and files that decode to the same values within one code step."""
+    estimates, and files that decode to the same values within one code step (a PCA
+    choice coded by each engine, an analytic one by torch after each engine's search)."""
     from btfcompress.compress import compress
 
-    values, dirs = _values(24, 30, 26, rank=rank, seed=rank)
+    values, dirs = _values(40, 30, 26, pca=pca)
     src = write_stack(BTF(values.float(), dirs), tmp_path / "s", format="png8", quiet=True)
     a = compress(src, tmp_path / "a.btfc", quiet=True)
     t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
     assert a["auto"]["search_engine"] == "numpy" and "search_engine" not in t["auto"]
-    assert _choice(a)[0] == _choice(t)[0]
+    assert _choice(a)[0] == _choice(t)[0] and a["auto"]["choice"]["basis"] == basis
+    assert a["engine"] == ("numpy" if basis == "pca" else "torch")
     assert _choice(a)[1:] == pytest.approx(_choice(t)[1:], abs=1e-6)
     assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
     da = open_compressed(tmp_path / "a.btfc").decode().values
@@ -253,11 +268,11 @@ def _run(*argv: str) -> tuple[int, dict | None, str, list[str]]:
 
 def test_the_default_encode_of_a_pca_choice_imports_no_torch(tmp_path):
     """A stack whose choice is PCA: the plain ``encode`` runs in the NumPy engine whole."""
-    values, dirs = _values(24, 30, 26, rank=4)
+    values, dirs = _values(40, 30, 26, pca=True)
     src = write_stack(BTF(values.float(), dirs), tmp_path / "s", format="png8", quiet=True)
     out = tmp_path / "o.btfc"
     code, report, err, loaded = _run("encode", str(src), "-o", str(out), "--json", "--quiet")
     assert code == 0, err
     assert report["auto"]["choice"]["basis"] == "pca", report["auto"]["choice"]
     assert report["engine"] == "numpy" and loaded == []
-    assert open_compressed(out).decode().values.shape == (24, 30, 26, 3)
+    assert open_compressed(out).decode().values.shape == (40, 30, 26, 3)

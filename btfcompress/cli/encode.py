@@ -195,8 +195,9 @@ def register(subparsers) -> None:
         default=DEFAULTS["engine"],
         choices=ENGINES,
         help="auto: the NumPy engine (no torch: starts ~2 s sooner) for the requests it "
-        "supports (--basis pca --coeffs K --quant u8 on a single-view stack in memory, "
-        "default options), else torch; numpy: refuse what it does not support (default auto)",
+        "supports on a single-view stack in memory (--basis pca --coeffs K --quant u8 with "
+        "default options; the default encode's search, and its file when it chooses pca), "
+        "else torch; numpy: refuse what it does not support (default auto)",
     )
     linear_option(p)
     overwrite_option(p)
