@@ -373,6 +373,7 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
             quant=settings.quant,
             data_driven=DATA_DRIVEN,
             quiet=quiet,
+            threads=threads,
         )
     search_seconds = time.perf_counter() - start
     chosen, runner = choose(scored[0])
@@ -449,7 +450,7 @@ def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: i
         "explained_variance": (eig[:k] / (t - 1)).astype(np.float32).reshape(1, 1, k),
         "total_variance": np.array([[total / (t - 1)]], dtype=np.float32),
     }
-    planes, base_sse = _project_compact(planar, mean_t, comps_t, c, n)
+    planes, base_sse = _project_compact(planar, mean_t, comps_t, c, n, threads)
     count = planar.raw.size
     rows = _tile_rows(source)
     block_tiles = [[y0, min(h, y0 + rows)] for y0 in range(0, h, rows)]
@@ -484,7 +485,7 @@ def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: i
         effort=settings.codec_effort,
         coding_loss=settings.coding_loss,
     )
-    sse = _decoded_sse(path, planar, mean_t, comps_t, c, n)
+    sse = _decoded_sse(path, planar, mean_t, comps_t, threads)
     mse = sse / count
     size = path.stat().st_size
     raw, files = source.raw_bytes(), source.files_bytes()
@@ -545,7 +546,7 @@ def _reconstruct(mean32, comps32, z, x, integer: bool) -> float:
     return _sum_squares(rec)
 
 
-def _project_compact(planar: _Planar, mean_t, comps_t, c: int, n: int):
+def _project_compact(planar: _Planar, mean_t, comps_t, c: int, n: int, threads: int = 1):
     """Planes ``(k, T)`` float32 with the stored tables, as the torch model's
     ``encode_planes`` (per channel ``(k, L) @ (L, T)`` float32, summed over channels, less
     the folded centring), and the unquantised squared error on the stored scale."""
@@ -556,32 +557,45 @@ def _project_compact(planar: _Planar, mean_t, comps_t, c: int, n: int):
     mean32, comps32 = mean_t.astype(np.float32), comps_t.astype(np.float32)
     t = planar.raw.shape[1]
     planes = np.empty((k, t), np.float32)
-    sse = 0.0
-    for t0 in range(0, t, CHUNK):
-        t1 = min(t, t0 + CHUNK)
-        x = _stored_values(planar, (slice(None), slice(t0, t1)))  # (C L, chunk)
-        z = planes[:, t0:t1]
-        np.matmul(weights[:, 0], x[:n], out=z)
-        for ch in range(1, c):
-            z += weights[:, ch] @ x[ch * n : (ch + 1) * n]
-        z -= bias[:, None]
-        sse += _reconstruct(mean32, comps32, z, x, planar.integer)
+
+    def part(p0: int, p1: int) -> float:
+        sse = 0.0
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = _stored_values(planar, (slice(None), slice(t0, t1)))  # (C L, chunk)
+            z = planes[:, t0:t1]
+            np.matmul(weights[:, 0], x[:n], out=z)
+            for ch in range(1, c):
+                z += weights[:, ch] @ x[ch * n : (ch + 1) * n]
+            z -= bias[:, None]
+            sse += _reconstruct(mean32, comps32, z, x, planar.integer)
+        return sse
+
+    sse = sum(_parallel(part, t, CHUNK, threads))
     if not np.isfinite(planes).all():
         raise BtfError("input values: the projection overflowed float32")
     return planes, sse
 
 
-def _decoded_sse(path: Path, planar: _Planar, mean_t, comps_t, c: int, n: int) -> float:
+def _decoded_sse(path: Path, planar: _Planar, mean_t, comps_t, threads: int = 1) -> float:
     """Squared error on the stored scale of what the written file decodes to."""
     from . import coded
 
     mean32, comps32 = mean_t.astype(np.float32), comps_t.astype(np.float32)
     w = planar.raw.shape[1] // max(1, planar.height)
     sse = 0.0
-    for y0, y1, dec in coded.decoded_planes(path):
+    for y0, _y1, dec in coded.decoded_planes(path):
         z = np.ascontiguousarray(dec, dtype=np.float32).reshape(dec.shape[0], -1)
-        x = _stored_values(planar, (slice(None), slice(y0 * w, y1 * w)))
-        sse += _reconstruct(mean32, comps32, z, x, planar.integer)
+
+        def part(p0: int, p1: int, z=z, base=y0 * w) -> float:
+            total = 0.0
+            for t0 in range(p0, p1, CHUNK):
+                t1 = min(p1, t0 + CHUNK)
+                x = _stored_values(planar, (slice(None), slice(base + t0, base + t1)))
+                total += _reconstruct(mean32, comps32, z[:, t0:t1], x, planar.integer)
+            return total
+
+        sse += sum(_parallel(part, z.shape[1], CHUNK, threads))
     return sse
 
 

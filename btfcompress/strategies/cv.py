@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -227,6 +228,7 @@ def cross_validate_sample(
     data_driven: list | None = None,
     method: str = "loo",
     quiet: bool | None = None,
+    threads: int = 1,
 ) -> tuple[list[Candidate], dict[str, Any]]:
     """Score every candidate on a texel sample; return them (unsorted) and facts about
     the run (:func:`btfcompress.strategies.auto.cross_validate` describes both).
@@ -241,6 +243,8 @@ def cross_validate_sample(
         Analytic candidates: exact leave-one-out, or stratified K-fold. Data-driven
         candidates are scored here by leave-one-out only (``"kfold"`` scores them by
         real encodes: :func:`btfcompress.strategies.auto.cross_validate` does that).
+    threads : int
+        The analytic families and the data-driven models are scored on this many threads.
     """
     if method not in ("loo", "kfold"):
         raise BtfError(f"cross-validation method {method!r}: expected 'loo' or 'kfold'")
@@ -262,17 +266,32 @@ def cross_validate_sample(
     fam_list = FAMILIES if families is None else families
     fold_list = stratified_folds(dirs, k)
     fitted_y = {c: color_forward(forward, c) for c, _ in color_list}
-    cands: list[Candidate] = []
-    for basis, options, orders in progress(fam_list, desc="choose (analytic)", quiet=quiet):
-        cands += _analytic(
+
+    def family(fam):
+        basis, options, orders = fam
+        return _analytic(
             basis, options, orders, dirs, fitted_y, truth, fold_list, color_list,
             (transfer, cs, bd), quant, method, channels,
         )  # fmt: skip
-    if method == "loo":
-        cands += _data_driven_candidates(
+
+    def data_driven_jobs():
+        if method != "loo":
+            return []
+        return _data_driven_candidates(
             forward, values, dirs, fold_list, cs, bd, domain, quant,
             DATA_DRIVEN if data_driven is None else data_driven, quiet,
         )  # fmt: skip
+
+    jobs = [*(lambda f=f: family(f) for f in fam_list), data_driven_jobs]
+    # the families and the data-driven models on ``threads`` threads (NumPy releases the
+    # GIL in its kernels); the candidates in the same order whatever the threads
+    if threads > 1:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            futures = [pool.submit(job) for job in jobs]
+            done = [f.result() for f in progress(futures, desc="choose", quiet=quiet)]
+    else:
+        done = [job() for job in progress(jobs, desc="choose", quiet=quiet)]
+    cands: list[Candidate] = [c for part in done for c in part]
     info = {
         "folds": k,
         "method": method,
@@ -439,7 +458,7 @@ def _data_driven_candidates(
     sizes = sorted(k for basis, k in jobs if basis == "pca")
     loo_all = _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant) if sizes else {}
     per_light = values.shape[1] * values.shape[2]
-    for basis, k in progress(jobs, desc="choose (data-driven)", quiet=quiet):
+    for basis, k in jobs:
         if (basis, k) not in loo_all:
             continue
         loo, real = loo_all[basis, k]
