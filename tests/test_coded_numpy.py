@@ -137,7 +137,7 @@ def test_item3_default_file_is_written_by_the_numpy_coder(shared_data, tmp_path,
 
     seen = _capture(monkeypatch)
     torch_file = tmp_path / "torch.btfc"
-    compress(shared_data / "realrti" / "item3", torch_file, quiet=True)
+    compress(shared_data / "realrti" / "item3", torch_file, engine="torch", quiet=True)
     kw = {k: v for k, v in seen["kw"].items() if k != "refine"}
     numpy_file = tmp_path / "numpy.btfc"
     ENCODE_PLANES(numpy_file, seen["planes"], seen["parts"], seen["setup"], **kw)
