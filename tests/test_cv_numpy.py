@@ -276,3 +276,36 @@ def test_the_default_encode_of_a_pca_choice_imports_no_torch(tmp_path):
     assert report["auto"]["choice"]["basis"] == "pca", report["auto"]["choice"]
     assert report["engine"] == "numpy" and loaded == []
     assert open_compressed(out).decode().values.shape == (40, 30, 26, 3)
+
+
+def _keys(x):
+    """The nested key structure of a JSON value (values ignored)."""
+    if isinstance(x, dict):
+        return {k: _keys(v) for k, v in x.items()}
+    return type(x).__name__
+
+
+@pytest.mark.slow
+def test_item3_default_file_is_the_torch_engines(shared_data, tmp_path):
+    """RealRTI item3 (auto chooses PCA 9): the NumPy engine's default file against the torch
+    engine's: the same header schema, model config and tensors' shapes, PSNR within 0.02 dB,
+    decoded values within one 8-bit step."""
+    from btfcompress.codec.container import ContainerReader
+    from btfcompress.compress import compress
+
+    src = shared_data / "realrti" / "item3"
+    a = compress(src, tmp_path / "a.btfc", quiet=True)
+    t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
+    assert a["engine"] == "numpy" and t["engine"] == "torch"
+    assert _choice(a)[0] == _choice(t)[0] == "pca k=9"
+    assert _keys(a) == _keys({**t, "auto": {**t["auto"], "search_engine": "numpy"}})
+    assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
+    assert a["coding"]["levels"] == t["coding"]["levels"]
+    ra, rt = ContainerReader(tmp_path / "a.btfc"), ContainerReader(tmp_path / "t.btfc")
+    assert _keys(ra.meta) == _keys(rt.meta) and ra.meta["model"] == rt.meta["model"]
+    assert {n: ra.tensors[n]["shape"] for n in ra.tensors} == {
+        n: rt.tensors[n]["shape"] for n in rt.tensors
+    }
+    da = open_compressed(tmp_path / "a.btfc").decode().values
+    dt = open_compressed(tmp_path / "t.btfc").decode().values
+    assert float((da - dt).abs().max()) <= 1 / 255

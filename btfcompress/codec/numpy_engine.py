@@ -377,9 +377,12 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
         )
     search_seconds = time.perf_counter() - start
     chosen, runner = choose(scored[0])
-    if chosen.basis == "pca" and _coded_pca_runs(source, planar, settings):
+    if _coded_runs(source, planar, chosen):
         with threadpool_limits(limits=1, user_api="blas"):
-            report = _pca_coded(source, path, planar, chosen.num_coeffs, settings, threads)
+            if chosen.basis == "pca":
+                report = _pca_coded(source, path, planar, chosen.num_coeffs, settings, threads)
+            else:
+                report = _analytic_coded(source, path, planar, chosen, settings, threads)
         report["encode_seconds"] = time.perf_counter() - start
         report["auto"] = _auto_section(chosen, runner, report, scored[1], search_seconds)
         return report
@@ -400,10 +403,12 @@ def _torch_file(source, path, settings, scored, search_seconds, start, quiet) ->
     return report
 
 
-def _coded_pca_runs(source, planar: _Planar, settings) -> bool:
-    """Whether the chosen PCA's image-coded file is written here: integer samples (their
-    stored scale is the fitting domain) or linear float ones, and the coding stage
-    importable without torch."""
+def _coded_runs(source, planar: _Planar, chosen) -> bool:
+    """Whether the chosen model's image-coded file is written here: a ``pca`` or analytic
+    (legendre-fourier, hsh, ptm) choice, integer samples (their stored scale is the
+    fitting domain) or linear float ones, and the coding stage importable without torch."""
+    if chosen.basis not in ("pca", "legendre-fourier", "hsh", "ptm", "sh"):
+        return False
     if not (planar.integer or source.color_space == "linear"):
         return False
     try:
@@ -518,6 +523,186 @@ def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: i
     }
     warn_loss(path, report, result.plane_mse)
     return report
+
+
+def _analytic_coded(source, path: Path, planar: _Planar, cand, settings, threads: int) -> dict:
+    """The torch encoder's file of the analytic candidate ``cand`` (its basis, order,
+    constant, colour and chroma count) with image-coded planes: per-channel least squares
+    at the stored light directions (the torch fit's QR), the planes rotated by the
+    design's ``R`` in the coding stage; the PSNR of what the file decodes to."""
+    from .. import __version__ as version
+    from ..core.design import design_matrix
+    from ..strategies.cv import color_matrix
+    from . import coded
+    from .header import SourceInfo, pack_dirs, unpack_dirs
+    from .loss import warn_loss
+    from .planes import plane_setup
+
+    n, h, w, c = source.num_lights, source.height, source.width, source.channels
+    dirs = unpack_dirs(pack_dirs(source.light_dirs_array))
+    options = dict(cand.options)
+    full = design_matrix(cand.basis, cand.order, dirs, **options)  # (L, K)
+    k = full.shape[1]
+    counts = [k] * c if cand.chroma_coeffs is None else [k, cand.chroma_coeffs, cand.chroma_coeffs]
+    fit = {}
+    for count in sorted(set(counts)):  # the fit operator R^-1 Q^T of the first count functions
+        q, r = np.linalg.qr(full[:, :count], mode="reduced")
+        fit[count] = np.linalg.solve(r, q.T).astype(np.float32)  # (count, L)
+    planes, base_sse = _fit_planes(planar, full, fit, counts, cand.color, threads)
+    count_all = planar.raw.size
+    rows = _tile_rows(source)
+    basis_config = {"name": cand.basis, "order": cand.order}
+    if cand.basis == "legendre-fourier":
+        basis_config.update(constant=bool(options.get("constant")), even=False)
+    parts = coded.FileParts(
+        source=SourceInfo.of(source, dirs),
+        color=cand.color,
+        transfer="srgb" if source.color_space == "srgb" else "linear",
+        model_config={"kind": "basis", "basis": basis_config, "counts": counts, "ridge": 0.0},
+        model_tensors={},
+        num_latents=sum(counts),
+        per_channel=counts,
+        encoder={
+            "btfcompress": version,
+            "basis": cand.basis,
+            "order": cand.order,
+            "coeffs": None,
+            "chroma_coeffs": cand.chroma_coeffs,
+            "ridge": 0.0,
+        },
+        tiles=coded.coded_tiles(h, rows),
+    )
+    setup = plane_setup(
+        sum(counts),
+        num_lights=n,
+        channels=c,
+        plane_channels=[ch for ch, kc in enumerate(counts) for _ in range(kc)],
+        color_matrix=color_matrix(cand.color, c),
+        design=full,
+        counts=counts,
+    )
+    base_mse = base_sse / count_all
+    result = coded.encode_planes(
+        path,
+        planes.reshape(-1, h, w),
+        parts,
+        setup,
+        base_mse=base_mse,
+        codec=settings.codec,
+        effort=settings.codec_effort,
+        coding_loss=settings.coding_loss,
+    )
+    sse = 0.0
+    width = w
+    for y0, _y1, dec in coded.decoded_planes(path):
+        z = np.ascontiguousarray(dec, dtype=np.float32).reshape(dec.shape[0], -1)
+        sse += _analytic_sse(planar, full, z, counts, cand.color, y0 * width, threads)
+    report = _coded_report(source, path, sse / count_all, base_mse, result, len(range(0, h, rows)))
+    report.update(basis=cand.basis, num_coeffs=sum(counts), counts=counts, color=cand.color)
+    warn_loss(path, report, result.plane_mse)
+    return report
+
+
+def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles: int) -> dict:
+    """The encode report of an image-coded file (the model's fields filled by the caller)."""
+    size = path.stat().st_size
+    raw, files = source.raw_bytes(), source.files_bytes()
+    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(base_mse)
+    return {
+        "basis": None,
+        "num_coeffs": None,
+        "counts": None,
+        "bytes": size,
+        "raw_bytes": raw,
+        "ratio": compression_ratio(raw, size),
+        "files_bytes": files,
+        "ratio_vs_files": compression_ratio(files, size) if files else None,
+        "psnr_db": psnr,
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": None,
+        "quant": None,
+        "codec": "image",
+        "color": None,
+        "spatial_rank": None,
+        "spatial_energy": None,
+        "tiles": tiles,
+        "path": str(path),
+        "psnr_unquantised_db": psnr_unq,
+        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
+        "texel_orders": result.texel_orders,
+        "coding": result.coding,
+        "engine": "numpy",
+    }
+
+
+def _fit_planes(planar: _Planar, full, fit, counts, color: str, threads: int):
+    """Coefficient planes ``(sum(counts), T)`` float32 (channel-major: each channel's
+    coefficients in turn) of the colour-transformed stored values, as the torch model's
+    ``encode_planes`` (float32 products), and the unquantised squared error."""
+    from ..strategies.cv import color_forward
+
+    n = full.shape[0]
+    c = len(counts)
+    offsets = [sum(counts[:ch]) for ch in range(c)]
+    t = planar.raw.shape[1]
+    planes = np.empty((sum(counts), t), np.float32)
+
+    def part(p0: int, p1: int) -> float:
+        sse = 0.0
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = _stored_values(planar, (slice(None), slice(t0, t1))).reshape(c, n, -1)
+            y = x if color == "rgb" else color_forward(x.transpose(1, 2, 0), color)
+            y = y if color == "rgb" else np.ascontiguousarray(y.transpose(2, 0, 1))
+            for ch, kc in enumerate(counts):
+                np.matmul(fit[kc], y[ch], out=planes[offsets[ch] : offsets[ch] + kc, t0:t1])
+            sse += _analytic_error(full, planes[:, t0:t1], x, counts, color, planar.integer)
+        return sse
+
+    sse = sum(_parallel(part, t, CHUNK, threads))
+    if not np.isfinite(planes).all():
+        raise BtfError("input values: the projection overflowed float32")
+    return planes, sse
+
+
+def _analytic_error(full, z, x, counts, color: str, integer: bool) -> float:
+    """``sum((stored(decode(z)) - x)^2)``: ``z`` ``(P, t)`` coefficient planes, ``x``
+    ``(C, L, t)`` stored values; decoding is the design's float32 product per channel,
+    the inverse colour (YCbCr clips to the unit cube), clipped to [0, 1] for integers."""
+    from ..strategies.cv import color_inverse
+
+    n, c = full.shape[0], len(counts)
+    design = full.astype(np.float32)
+    rec = np.empty((c, n, z.shape[1]), np.float32)
+    o = 0
+    for ch, kc in enumerate(counts):
+        np.matmul(design[:, :kc], z[o : o + kc], out=rec[ch])
+        o += kc
+    if color != "rgb":
+        rec = np.ascontiguousarray(color_inverse(rec.transpose(1, 2, 0), color).transpose(2, 0, 1))
+        rec = rec.astype(np.float32, copy=False)
+    if integer:
+        np.clip(rec, 0.0, 1.0, out=rec)
+    rec -= x
+    return _sum_squares(rec)
+
+
+def _analytic_sse(planar, full, z, counts, color, base: int, threads: int) -> float:
+    """:func:`_analytic_error` of a decoded tile's planes ``z`` from texel ``base``."""
+    c, n = len(counts), full.shape[0]
+
+    def part(p0: int, p1: int) -> float:
+        total = 0.0
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = _stored_values(planar, (slice(None), slice(base + t0, base + t1)))
+            total += _analytic_error(
+                full, z[:, t0:t1], x.reshape(c, n, -1), counts, color, planar.integer
+            )
+        return total
+
+    return sum(_parallel(part, z.shape[1], CHUNK, threads))
 
 
 def _pca_config(source, k: int) -> dict[str, Any]:

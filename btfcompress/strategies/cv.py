@@ -86,13 +86,17 @@ def _zero(mode: str) -> np.ndarray:
 
 
 def color_forward(values: np.ndarray, mode: str) -> np.ndarray:
-    """:class:`btfcompress.codec.stages.Colour` ``(mode).forward``."""
-    return values if mode == "rgb" else _to_decorrelated(values, mode) - _zero(mode)
+    """:class:`btfcompress.codec.stages.Colour` ``(mode).forward`` (in ``values``' dtype)."""
+    if mode == "rgb":
+        return values
+    return _to_decorrelated(values, mode) - _zero(mode).astype(values.dtype)
 
 
 def color_inverse(values: np.ndarray, mode: str) -> np.ndarray:
-    """:class:`btfcompress.codec.stages.Colour` ``(mode).inverse``."""
-    return values if mode == "rgb" else _from_decorrelated(values + _zero(mode), mode)
+    """:class:`btfcompress.codec.stages.Colour` ``(mode).inverse`` (in ``values``' dtype)."""
+    if mode == "rgb":
+        return values
+    return _from_decorrelated(values + _zero(mode).astype(values.dtype), mode)
 
 
 def color_matrix(mode: str, channels: int = 3) -> np.ndarray:
