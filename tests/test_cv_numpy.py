@@ -205,7 +205,7 @@ def _choice(report: dict) -> tuple:
 def test_both_engines_make_the_same_choice(tmp_path, pca, basis):
     """The default encode in the NumPy engine and in the torch engine: the same choice and
     estimates, and files that decode to the same values within one code step (a PCA
-    choice coded by each engine, an analytic one by torch after each engine's search)."""
+    choice and an analytic one)."""
     from btfcompress.compress import compress
 
     values, dirs = _values(40, 30, 26, pca=pca)
@@ -214,7 +214,7 @@ def test_both_engines_make_the_same_choice(tmp_path, pca, basis):
     t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
     assert a["auto"]["search_engine"] == "numpy" and "search_engine" not in t["auto"]
     assert _choice(a)[0] == _choice(t)[0] and a["auto"]["choice"]["basis"] == basis
-    assert a["engine"] == ("numpy" if basis == "pca" else "torch")
+    assert a["engine"] == "numpy" and t["engine"] == "torch"
     assert _choice(a)[1:] == pytest.approx(_choice(t)[1:], abs=1e-6)
     assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
     da = open_compressed(tmp_path / "a.btfc").decode().values
@@ -286,18 +286,23 @@ def _keys(x):
 
 
 @pytest.mark.slow
-def test_item3_default_file_is_the_torch_engines(shared_data, tmp_path):
-    """RealRTI item3 (auto chooses PCA 9): the NumPy engine's default file against the torch
-    engine's: the same header schema, model config and tensors (shapes), the same coding
-    levels, PSNR within 0.02 dB, decoded values within one 8-bit step."""
+@pytest.mark.parametrize(
+    ("name", "label"),
+    [("realrti/item3", "pca k=9"), ("loewenkopf_rti", "hsh K=5 ycbcr chroma=9")],
+)
+def test_default_file_is_the_torch_engines(shared_data, tmp_path, name, label):
+    """RealRTI item3 (auto chooses PCA 9) and loewenkopf (hsh 5, YCbCr, 9 chroma
+    coefficients): the NumPy engine's default file against the torch engine's: the same
+    header schema, model config and tensors (shapes), the same coding levels, PSNR within
+    0.02 dB, decoded values within one 8-bit step."""
     from btfcompress.codec.container import ContainerReader
     from btfcompress.compress import compress
 
-    src = shared_data / "realrti" / "item3"
+    src = shared_data / name
     a = compress(src, tmp_path / "a.btfc", quiet=True)
     t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
     assert a["engine"] == "numpy" and t["engine"] == "torch"
-    assert _choice(a)[0] == _choice(t)[0] == "pca k=9"
+    assert _choice(a)[0] == _choice(t)[0] == label
     assert _keys(a) == _keys({**t, "auto": {**t["auto"], "search_engine": "numpy"}})
     assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
     assert a["coding"]["levels"] == t["coding"]["levels"]

@@ -196,7 +196,7 @@ def register(subparsers) -> None:
         choices=ENGINES,
         help="auto: the NumPy engine (no torch: starts ~2 s sooner) for the requests it "
         "supports on a single-view stack in memory (--basis pca --coeffs K --quant u8 with "
-        "default options; the default encode's search, and its file when it chooses pca), "
+        "default options; the default encode: the search and the chosen model's file), "
         "else torch; numpy: refuse what it does not support (default auto)",
     )
     linear_option(p)
