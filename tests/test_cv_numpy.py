@@ -196,12 +196,30 @@ def test_pca_loo_is_a_refit_without_each_light():
 
 
 def _decoded_close(a: Path, b: Path) -> None:
-    """Two files decode to the same values within one 8-bit step, but for a few texels
-    where the image codec's own step moved (at most two 8-bit steps)."""
+    """Two files decode to the same values within one 8-bit step, but for a few values
+    where the image codec's own output moved (on item3: 319 of 34 million values, 100 of
+    158,790 texels, at most 3.3 steps)."""
     da = open_compressed(a).decode().values.numpy()
     db = open_compressed(b).decode().values.numpy()
     diff = np.abs(da - db)
-    assert float(np.quantile(diff, 0.999)) <= 1 / 255 and float(diff.max()) <= 2 / 255
+    assert float(np.mean(diff > 1 / 255)) <= 1e-4 and float(diff.max()) <= 4 / 255
+
+
+def _spy_planes(monkeypatch) -> list:
+    """Record the planes ``(P, H, W)`` each encode hands the coding stage, and the
+    stage's ``(low, high)`` range per plane."""
+    from btfcompress.codec import coded
+
+    seen = []
+    real = coded.encode_planes
+
+    def spy(path, planes, parts, setup, **kw):
+        tiles = [planes] if getattr(planes, "ndim", 0) == 3 else list(planes)
+        seen.append(np.concatenate([np.asarray(t) for t in tiles], axis=1).astype(np.float64))
+        return real(path, planes, parts, setup, **kw)
+
+    monkeypatch.setattr(coded, "encode_planes", spy)
+    return seen
 
 
 def _choice(report: dict) -> tuple:
@@ -297,17 +315,23 @@ def _keys(x):
     ("name", "label"),
     [("realrti/item3", "pca k=9"), ("loewenkopf_rti", "hsh K=5 ycbcr chroma=9")],
 )
-def test_default_file_is_the_torch_engines(shared_data, tmp_path, name, label):
+def test_default_file_is_the_torch_engines(shared_data, tmp_path, monkeypatch, name, label):
     """RealRTI item3 (auto chooses PCA 9) and loewenkopf (hsh 5, YCbCr, 9 chroma
     coefficients): the NumPy engine's default file against the torch engine's: the same
     header schema, model config and tensors (shapes), the same coding levels, PSNR within
-    0.02 dB, decoded values within one 8-bit step (:func:`_decoded_close`)."""
+    0.02 dB, the coded planes within one step of the 16-bit map, decoded values within one
+    8-bit step (:func:`_decoded_close`)."""
     from btfcompress.codec.container import ContainerReader
     from btfcompress.compress import compress
 
     src = shared_data / name
+    seen = _spy_planes(monkeypatch)
     a = compress(src, tmp_path / "a.btfc", quiet=True)
     t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
+    # the planes both hand the coding stage: within one step of its 16-bit map
+    pa, pt = seen
+    step = (pt.max(axis=(1, 2)) - pt.min(axis=(1, 2))) / 65535
+    assert float((np.abs(pa - pt).max(axis=(1, 2)) / step).max()) <= 1.0
     assert a["engine"] == "numpy" and t["engine"] == "torch"
     assert _choice(a)[0] == _choice(t)[0] == label
     assert _keys(a) == _keys({**t, "auto": {**t["auto"], "search_engine": "numpy"}})
