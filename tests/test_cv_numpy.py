@@ -228,19 +228,28 @@ def _choice(report: dict) -> tuple:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("pca", "basis"), [(True, "pca"), (False, "ptm")])
-def test_both_engines_make_the_same_choice(tmp_path, pca, basis):
+@pytest.mark.parametrize(
+    ("pca", "kind", "basis"),
+    [(True, "png8", "pca"), (False, "png8", "ptm"), (True, "btfd", None), (True, "png16", None)],
+)
+def test_both_engines_make_the_same_choice(tmp_path, pca, kind, basis):
     """The default encode in the NumPy engine and in the torch engine: the same choice and
     estimates, and files that decode to the same values within one code step (a PCA
-    choice and an analytic one)."""
+    choice and an analytic one; 8-bit sRGB, 16-bit linear and float linear stacks)."""
     from btfcompress.compress import compress
 
     values, dirs = _values(40, 30, 26, pca=pca)
-    src = write_stack(BTF(values.float(), dirs), tmp_path / "s", format="png8", quiet=True)
+    btf = BTF(values.float(), dirs)
+    if kind == "btfd":
+        src = write_native(btf, tmp_path / "s.btfd")
+    else:
+        transfer = "srgb" if kind == "png8" else "linear"
+        src = write_stack(btf, tmp_path / "s", format=kind, transfer=transfer, quiet=True)
     a = compress(src, tmp_path / "a.btfc", quiet=True)
     t = compress(src, tmp_path / "t.btfc", engine="torch", quiet=True)
     assert a["auto"]["search_engine"] == "numpy" and "search_engine" not in t["auto"]
-    assert _choice(a)[0] == _choice(t)[0] and a["auto"]["choice"]["basis"] == basis
+    assert _choice(a)[0] == _choice(t)[0]
+    assert basis is None or a["auto"]["choice"]["basis"] == basis
     assert a["engine"] == "numpy" and t["engine"] == "torch"
     assert _choice(a)[1:] == pytest.approx(_choice(t)[1:], abs=1e-6)
     assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
