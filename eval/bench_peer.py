@@ -1,6 +1,6 @@
 """Against the field's tool: relight-cli and ``btfcompress encode`` as whole processes.
 
-``python -m eval.bench peer [--input DIR] [--repeats 3]``
+``python -m eval.bench peer [--input DIR] [--repeats 3] [--with-torch]``
 
 relight-cli (https://github.com/cnr-isti-vclab/relight, the fitter behind
 RelightLab and OpenLIME) is not part of this project and is not built by it:
@@ -15,7 +15,8 @@ the coding):
 * relight: ``relight-cli -b rbf -p 9 -q 75 -I srgb INPUT OUT/`` (9 RBF-PCA
   planes, JPEG quality 75: its best mode on every shared capture);
 * ours: ``python -m btfcompress encode INPUT -o X.btfc --json --quiet``, the
-  default a user runs (``--basis auto``: the search, then the image-coded planes).
+  default a user runs (``--basis auto``: the search, then the image-coded planes);
+* with ``--with-torch``, the same command with ``--engine torch`` too (``torch_engine_*``).
 
 Reported: both wall times and ``speedup`` = relight wall / ours (the target is
 ``>= 1/3``: within 3x), both processes' CPU seconds (user + system, best of the
@@ -49,6 +50,11 @@ RELIGHT_ARGS = ["-b", "rbf", "-p", "9", "-q", "75", "-I", "srgb"]
 def add_arguments(parser) -> None:
     parser.add_argument("--input", default=str(DEFAULT), help="an RTI .lp folder")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--with-torch",
+        action="store_true",
+        help="also time the same command with --engine torch, alternating (before/after)",
+    )
 
 
 def find_relight() -> tuple[str | None, str]:
@@ -88,7 +94,7 @@ def run(args) -> dict:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     ours_cmd = [sys.executable, "-m", "btfcompress", "encode", args.input]
     relight_times, ours_times, encode_seconds, search_seconds = [], [], [], []
-    relight_cpu, ours_cpu = [], []
+    relight_cpu, ours_cpu, torch_runs = [], [], []
     with tempfile.TemporaryDirectory(prefix="btfc-peer-") as tmp:
         tmp = Path(tmp)
         for k in range(args.repeats):
@@ -109,8 +115,25 @@ def run(args) -> dict:
             report = json.loads(done.stdout)
             encode_seconds.append(report["encode_seconds"])
             search_seconds.append((report.get("auto") or {}).get("search_seconds"))
+            if getattr(args, "with_torch", False):
+                cmd = [*ours_cmd, "-o", str(tmp / f"torch{k}.btfc"), "--json", "--quiet"]
+                seconds, cpu, done = _timed([*cmd, "--engine", "torch"], env=env, cwd=REPO)
+                if done.returncode != 0:
+                    raise RuntimeError(f"btfcompress encode failed: {done.stderr.strip()}")
+                torch_runs.append((seconds, cpu, json.loads(done.stdout)))
         relight_score = score(tmp / "relight0", images)
     best_relight, best_ours = min(relight_times), min(ours_times)
+    extra = {}
+    if torch_runs:
+        best = min(torch_runs, key=lambda r: r[0])
+        extra = {
+            "torch_engine_seconds": best[0],
+            "torch_engine_cpu_seconds": min(r[1] for r in torch_runs),
+            "torch_engine_speedup": best_relight / best[0],
+            "torch_engine_seconds_all": [r[0] for r in torch_runs],
+            "torch_engine_bytes": best[2]["bytes"],
+            "torch_engine_psnr_db": best[2]["psnr_db"],
+        }
     return {
         "speedup": best_relight / best_ours,
         "target_speedup": 1 / 3,
@@ -140,4 +163,5 @@ def run(args) -> dict:
         "input": args.input,
         "repeats": args.repeats,
         "timing": "whole processes, wall clock, alternating (relight, ours), best of repeats",
+        **extra,
     }
