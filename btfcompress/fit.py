@@ -26,12 +26,9 @@ from dataclasses import asdict, dataclass
 import torch
 
 from .bases.base import Basis
-from .infra.errors import BtfError, IllConditionedWarning
+from .infra.errors import WARN_CONDITION, BtfError, IllConditionedWarning
 
 __all__ = ["FitDiagnostics", "FitOperator", "fit", "fit_operator", "reconstruct"]
-
-#: Above this condition number (no ridge) a fit warns that high orders are unreliable.
-WARN_CONDITION = 1e8
 
 
 @dataclass(frozen=True)

@@ -546,6 +546,7 @@ def _analytic_coded(source, path: Path, planar: _Planar, cand, settings, threads
     counts = [k] * c if cand.chroma_coeffs is None else [k, cand.chroma_coeffs, cand.chroma_coeffs]
     fit = {}
     for count in sorted(set(counts)):  # the fit operator R^-1 Q^T of the first count functions
+        _warn_condition(cand.basis, full[:, :count])
         q, r = np.linalg.qr(full[:, :count], mode="reduced")
         fit[count] = np.linalg.solve(r, q.T).astype(np.float32)  # (count, L)
     planes, base_sse = _fit_planes(planar, full, fit, counts, cand.color, threads)
@@ -601,6 +602,23 @@ def _analytic_coded(source, path: Path, planar: _Planar, cand, settings, threads
     report.update(basis=cand.basis, num_coeffs=sum(counts), counts=counts, color=cand.color)
     warn_loss(path, report, result.plane_mse)
     return report
+
+
+def _warn_condition(name: str, design: np.ndarray) -> None:
+    """:class:`btfcompress.fit.FitOperator`'s warning for an ill-conditioned design."""
+    import warnings
+
+    from ..infra.errors import WARN_CONDITION, IllConditionedWarning
+
+    sv = np.linalg.svd(design, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    if cond > WARN_CONDITION:
+        warnings.warn(
+            f"{name}: condition number {cond:.3g} over these {design.shape[0]} lights; "
+            f"high-order coefficients are unreliable (consider a ridge)",
+            IllConditionedWarning,
+            stacklevel=3,
+        )
 
 
 def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles: int) -> dict:

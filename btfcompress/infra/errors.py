@@ -14,6 +14,11 @@ class HorizonWarning(UserWarning):
     """A light direction below the horizon was clamped onto it."""
 
 
+#: Above this condition number (no ridge) a least-squares fit warns
+#: (:class:`IllConditionedWarning`) that its high orders are unreliable.
+WARN_CONDITION = 1e8
+
+
 class IllConditionedWarning(UserWarning):
     """A least-squares fit is ill-conditioned; its high-order terms are unreliable."""
 
