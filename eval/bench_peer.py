@@ -1,6 +1,6 @@
 """Against the field's tool: relight-cli and ``btfcompress encode`` as whole processes.
 
-``python -m eval.bench peer [--input DIR] [--repeats 3]``
+``python -m eval.bench peer [--input DIR] [--repeats 3] [--with-torch]``
 
 relight-cli (https://github.com/cnr-isti-vclab/relight, the fitter behind
 RelightLab and OpenLIME) is not part of this project and is not built by it:
@@ -15,13 +15,17 @@ the coding):
 * relight: ``relight-cli -b rbf -p 9 -q 75 -I srgb INPUT OUT/`` (9 RBF-PCA
   planes, JPEG quality 75: its best mode on every shared capture);
 * ours: ``python -m btfcompress encode INPUT -o X.btfc --json --quiet``, the
-  default a user runs (``--basis auto``: the search, then the image-coded planes).
+  default a user runs (``--basis auto``: the search, then the image-coded planes);
+* with ``--with-torch``, the same command with ``--engine torch`` too (``torch_engine_*``).
 
 Reported: both wall times and ``speedup`` = relight wall / ours (the target is
-``>= 1/3``: within 3x), our ``encode_seconds`` and ``search_seconds`` (inside
-the process), what auto chose, both outputs' bytes, and PSNR on every captured
-light on the stored 8-bit scale: ours from the encode report (every light is
-fitted, so this equals ``btfcompress eval``), relight's from
+``>= 1/3``: within 3x), both processes' CPU seconds (user + system, best of the
+repeats: less sensitive to a loaded machine than wall time), our ``encode_seconds``
+and ``search_seconds`` (inside the process), the engine that wrote our file and the
+one that ran the search (``ours_engine``, ``ours_search_engine``), what auto chose,
+both outputs' bytes, and PSNR on every captured light on the stored 8-bit scale:
+ours from the encode report (every light is fitted, so this equals ``btfcompress eval``),
+relight's from
 :mod:`eval.relight_format`, which renders its folder as the web viewer does
 (``relight-cli -e`` prints NaN at the commit this was written against).
 """
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -45,6 +50,11 @@ RELIGHT_ARGS = ["-b", "rbf", "-p", "9", "-q", "75", "-I", "srgb"]
 def add_arguments(parser) -> None:
     parser.add_argument("--input", default=str(DEFAULT), help="an RTI .lp folder")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--with-torch",
+        action="store_true",
+        help="also time the same command with --engine torch, alternating (before/after)",
+    )
 
 
 def find_relight() -> tuple[str | None, str]:
@@ -60,10 +70,16 @@ def find_relight() -> tuple[str | None, str]:
     return None, "relight-cli not found: set RELIGHT_CLI to the binary or put it on PATH"
 
 
-def _timed(cmd: list[str], **kwargs) -> tuple[float, subprocess.CompletedProcess]:
+def _timed(cmd: list[str], **kwargs) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall seconds, CPU seconds (user + system, the process and its children) and the
+    result of one run."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     done = subprocess.run(cmd, capture_output=True, text=True, **kwargs)
-    return time.perf_counter() - t, done
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, done
 
 
 def run(args) -> dict:
@@ -78,26 +94,46 @@ def run(args) -> dict:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     ours_cmd = [sys.executable, "-m", "btfcompress", "encode", args.input]
     relight_times, ours_times, encode_seconds, search_seconds = [], [], [], []
+    relight_cpu, ours_cpu, torch_runs = [], [], []
     with tempfile.TemporaryDirectory(prefix="btfc-peer-") as tmp:
         tmp = Path(tmp)
         for k in range(args.repeats):
             out_dir = tmp / f"relight{k}"
-            seconds, done = _timed([relight, *RELIGHT_ARGS, args.input, str(out_dir)])
+            seconds, cpu, done = _timed([relight, *RELIGHT_ARGS, args.input, str(out_dir)])
             if done.returncode != 0 or not (out_dir / "info.json").is_file():
                 tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
                 return {"skipped": True, "reason": f"relight-cli failed: {tail}", "speedup": None}
             relight_times.append(seconds)
+            relight_cpu.append(cpu)
             out_file = tmp / f"ours{k}.btfc"
             cmd = [*ours_cmd, "-o", str(out_file), "--json", "--quiet"]
-            seconds, done = _timed(cmd, env=env, cwd=REPO)
+            seconds, cpu, done = _timed(cmd, env=env, cwd=REPO)
             if done.returncode != 0:
                 raise RuntimeError(f"btfcompress encode failed: {done.stderr.strip()}")
             ours_times.append(seconds)
+            ours_cpu.append(cpu)
             report = json.loads(done.stdout)
             encode_seconds.append(report["encode_seconds"])
             search_seconds.append((report.get("auto") or {}).get("search_seconds"))
+            if getattr(args, "with_torch", False):
+                cmd = [*ours_cmd, "-o", str(tmp / f"torch{k}.btfc"), "--json", "--quiet"]
+                seconds, cpu, done = _timed([*cmd, "--engine", "torch"], env=env, cwd=REPO)
+                if done.returncode != 0:
+                    raise RuntimeError(f"btfcompress encode failed: {done.stderr.strip()}")
+                torch_runs.append((seconds, cpu, json.loads(done.stdout)))
         relight_score = score(tmp / "relight0", images)
     best_relight, best_ours = min(relight_times), min(ours_times)
+    extra = {}
+    if torch_runs:
+        best = min(torch_runs, key=lambda r: r[0])
+        extra = {
+            "torch_engine_seconds": best[0],
+            "torch_engine_cpu_seconds": min(r[1] for r in torch_runs),
+            "torch_engine_speedup": best_relight / best[0],
+            "torch_engine_seconds_all": [r[0] for r in torch_runs],
+            "torch_engine_bytes": best[2]["bytes"],
+            "torch_engine_psnr_db": best[2]["psnr_db"],
+        }
     return {
         "speedup": best_relight / best_ours,
         "target_speedup": 1 / 3,
@@ -109,6 +145,10 @@ def run(args) -> dict:
         else None,
         "relight_seconds_all": relight_times,
         "ours_seconds_all": ours_times,
+        "relight_cpu_seconds": min(relight_cpu),
+        "ours_cpu_seconds": min(ours_cpu),
+        "ours_engine": report.get("engine"),
+        "ours_search_engine": (report.get("auto") or {}).get("search_engine", "torch"),
         "ours_choice": ((report.get("auto") or {}).get("choice") or {}).get("label"),
         "relight_bytes": relight_score["bytes"],
         "ours_bytes": report["bytes"],
@@ -123,4 +163,5 @@ def run(args) -> dict:
         "input": args.input,
         "repeats": args.repeats,
         "timing": "whole processes, wall clock, alternating (relight, ours), best of repeats",
+        **extra,
     }

@@ -195,8 +195,9 @@ def register(subparsers) -> None:
         default=DEFAULTS["engine"],
         choices=ENGINES,
         help="auto: the NumPy engine (no torch: starts ~2 s sooner) for the requests it "
-        "supports (--basis pca --coeffs K --quant u8 on a single-view stack in memory, "
-        "default options), else torch; numpy: refuse what it does not support (default auto)",
+        "supports on a single-view stack in memory (--basis pca --coeffs K --quant u8 with "
+        "default options; the default encode: the search and the chosen model's file), "
+        "else torch; numpy: refuse what it does not support (default auto)",
     )
     linear_option(p)
     overwrite_option(p)
@@ -277,7 +278,7 @@ def flag_message(message: str) -> str:
 
 def _may_run_numpy(args) -> bool:
     """Whether the NumPy engine may run (so ``--threads`` need not import torch)."""
-    from ..codec.numpy_engine import refusal
+    from ..codec.numpy_engine import auto_refusal, refusal
     from ..compress import layout_of
 
     try:
@@ -286,7 +287,7 @@ def _may_run_numpy(args) -> bool:
         return False
     if settings.engine == "torch" or layout_of(args.input, settings) != "single":
         return False
-    return refusal(settings) is None
+    return refusal(settings) is None or auto_refusal(settings) is None
 
 
 def run(args) -> dict:

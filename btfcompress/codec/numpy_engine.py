@@ -55,7 +55,14 @@ from ..infra.threads import get_threads
 from .container import ContainerWriter, encoded_tensor
 from .header import FileHeader, SourceInfo
 
-__all__ = ["MEMORY_BYTES", "encode_numpy", "refusal", "source_refusal"]
+__all__ = [
+    "MEMORY_BYTES",
+    "auto_refusal",
+    "encode_numpy",
+    "encode_numpy_auto",
+    "refusal",
+    "source_refusal",
+]
 
 #: The planar stack (stored samples) must fit in this many bytes; larger stacks stream
 #: through the torch encoder.
@@ -112,6 +119,17 @@ def refusal(settings) -> str | None:
     return None
 
 
+def auto_refusal(settings) -> str | None:
+    """Why the request is not the default encode (``basis=auto``, every other setting at
+    its default) whose search the NumPy engine runs (:func:`encode_numpy_auto`), or None."""
+    if settings.strategy != "auto":
+        return f"basis={settings.basis} (the default encode is basis=auto)"
+    changed = sorted(set(settings.changed()) - {"basis", "engine"})
+    if changed:
+        return f"{changed[0]}={getattr(settings, changed[0])} (only the default encode)"
+    return None
+
+
 def source_refusal(source) -> str | None:
     """Why the opened ``source`` is not one the NumPy engine reads, or None."""
     from ..io.native import NativeSource
@@ -148,7 +166,7 @@ class _Planar:
         from ..io.native import NativeSource
 
         n, h, w, c = source.num_lights, source.height, source.width, source.channels
-        self.texels = h * w
+        self.texels, self.height = h * w, h
         if isinstance(source, NativeSource):
             values = source._values  # (L, H, W, C) float32, memory-mapped
             self.raw = np.ascontiguousarray(
@@ -292,6 +310,525 @@ def encode_numpy(source, path: str | Path, *, coeffs: int, quiet: bool | None = 
         report = _encode_learned(source, path, planar, mean, comps, eig, total, threads)
     report["encode_seconds"] = time.perf_counter() - start
     return report
+
+
+def _linear_sample(source, planar: _Planar, texels: int) -> np.ndarray:
+    """``(L, T, C)`` float32 linear values of the texel sample the torch search reads
+    (:func:`btfcompress.strategies.cv.sample_layout`), from the planar stack: the
+    source's own conversion (its sRGB table, ``q / 255``, ``q * (1 / 65535)``)."""
+    from ..strategies.cv import sample_layout, srgb_to_linear
+
+    n, h, w, c = source.num_lights, source.height, source.width, source.channels
+    rows, step = sample_layout(h, w, texels)
+    cols = np.arange(0, w, step)
+    index = (np.asarray(rows)[:, None] * w + cols[None, :]).reshape(-1)
+    raw = planar.raw[:, index]  # (C L, T)
+    if not planar.integer:
+        lin = raw.astype(np.float32)
+    elif source.color_space == "srgb":
+        levels = 256 if planar.exact else 65536
+        table = srgb_to_linear(np.arange(levels, dtype=np.float64) / (levels - 1))
+        lin = table.astype(np.float32)[raw]
+    elif planar.exact:
+        lin = (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)[raw]
+    else:
+        lin = raw * np.float32(1.0 / 65535.0)
+    return np.ascontiguousarray(lin.reshape(c, n, -1).transpose(1, 2, 0))
+
+
+def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None = None) -> dict:
+    """The default encode (``basis=auto``) of ``source`` (one :func:`source_refusal`
+    accepts): the stack read once, the search (:func:`btfcompress.strategies.cv.
+    cross_validate_sample`, NumPy) on its texel sample, :func:`~btfcompress.strategies.
+    auto.choose`, then the chosen model's file.
+
+    A ``pca`` choice is learned (every texel, as the torch model), projected and coded
+    here (:func:`btfcompress.codec.coded.encode_planes`, the torch encoder's coding
+    stage): no torch. Any other choice is written by the torch encoder, handed the
+    scored candidates (no second search; ``report["auto"]["search_engine"]`` says
+    ``"numpy"``). ``search_seconds`` covers the read and the search.
+    """
+    start = time.perf_counter()
+    from threadpoolctl import threadpool_limits
+
+    from ..infra.outputs import check_writable
+    from ..strategies.auto import DATA_DRIVEN, SAMPLE_TEXELS, choose
+    from ..strategies.cv import cross_validate_sample
+
+    path = Path(path)
+    why = source_refusal(source)
+    if why is not None:
+        raise BtfError(f"engine=numpy: {why}")
+    check_writable(path)
+    threads = get_threads()
+    with threadpool_limits(limits=1, user_api="blas"):
+        planar = _Planar(source)
+        values = _linear_sample(source, planar, SAMPLE_TEXELS)
+        scored = cross_validate_sample(
+            values,
+            np.asarray(source.light_dirs_array, dtype=np.float64),
+            color_space=source.color_space,
+            bit_depth=source.bit_depth,
+            domain=settings.domain,
+            quant=settings.quant,
+            data_driven=DATA_DRIVEN,
+            quiet=quiet,
+            threads=threads,
+        )
+    search_seconds = time.perf_counter() - start
+    chosen, runner = choose(scored[0])
+    if _coded_runs(source, planar, chosen):
+        with threadpool_limits(limits=1, user_api="blas"):
+            if chosen.basis == "pca":
+                report = _pca_coded(source, path, planar, chosen.num_coeffs, settings, threads)
+            else:
+                report = _analytic_coded(source, path, planar, chosen, settings, threads)
+        report["encode_seconds"] = time.perf_counter() - start
+        report["auto"] = _auto_section(chosen, runner, report, scored[1], search_seconds)
+        return report
+    del planar
+    return _torch_file(source, path, settings, scored, search_seconds, start, quiet)
+
+
+def _torch_file(source, path, settings, scored, search_seconds, start, quiet) -> dict:
+    """The torch encoder's file of the choice among ``scored`` (no second search)."""
+    from ..infra.threads import give_torch
+    from ..strategies.auto import encode_auto
+
+    give_torch()
+    report = encode_auto(source, path, settings, scored=scored, quiet=quiet)
+    report["encode_seconds"] = time.perf_counter() - start
+    report["auto"]["search_engine"] = "numpy"
+    report["auto"]["search_seconds"] = report["auto"]["seconds"] = search_seconds
+    return report
+
+
+def _coded_runs(source, planar: _Planar, chosen) -> bool:
+    """Whether the chosen model's image-coded file is written here: a ``pca`` or analytic
+    (legendre-fourier, hsh, ptm) choice, integer samples (their stored scale is the
+    fitting domain) or linear float ones, and the coding stage importable without torch."""
+    if chosen.basis not in ("pca", "legendre-fourier", "hsh", "ptm", "sh"):
+        return False
+    if not (planar.integer or source.color_space == "linear"):
+        return False
+    try:
+        from . import coded  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _stored_values(planar: _Planar, rows: slice) -> np.ndarray:
+    """Planar rows as float32 values on the stored scale, as the source reads them (the
+    8-bit table ``q / 255``, ``q * (1 / 65535)``, float samples as they are)."""
+    raw = planar.raw[rows]
+    if not planar.integer:
+        return raw.astype(np.float32, copy=False)
+    if planar.exact:  # float32 q / 255 is the rounded q / 255 for every byte (a test checks)
+        return np.divide(raw, np.float32(255.0), dtype=np.float32)
+    return raw * np.float32(1.0 / 65535.0)
+
+
+def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: int) -> dict:
+    """The torch encoder's file of ``encode(source, path, basis="pca", coeffs=k)`` with
+    image-coded planes (the default coding): the model on the stored light directions,
+    its tables rounded as a compact file stores them (float16 for integer samples), the
+    planes projected with those tables, coded by :func:`btfcompress.codec.coded.
+    encode_planes`; the PSNR of what the file decodes to."""
+    from .. import __version__ as version
+    from . import coded
+    from .header import SourceInfo, pack_dirs, unpack_dirs
+    from .loss import warn_loss
+    from .planes import plane_setup
+
+    n, h, w, c = source.num_lights, source.height, source.width, source.channels
+    t = h * w
+    dirs = unpack_dirs(pack_dirs(source.light_dirs_array))  # as the compact file stores them
+    mean, comps, eig, total = _learn(planar, k, threads)
+    half = source.bit_depth in (8, 16) and max(np.abs(mean).max(), np.abs(comps).max()) <= 1e4
+    table = np.float16 if half else np.float32
+    mean_t, comps_t = mean.astype(table), comps.astype(table)
+    tensors = {
+        "light_dirs": dirs,
+        "mean": mean_t.reshape(1, 1, -1),
+        "components": comps_t.reshape(1, 1, k, -1),
+        "explained_variance": (eig[:k] / (t - 1)).astype(np.float32).reshape(1, 1, k),
+        "total_variance": np.array([[total / (t - 1)]], dtype=np.float32),
+    }
+    planes, base_sse = _project_compact(planar, mean_t, comps_t, c, n, threads)
+    count = planar.raw.size
+    rows = _tile_rows(source)
+    block_tiles = [[y0, min(h, y0 + rows)] for y0 in range(0, h, rows)]
+    parts = coded.FileParts(
+        source=SourceInfo.of(source, dirs),
+        color="rgb",
+        transfer="srgb" if source.color_space == "srgb" else "linear",
+        model_config=_pca_config(source, k),
+        model_tensors=tensors,
+        from_source=["light_dirs"],
+        num_latents=k,
+        per_channel=None,
+        encoder={
+            "btfcompress": version,
+            "basis": "pca",
+            "order": None,
+            "coeffs": k,
+            "chroma_coeffs": None,
+            "ridge": 0.0,
+        },
+        tiles=coded.coded_tiles(h, rows),
+    )
+    setup = plane_setup(k, num_lights=n, channels=c)
+    base_mse = base_sse / count
+    result = coded.encode_planes(
+        path,
+        planes.reshape(k, h, w),
+        parts,
+        setup,
+        base_mse=base_mse,
+        codec=settings.codec,
+        effort=settings.codec_effort,
+        coding_loss=settings.coding_loss,
+    )
+    sse = _decoded_sse(path, planar, mean_t, comps_t, threads)
+    mse = sse / count
+    size = path.stat().st_size
+    raw, files = source.raw_bytes(), source.files_bytes()
+    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(base_mse)
+    report = {
+        "basis": "pca",
+        "num_coeffs": k,
+        "counts": None,
+        "bytes": size,
+        "raw_bytes": raw,
+        "ratio": compression_ratio(raw, size),
+        "files_bytes": files,
+        "ratio_vs_files": compression_ratio(files, size) if files else None,
+        "psnr_db": psnr,
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": None,
+        "quant": None,
+        "codec": "image",
+        "color": "rgb",
+        "spatial_rank": None,
+        "spatial_energy": None,
+        "tiles": len(block_tiles),
+        "path": str(path),
+        "psnr_unquantised_db": psnr_unq,
+        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
+        "texel_orders": result.texel_orders,
+        "coding": result.coding,
+        "engine": "numpy",
+    }
+    warn_loss(path, report, result.plane_mse)
+    return report
+
+
+def _analytic_coded(source, path: Path, planar: _Planar, cand, settings, threads: int) -> dict:
+    """The torch encoder's file of the analytic candidate ``cand`` (its basis, order,
+    constant, colour and chroma count) with image-coded planes: per-channel least squares
+    at the stored light directions (the torch fit's QR), the planes rotated by the
+    design's ``R`` in the coding stage; the PSNR of what the file decodes to."""
+    from .. import __version__ as version
+    from ..core.design import design_matrix
+    from ..strategies.cv import color_matrix
+    from . import coded
+    from .header import SourceInfo, pack_dirs, unpack_dirs
+    from .loss import warn_loss
+    from .planes import plane_setup
+
+    n, h, w, c = source.num_lights, source.height, source.width, source.channels
+    dirs = unpack_dirs(pack_dirs(source.light_dirs_array))
+    options = dict(cand.options)
+    full = design_matrix(cand.basis, cand.order, dirs, **options)  # (L, K)
+    k = full.shape[1]
+    counts = [k] * c if cand.chroma_coeffs is None else [k, cand.chroma_coeffs, cand.chroma_coeffs]
+    fit = {}
+    for count in sorted(set(counts)):  # the fit operator R^-1 Q^T of the first count functions
+        _warn_condition(cand.basis, full[:, :count])
+        q, r = np.linalg.qr(full[:, :count], mode="reduced")
+        fit[count] = np.linalg.solve(r, q.T).astype(np.float32)  # (count, L)
+    planes, base_sse = _fit_planes(planar, full, fit, counts, cand.color, threads)
+    count_all = planar.raw.size
+    rows = _tile_rows(source)
+    basis_config = {"name": cand.basis, "order": cand.order}
+    if cand.basis == "legendre-fourier":
+        basis_config.update(constant=bool(options.get("constant")), even=False)
+    parts = coded.FileParts(
+        source=SourceInfo.of(source, dirs),
+        color=cand.color,
+        transfer="srgb" if source.color_space == "srgb" else "linear",
+        model_config={"kind": "basis", "basis": basis_config, "counts": counts, "ridge": 0.0},
+        model_tensors={},
+        num_latents=sum(counts),
+        per_channel=counts,
+        encoder={
+            "btfcompress": version,
+            "basis": cand.basis,
+            "order": cand.order,
+            "coeffs": None,
+            "chroma_coeffs": cand.chroma_coeffs,
+            "ridge": 0.0,
+        },
+        tiles=coded.coded_tiles(h, rows),
+    )
+    setup = plane_setup(
+        sum(counts),
+        num_lights=n,
+        channels=c,
+        plane_channels=[ch for ch, kc in enumerate(counts) for _ in range(kc)],
+        color_matrix=color_matrix(cand.color, c),
+        design=full,
+        counts=counts,
+    )
+    base_mse = base_sse / count_all
+    result = coded.encode_planes(
+        path,
+        planes.reshape(-1, h, w),
+        parts,
+        setup,
+        base_mse=base_mse,
+        codec=settings.codec,
+        effort=settings.codec_effort,
+        coding_loss=settings.coding_loss,
+    )
+    sse = 0.0
+    width = w
+    for y0, _y1, dec in coded.decoded_planes(path):
+        z = np.ascontiguousarray(dec, dtype=np.float32).reshape(dec.shape[0], -1)
+        sse += _analytic_sse(planar, full, z, counts, cand.color, y0 * width, threads)
+    report = _coded_report(source, path, sse / count_all, base_mse, result, len(range(0, h, rows)))
+    report.update(basis=cand.basis, num_coeffs=sum(counts), counts=counts, color=cand.color)
+    warn_loss(path, report, result.plane_mse)
+    return report
+
+
+def _warn_condition(name: str, design: np.ndarray) -> None:
+    """:class:`btfcompress.fit.FitOperator`'s warning for an ill-conditioned design."""
+    import warnings
+
+    from ..infra.errors import WARN_CONDITION, IllConditionedWarning
+
+    sv = np.linalg.svd(design, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    if cond > WARN_CONDITION:
+        warnings.warn(
+            f"{name}: condition number {cond:.3g} over these {design.shape[0]} lights; "
+            f"high-order coefficients are unreliable (consider a ridge)",
+            IllConditionedWarning,
+            stacklevel=3,
+        )
+
+
+def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles: int) -> dict:
+    """The encode report of an image-coded file (the model's fields filled by the caller)."""
+    size = path.stat().st_size
+    raw, files = source.raw_bytes(), source.files_bytes()
+    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(base_mse)
+    return {
+        "basis": None,
+        "num_coeffs": None,
+        "counts": None,
+        "bytes": size,
+        "raw_bytes": raw,
+        "ratio": compression_ratio(raw, size),
+        "files_bytes": files,
+        "ratio_vs_files": compression_ratio(files, size) if files else None,
+        "psnr_db": psnr,
+        "rmse": math.sqrt(mse),
+        "lights": "fitted",
+        "encode_seconds": None,
+        "quant": None,
+        "codec": "image",
+        "color": None,
+        "spatial_rank": None,
+        "spatial_energy": None,
+        "tiles": tiles,
+        "path": str(path),
+        "psnr_unquantised_db": psnr_unq,
+        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
+        "texel_orders": result.texel_orders,
+        "coding": result.coding,
+        "engine": "numpy",
+    }
+
+
+def _fit_planes(planar: _Planar, full, fit, counts, color: str, threads: int):
+    """Coefficient planes ``(sum(counts), T)`` float32 (channel-major: each channel's
+    coefficients in turn) of the colour-transformed stored values, as the torch model's
+    ``encode_planes`` (float32 products), and the unquantised squared error."""
+    from ..strategies.cv import color_forward
+
+    n = full.shape[0]
+    c = len(counts)
+    offsets = [sum(counts[:ch]) for ch in range(c)]
+    t = planar.raw.shape[1]
+    planes = np.empty((sum(counts), t), np.float32)
+
+    def part(p0: int, p1: int) -> float:
+        sse = 0.0
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = _stored_values(planar, (slice(None), slice(t0, t1))).reshape(c, n, -1)
+            y = x if color == "rgb" else color_forward(x.transpose(1, 2, 0), color)
+            y = y if color == "rgb" else np.ascontiguousarray(y.transpose(2, 0, 1))
+            for ch, kc in enumerate(counts):
+                np.matmul(fit[kc], y[ch], out=planes[offsets[ch] : offsets[ch] + kc, t0:t1])
+            sse += _analytic_error(full, planes[:, t0:t1], x, counts, color, planar.integer)
+        return sse
+
+    sse = sum(_parallel(part, t, CHUNK, threads))
+    if not np.isfinite(planes).all():
+        raise BtfError("input values: the projection overflowed float32")
+    return planes, sse
+
+
+def _analytic_error(full, z, x, counts, color: str, integer: bool) -> float:
+    """``sum((stored(decode(z)) - x)^2)``: ``z`` ``(P, t)`` coefficient planes, ``x``
+    ``(C, L, t)`` stored values; decoding is the design's float32 product per channel,
+    the inverse colour (YCbCr clips to the unit cube), clipped to [0, 1] for integers."""
+    from ..strategies.cv import color_inverse
+
+    n, c = full.shape[0], len(counts)
+    design = full.astype(np.float32)
+    rec = np.empty((c, n, z.shape[1]), np.float32)
+    o = 0
+    for ch, kc in enumerate(counts):
+        np.matmul(design[:, :kc], z[o : o + kc], out=rec[ch])
+        o += kc
+    if color != "rgb":
+        rec = np.ascontiguousarray(color_inverse(rec.transpose(1, 2, 0), color).transpose(2, 0, 1))
+        rec = rec.astype(np.float32, copy=False)
+    if integer:
+        np.clip(rec, 0.0, 1.0, out=rec)
+    rec -= x
+    return _sum_squares(rec)
+
+
+def _analytic_sse(planar, full, z, counts, color, base: int, threads: int) -> float:
+    """:func:`_analytic_error` of a decoded tile's planes ``z`` from texel ``base``."""
+    c, n = len(counts), full.shape[0]
+
+    def part(p0: int, p1: int) -> float:
+        total = 0.0
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = _stored_values(planar, (slice(None), slice(base + t0, base + t1)))
+            total += _analytic_error(
+                full, z[:, t0:t1], x.reshape(c, n, -1), counts, color, planar.integer
+            )
+        return total
+
+    return sum(_parallel(part, z.shape[1], CHUNK, threads))
+
+
+def _pca_config(source, k: int) -> dict[str, Any]:
+    """The ``pca`` model's config as :meth:`btfcompress.models.pca.PCAModel.state_config`."""
+    return {
+        "kind": "pca",
+        "channels": source.channels,
+        "num_coeffs": k,
+        "joint": _PCA_DEFAULTS["joint"],
+        "clusters": _PCA_DEFAULTS["clusters"],
+        "method": _PCA_DEFAULTS["method"],
+        "extension": _extension(source.num_lights),
+        "extension_ridge": _PCA_DEFAULTS["extension_ridge"],
+        "kmeans_iters": _PCA_DEFAULTS["kmeans_iters"],
+        "seed": _PCA_DEFAULTS["seed"],
+    }
+
+
+def _reconstruct(mean32, comps32, z, x, integer: bool) -> float:
+    """``sum((clip(mean + comps^T z) - x)^2)`` in float32 (runs summed in float64)."""
+    rec = comps32.T @ z
+    rec += mean32[:, None]
+    if integer:
+        np.clip(rec, 0.0, 1.0, out=rec)
+    rec -= x
+    return _sum_squares(rec)
+
+
+def _project_compact(planar: _Planar, mean_t, comps_t, c: int, n: int, threads: int = 1):
+    """Planes ``(k, T)`` float32 with the stored tables, as the torch model's
+    ``encode_planes`` (per channel ``(k, L) @ (L, T)`` float32, summed over channels, less
+    the folded centring), and the unquantised squared error on the stored scale."""
+    k = comps_t.shape[0]
+    comps = comps_t.astype(np.float64)
+    bias = (comps * mean_t.astype(np.float64)[None, :]).sum(-1).astype(np.float32)
+    weights = comps.reshape(k, c, n).astype(np.float32)
+    mean32, comps32 = mean_t.astype(np.float32), comps_t.astype(np.float32)
+    t = planar.raw.shape[1]
+    planes = np.empty((k, t), np.float32)
+
+    def part(p0: int, p1: int) -> float:
+        sse = 0.0
+        for t0 in range(p0, p1, CHUNK):
+            t1 = min(p1, t0 + CHUNK)
+            x = _stored_values(planar, (slice(None), slice(t0, t1)))  # (C L, chunk)
+            z = planes[:, t0:t1]
+            np.matmul(weights[:, 0], x[:n], out=z)
+            for ch in range(1, c):
+                z += weights[:, ch] @ x[ch * n : (ch + 1) * n]
+            z -= bias[:, None]
+            sse += _reconstruct(mean32, comps32, z, x, planar.integer)
+        return sse
+
+    sse = sum(_parallel(part, t, CHUNK, threads))
+    if not np.isfinite(planes).all():
+        raise BtfError("input values: the projection overflowed float32")
+    return planes, sse
+
+
+def _decoded_sse(path: Path, planar: _Planar, mean_t, comps_t, threads: int = 1) -> float:
+    """Squared error on the stored scale of what the written file decodes to."""
+    from . import coded
+
+    mean32, comps32 = mean_t.astype(np.float32), comps_t.astype(np.float32)
+    w = planar.raw.shape[1] // max(1, planar.height)
+    sse = 0.0
+    for y0, _y1, dec in coded.decoded_planes(path):
+        z = np.ascontiguousarray(dec, dtype=np.float32).reshape(dec.shape[0], -1)
+
+        def part(p0: int, p1: int, z=z, base=y0 * w) -> float:
+            total = 0.0
+            for t0 in range(p0, p1, CHUNK):
+                t1 = min(p1, t0 + CHUNK)
+                x = _stored_values(planar, (slice(None), slice(base + t0, base + t1)))
+                total += _reconstruct(mean32, comps32, z[:, t0:t1], x, planar.integer)
+            return total
+
+        sse += sum(_parallel(part, z.shape[1], CHUNK, threads))
+    return sse
+
+
+def _auto_section(chosen, runner, report, info, search_seconds) -> dict[str, Any]:
+    """``report["auto"]`` as :func:`btfcompress.strategies.auto.encode_auto` writes it
+    for the default encode (one encode: the choice)."""
+    from ..strategies.auto import KNEE_DB, file_cv_mse
+
+    estimate = psnr_from_mse(file_cv_mse(chosen, report))
+    return {
+        "choice": chosen.to_dict(),
+        "cv_psnr_db": chosen.cv_psnr_db,
+        "file_cv_estimate_db": estimate,
+        "fit_psnr_estimate_db": chosen.fit_psnr_db,
+        "runner_up": None if runner is None else runner.to_dict(),
+        "rule": f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR",
+        "encodes": 1,
+        "tried": [
+            {
+                "label": chosen.label(),
+                "bytes": report["bytes"],
+                "psnr_db": report["psnr_db"],
+                "cv_estimate_db": estimate,
+            }
+        ],
+        **info,
+        "search_seconds": search_seconds,
+        "seconds": search_seconds,
+        "search_engine": "numpy",
+    }
 
 
 def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> dict:
