@@ -2,20 +2,23 @@
 
 ``python -m eval.inverse -o DIR [--captures NAME ...] [--bases NAME ...] [--crop 128]``
 
-For every shared capture and basis: stratified 5-fold over the lights
+For every shared capture and basis (``auto``: the encoder's default, its
+light model chosen by cross-validation on each fold's fitted lights only):
+stratified 5-fold over the lights
 (:func:`btfcompress.core.protocol.stratified_folds`); each fold's fitted lights
 are encoded (``--quant u8``, a ``.btfc`` in a temporary folder) and the light
 of each withheld photo is estimated by :class:`btfcompress.lighting.inverse.LightEstimator`
-(default gain model ``grey``: the exposure is unknown to the estimator). The
+(gain model ``--gain``, default ``none``: the capture's own exposure). The
 angular error is against the capture's own light file. Captures are cropped to
 the central ``--crop`` x ``--crop`` texels for time (Loewenkopf, 64 x 43, is
 used whole).
 
 Writes ``DIR/inverse.json`` (every photo's estimate and error), ``DIR/inverse.md``
 (median, 95th percentile and worst per capture and basis; the uncertainty's
-calibration) and ``DIR/inverse_dome.png`` (errors on the dome); prints the
-median over all captures. Per-capture results are cached in ``DIR/cache/`` (a
-rerun with the same settings reuses them; delete the folder to recompute).
+calibration, each capture left out in turn) and ``DIR/inverse_dome.png``
+(errors on the dome); prints the median over all captures. Per-capture results
+are cached in ``DIR/cache/`` (a rerun with the same settings reuses them; delete
+the folder to recompute).
 """
 
 from __future__ import annotations
@@ -29,11 +32,16 @@ from pathlib import Path
 
 import torch
 
-from btfcompress.codec import encode, open_compressed
+from btfcompress import compress
+from btfcompress.codec import open_compressed
 from btfcompress.core.protocol import stratified_folds
 from btfcompress.infra.atomic import atomic_file
 from btfcompress.io import read
-from btfcompress.lighting.inverse import LightEstimator, angular_error_deg
+from btfcompress.lighting.inverse import (
+    MODEL_TOLERANCE,
+    LightEstimator,
+    angular_error_deg,
+)
 from eval.paths import shared_data_dir
 from eval.plotting import pyplot
 
@@ -50,6 +58,8 @@ BASES = {
     "pca 9": {"basis": "pca", "coeffs": 9},
     "lf 3 + const": {"basis": "legendre-fourier", "order": 3, "model_options": {"constant": True}},
     "hsh 3": {"basis": "hsh", "order": 3},
+    # the encoder's default: the light model chosen by cross-validation on the fitted lights
+    "auto": {"basis": "auto"},
 }
 
 FOLDS = 5
@@ -57,6 +67,12 @@ FOLDS = 5
 LOW_DEG = 20.0
 #: The hemisphere search grid (finer than the default: its cost is paid once per fold).
 GRID = 16384
+#: Model tolerances at which each photo's region radius is recorded (for the calibration).
+TAUS = [0.0] + [round(10 ** (k / 8), 6) for k in range(-32, 9)]
+#: Bumped when a cached result's rows change meaning (v2: the 95 % region).
+CACHE_VERSION = "v2"
+#: The stated level of the uncertainty.
+LEVEL = 0.95
 
 
 def _crop(btf, size: int):
@@ -79,12 +95,14 @@ def run_capture(
     with tempfile.TemporaryDirectory(prefix="inverse-") as tmp:
         for f, (fit_idx, held_idx) in enumerate(stratified_folds(btf.light_dirs, folds)):
             path = Path(tmp) / f"fold{f}.btfc"
-            encode(btf.select_lights(fit_idx), path, quant="u8", quiet=True, **BASES[basis])
+            compress(btf.select_lights(fit_idx), path, quant="u8", quiet=True, **BASES[basis])
             est = LightEstimator(open_compressed(path), grid=GRID)
             for i in held_idx:
                 e = est.estimate(btf.values[i].to(torch.float64), gain=gain, robust=robust)
                 truth = btf.light_dirs[i]
                 err = float(angular_error_deg(e.direction, truth))
+                unit = (truth / truth.norm()).to(torch.float64)
+                noise_tau = e.tolerance - MODEL_TOLERANCE
                 elev = 90.0 - math.degrees(math.acos(max(-1.0, min(1.0, float(truth[2])))))
                 rows.append(
                     {
@@ -94,6 +112,10 @@ def run_capture(
                         "truth_elevation_deg": elev,
                         "truth_azimuth_deg": math.degrees(math.atan2(truth[1], truth[0])),
                         "error_deg": err,
+                        # F(truth) / F_min - 1: the truth is in the region iff this <= tau
+                        "truth_excess": float(est.excess(unit[None])[0]),
+                        "noise_tolerance": noise_tau,
+                        "radius_profile": est.region_radius([noise_tau + t for t in TAUS]),
                         **e.to_dict(),
                     }
                 )
@@ -113,12 +135,61 @@ def _quantile(values: list[float], q: float) -> float:
     return float(torch.quantile(torch.tensor(values, dtype=torch.float64), q))
 
 
+def calibrate(results: list[dict], level: float = LEVEL) -> float:
+    """The smallest recorded model tolerance at which the error of at least ``level`` of
+    these withheld photos is within their region's radius (:data:`TAUS`)."""
+    rows = [r for res in results for r in res["rows"]]
+    if not rows:
+        return math.nan
+    for k, tau in enumerate(TAUS):
+        within = sum(r["error_deg"] <= r["radius_profile"][k] for r in rows)
+        if within >= level * len(rows):
+            return tau
+    return math.inf
+
+
+def radius_at(row: dict, tau: float) -> float:
+    """A photo's region radius at model tolerance ``tau``: the recorded radius at the
+    smallest recorded tolerance >= ``tau`` (so never smaller than the exact one)."""
+    for t, r in zip(TAUS, row["radius_profile"]):
+        if t >= tau - 1e-12:
+            return r
+    return 180.0
+
+
+def coverage(results: list[dict], level: float = LEVEL) -> list[dict]:
+    """Per capture (its bases pooled): the tolerance calibrated on the **other** captures,
+    how often the truth is in the region and the error within its radius, and the radius."""
+    out = []
+    for label in dict.fromkeys(r["capture"] for r in results):
+        own = [r for r in results if r["capture"] == label]
+        tau = calibrate([r for r in results if r["capture"] != label], level)
+        rows = [row for r in own for row in r["rows"]]
+        inside = [row["truth_excess"] <= row["noise_tolerance"] + tau for row in rows]
+        radii = [radius_at(row, tau) for row in rows]
+        within = [row["error_deg"] <= rad for row, rad in zip(rows, radii)]
+        out.append(
+            {
+                "capture": label,
+                "photos": len(rows),
+                "tolerance_others": tau,
+                "in_region": sum(inside) / len(rows),
+                "within_radius": sum(within) / len(rows),
+                "median_radius_deg": _quantile(radii, 0.5),
+            }
+        )
+    return out
+
+
 def summarize(result: dict) -> dict:
     errs = [r["error_deg"] for r in result["rows"]]
-    unc = [(r["error_deg"], r["uncertainty_deg"]) for r in result["rows"]]
-    within = [e <= 2 * u for e, u in unc if u is not None]
+    # the radius at the code's tolerance, from the recorded profile (a cached result
+    # re-tabulated after MODEL_TOLERANCE changed stays consistent)
+    unc = [(r["error_deg"], radius_at(r, MODEL_TOLERANCE)) for r in result["rows"]]
+    within = [e <= u for e, u in unc if u is not None]
     low = [r["error_deg"] for r in result["rows"] if r["truth_elevation_deg"] < LOW_DEG]
     high = [r["error_deg"] for r in result["rows"] if r["truth_elevation_deg"] >= LOW_DEG]
+    jack = [r["jackknife_deg"] for r in result["rows"] if r.get("jackknife_deg") is not None]
     return {
         "capture": result["capture"],
         "basis": result["basis"],
@@ -128,10 +199,11 @@ def summarize(result: dict) -> dict:
         "worst_deg": max(errs),
         "median_low_deg": _quantile(low, 0.5) if low else None,
         "median_high_deg": _quantile(high, 0.5) if high else None,
-        "within_2_sigma": sum(within) / len(within) if within else None,
+        "within_uncertainty": sum(within) / len(within) if within else None,
         "median_uncertainty_deg": _quantile([u for _, u in unc if u is not None], 0.5)
         if within
         else None,
+        "median_jackknife_deg": _quantile(jack, 0.5) if jack else None,
     }
 
 
@@ -188,17 +260,20 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
         "",
         "| capture | basis | photos | median (deg) | 95th pct (deg) | worst (deg) | "
         f"median below / above {LOW_DEG:.0f} deg elevation | "
-        "median jackknife sigma (deg) | error <= 2 sigma |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "median jackknife sigma (deg) | median uncertainty (deg) | error <= uncertainty |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summaries:
-        within = "-" if s["within_2_sigma"] is None else f"{100 * s['within_2_sigma']:.0f} %"
+        within = (
+            "-" if s["within_uncertainty"] is None else f"{100 * s['within_uncertainty']:.0f} %"
+        )
         sig = "-" if s["median_uncertainty_deg"] is None else f"{s['median_uncertainty_deg']:.2f}"
+        jk = "-" if s["median_jackknife_deg"] is None else f"{s['median_jackknife_deg']:.2f}"
         lo = "-" if s["median_low_deg"] is None else f"{s['median_low_deg']:.2f}"
         hi = "-" if s["median_high_deg"] is None else f"{s['median_high_deg']:.2f}"
         lines.append(
             f"| {s['capture']} | {s['basis']} | {s['photos']} | {s['median_deg']:.2f} | "
-            f"{s['p95_deg']:.2f} | {s['worst_deg']:.2f} | {lo} / {hi} | {sig} | {within} |"
+            f"{s['p95_deg']:.2f} | {s['worst_deg']:.2f} | {lo} / {hi} | {jk} | {sig} | {within} |"
         )
     lines += ["", "Over all captures (every withheld photo pooled):", ""]
     lines += [
@@ -209,6 +284,33 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
         lines.append(
             f"| {basis} | {o['photos']} | {o['median_deg']:.2f} | {o['p95_deg']:.2f} | "
             f"{o['worst_deg']:.2f} |"
+        )
+    cal = settings.get("calibration")
+    if cal:
+        lines += [
+            "",
+            f"Uncertainty (`uncertainty_deg`, the radius of the region "
+            "`F <= (1 + tau) F_min`, `tau` = the white-noise term + the model tolerance): "
+            f"the code's `MODEL_TOLERANCE` is {MODEL_TOLERANCE:g}; calibrated on every photo "
+            "here (the smallest recorded tolerance at which the error of "
+            f"{100 * LEVEL:.0f} % of the photos is within the radius, pooled) it is "
+            f"**{cal['tolerance_all']:.4g}**. Per capture, the "
+            "tolerance calibrated on the *other* captures, and how often the truth then lies "
+            "in the region and the error within its radius (bases pooled):",
+            "",
+            "| capture | photos | tolerance from the others | truth in region | "
+            "error <= radius | median radius (deg) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for c in cal["per_capture"]:
+            lines.append(
+                f"| {c['capture']} | {c['photos']} | {c['tolerance_others']:.4g} | "
+                f"{100 * c['in_region']:.0f} % | {100 * c['within_radius']:.0f} % | "
+                f"{c['median_radius_deg']:.2f} |"
+            )
+        lines.append(
+            f"| all (each capture left out in turn) | {cal['photos']} | - | "
+            f"{100 * cal['in_region']:.0f} % | {100 * cal['within_radius']:.0f} % | - |"
         )
     lines += ["", "![errors on the dome](inverse_dome.png)", ""]
     return "\n".join(lines)
@@ -237,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     for label in args.captures:
         for basis in args.bases:
             robust = "-robust" if args.robust else ""
-            key = f"{label}-{basis}-crop{args.crop}-{args.gain}{robust}"
+            key = f"{label}-{basis}-crop{args.crop}-{args.gain}{robust}-{CACHE_VERSION}"
             key = key.replace(" ", "_").replace("+", "p")
             path = cache / f"{key}.json"
             if path.is_file():
@@ -267,6 +369,16 @@ def main(argv: list[str] | None = None) -> int:
                 "worst_deg": max(errs),
             }
     settings = {"crop": args.crop, "gain": args.gain, "robust": args.robust, "folds": FOLDS}
+    if len({r["capture"] for r in results}) > 1:
+        per = coverage(results)
+        n = sum(c["photos"] for c in per)
+        settings["calibration"] = {
+            "tolerance_all": calibrate(results),
+            "per_capture": per,
+            "photos": n,
+            "in_region": sum(c["in_region"] * c["photos"] for c in per) / n,
+            "within_radius": sum(c["within_radius"] * c["photos"] for c in per) / n,
+        }
     doc = {"settings": settings, "summary": summaries, "overall": overall, "results": results}
     with atomic_file(out / "inverse.json") as tmp:
         Path(tmp).write_text(json.dumps(doc, allow_nan=False))
@@ -278,6 +390,14 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"OVERALL {basis}: median angular error {o['median_deg']:.2f} deg over "
             f"{o['photos']} withheld photos (p95 {o['p95_deg']:.2f}, worst {o['worst_deg']:.2f})"
+        )
+    cal = settings.get("calibration")
+    if cal:
+        print(
+            f"UNCERTAINTY: model tolerance calibrated on all photos {cal['tolerance_all']:.4g} "
+            f"(code: {MODEL_TOLERANCE:g}); each capture left out in turn: truth in the "
+            f"{100 * LEVEL:.0f} % region for {100 * cal['in_region']:.0f} %, error <= radius "
+            f"for {100 * cal['within_radius']:.0f} % of {cal['photos']} photos"
         )
     return 0
 

@@ -34,12 +34,25 @@ optimum gives the curvature. For sRGB-domain files a gain on stored values is
 only approximately an exposure: the linear scale is estimated at the optimum,
 undone on the photo, and the search refined again (twice).
 
-Uncertainty, two numbers, both the RMS angular deviation ``sqrt(trace cov)``:
+Uncertainty, three numbers:
 
-* ``uncertainty_deg``: a **block jackknife** over ``blocks x blocks`` spatial
-  blocks of texels (the leave-one-block-out optimum by one Newton step on the
-  stencil). It sees spatially correlated model error, which dominates real
-  residuals.
+* ``uncertainty_deg``: the radius of a **95 % region**, the directions whose
+  residual is within a factor ``1 + tau`` of the minimum,
+  ``F(w) <= (1 + tau) F_min``: the largest angle from the estimate to a grid
+  direction in that set, or the local quadratic's ``sqrt(2 tau F_min /
+  lambda_min(H))``, whichever is larger. ``tau = chi2_2(0.95) / (n - dof) +``
+  :data:`MODEL_TOLERANCE`: the first term is the likelihood-ratio region of
+  white noise (``F(truth) - F_min ~ s^2 chi2_2``), the second the model's own
+  error at a light it never saw, calibrated on the withheld photos of the
+  shared captures (``python -m eval.inverse``: the 95th percentile of
+  ``F(truth) / F_min - 1`` less the noise term, pooled; its coverage per
+  capture, leaving that capture out of the calibration, is in docs/inverse.md).
+  The true direction lies in the region when ``F(truth) <= (1 + tau) F_min``,
+  so the error is then at most the radius.
+* ``jackknife_deg``: a **block jackknife** RMS angular deviation ``sqrt(trace
+  cov)`` over ``blocks x blocks`` spatial blocks of texels (the
+  leave-one-block-out optimum by one Newton step on the stencil). It misses
+  the model error all blocks share, so it is too small on real captures.
 * ``formal_deg``: the curvature at the optimum with white noise of the
   residual's variance, ``cov = 2 s^2 H^-1``. It assumes independent errors per
   sample and is far too small when model error dominates.
@@ -91,6 +104,11 @@ ROUNDS = 3
 CAUCHY_C = 2.385
 #: Photo samples at or above this stored value are treated as saturated (weight 0).
 SATURATED = 0.998
+#: chi-square with 2 degrees of freedom, 95 % quantile (``-2 ln 0.05``).
+CHI2_2_95 = -2.0 * math.log(0.05)
+#: The model-error part of the 95 % region's tolerance ``tau`` (relative residual).
+#: Calibrated by ``python -m eval.inverse`` (docs/inverse.md, "Uncertainty").
+MODEL_TOLERANCE = 0.05
 
 
 @dataclass
@@ -103,7 +121,11 @@ class LightEstimate:
         Unit vector in the frame of :mod:`btfcompress.core.directions`.
     elevation_deg, azimuth_deg : float
         ``90 - theta`` and ``phi`` in degrees.
-    uncertainty_deg : float or None
+    uncertainty_deg : float
+        Radius of the 95 % region (see the module docstring), degrees.
+    tolerance : float
+        The region's ``tau``: the white-noise term plus :data:`MODEL_TOLERANCE`.
+    jackknife_deg : float or None
         Block-jackknife RMS angular standard error (None with one block).
     formal_deg : float or None
         White-noise curvature RMS standard error (None if the curvature is not positive).
@@ -122,7 +144,9 @@ class LightEstimate:
     direction: list[float]
     elevation_deg: float
     azimuth_deg: float
-    uncertainty_deg: float | None
+    uncertainty_deg: float
+    tolerance: float
+    jackknife_deg: float | None
     formal_deg: float | None
     gain: list[float]
     intensity: float
@@ -458,6 +482,36 @@ class LightEstimator:
         w0, e1, e2 = frames[k]
         return _on_hemisphere(w0, e1, e2, uv[k : k + 1])[0]
 
+    def excess(self, dirs: torch.Tensor) -> torch.Tensor:
+        """``F(dirs) / F_min - 1`` ``(N,)`` for the last photo :meth:`estimate` saw."""
+        last = self._last
+        f = self._f(last["total"], torch.as_tensor(dirs, dtype=torch.float64), last["gain"])[0]
+        return f / max(last["f_min"], 1e-300) - 1.0
+
+    def region_radius(self, taus) -> list[float]:
+        """Radii (degrees) of the regions ``F <= (1 + tau) F_min`` of the last estimate.
+
+        The largest angle from the estimate to a search-grid direction inside the
+        region, or the local quadratic's ``sqrt(2 tau F_min / lambda_min(H))``,
+        whichever is larger (half the grid spacing when the curvature is not positive).
+        """
+        last = self._last
+        f = objective(last["total"], self.grid_a, self.grid_b, last["gain"])[0][0]
+        ang = angular_error_deg(self.grid_dirs, last["w"][None].expand_as(self.grid_dirs))
+        lam = float(torch.linalg.eigvalsh(last["hess"]).min())
+        f_min = max(last["f_min"], 0.0)
+        spacing = math.degrees(math.sqrt(2 * math.pi / self.grid_dirs.shape[0]))
+        out = []
+        for tau in taus:
+            inside = f <= (1.0 + tau) * f_min
+            r = float(ang[inside].max()) if bool(inside.any()) else 0.0
+            if lam > 0:
+                local = math.degrees(math.sqrt(2.0 * tau * f_min / lam))
+            else:
+                local = spacing / 2
+            out.append(max(r, local))
+        return out
+
     def _linear_scale(self, w, linear, weights, *, per_channel: bool) -> torch.Tensor:
         """Least-squares linear scale(s) of the photo over the file's decode at ``w``."""
         lin = self.stack.decode(w[None], region=self.region).values[0].to(torch.float64)
@@ -503,6 +557,9 @@ class LightEstimator:
                 dev = step - step.mean(0, keepdim=True)
                 cov = dev.T @ dev * (nb - 1) / nb
                 jack = math.degrees(math.sqrt(float(torch.trace(cov))))
+        self._last = {"total": total, "gain": gain, "w": w, "f_min": f_min, "hess": hess[0]}
+        tau = CHI2_2_95 / max(used - dof, 1) + MODEL_TOLERANCE
+        radius = self.region_radius([tau])[0]
         theta, phi = dirs_to_angles(w)
         per = self._linear_scale(w, linear, weights, per_channel=True)
         intensity = float(self._linear_scale(w, linear, weights, per_channel=False)[0])
@@ -511,7 +568,9 @@ class LightEstimator:
             direction=w.tolist(),
             elevation_deg=90.0 - math.degrees(float(theta)),
             azimuth_deg=math.degrees(float(phi)),
-            uncertainty_deg=jack,
+            uncertainty_deg=radius,
+            tolerance=tau,
+            jackknife_deg=jack,
             formal_deg=formal,
             gain=[float(v) for v in (g[:1] if gain != "colour" else g)],
             intensity=intensity,
