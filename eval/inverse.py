@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 from btfcompress import compress
-from btfcompress.codec import open_compressed
+from btfcompress.codec import encode, open_compressed
 from btfcompress.core.protocol import stratified_folds
 from btfcompress.infra.atomic import atomic_file
 from btfcompress.io import read
@@ -95,7 +95,11 @@ def run_capture(
     with tempfile.TemporaryDirectory(prefix="inverse-") as tmp:
         for f, (fit_idx, held_idx) in enumerate(stratified_folds(btf.light_dirs, folds)):
             path = Path(tmp) / f"fold{f}.btfc"
-            compress(btf.select_lights(fit_idx), path, quant="u8", quiet=True, **BASES[basis])
+            fit = btf.select_lights(fit_idx)
+            # auto goes through the front door (its cross-validation); a fixed basis is encoded
+            (compress if basis == "auto" else encode)(
+                fit, path, quant="u8", quiet=True, **BASES[basis]
+            )
             est = LightEstimator(open_compressed(path), grid=GRID)
             for i in held_idx:
                 e = est.estimate(btf.values[i].to(torch.float64), gain=gain, robust=robust)
