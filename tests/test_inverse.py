@@ -70,6 +70,76 @@ def test_recovers_a_decoded_light_exactly(gravel_file, light):
     assert est.residual_rms < 1e-4
 
 
+def _at_elevation(elev_deg: float, azimuth_deg: float) -> torch.Tensor:
+    th, ph = math.radians(90.0 - elev_deg), math.radians(azimuth_deg)
+    return torch.tensor(
+        [math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)],
+        dtype=torch.float64,
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("elev", [85.0, 45.0, 20.0, 8.0, 3.0])
+def test_exact_recovery_at_elevations_down_to_grazing(gravel_file, elev):
+    """A decoded image at a known light: recovered within 0.01 degrees, down to 3 degrees
+    of elevation, and its region is as tight (an exact image leaves no residual)."""
+    stack = open_compressed(gravel_file)
+    w = _at_elevation(elev, 40.0)
+    img = stack.decode(w[None]).values[0].to(torch.float64)
+    est = LightEstimator(stack).estimate(img)
+    assert float(angular_error_deg(est.direction, w)) < 0.01
+    assert est.elevation_deg == pytest.approx(elev, abs=0.01)
+    assert est.uncertainty_deg < 0.01
+
+
+@pytest.mark.slow
+def test_robust_loss_beats_least_squares_on_planted_highlights(gravel_file):
+    """8 % of the texels brightened (unsaturated, so not left out): plain least squares
+    is pulled away by degrees; the Cauchy reweighting recovers the light."""
+    stack = open_compressed(gravel_file)
+    est = LightEstimator(stack)
+    gen = torch.Generator().manual_seed(5)
+    for w in (_at_elevation(60.0, 30.0), _at_elevation(25.0, -120.0)):
+        img = stack.decode(w[None]).values[0].to(torch.float64)
+        mask = torch.rand(img.shape[:2], generator=gen) < 0.08
+        bad = img.clone()
+        bad[mask] += 2.4 * float(img.mean())
+        plain = float(angular_error_deg(est.estimate(bad).direction, w))
+        robust = float(angular_error_deg(est.estimate(bad, robust=True).direction, w))
+        assert plain > 0.5
+        assert robust < 0.05
+        assert robust < plain / 10
+
+
+@pytest.mark.slow
+def test_uncertainty_coverage_on_simulated_noise(gravel_file):
+    """White noise, exact model: the region's noise term alone (the likelihood-ratio
+    region) covers the true light for about 95 % of photos, and is not vacuous; the
+    reported uncertainty (with the model tolerance on top) covers at least as often."""
+    from btfcompress.lighting.inverse import MODEL_TOLERANCE
+
+    stack = open_compressed(gravel_file)
+    est = LightEstimator(stack)
+    gen = torch.Generator().manual_seed(11)
+    errs, radii, covered, covered_full = [], [], 0, 0
+    trials = 40
+    for k in range(trials):
+        w = _at_elevation(15.0 + 70.0 * ((k * 0.618) % 1.0), 360.0 * k / trials)
+        img = stack.decode(w[None]).values[0].to(torch.float64)
+        noisy = img + 0.02 * torch.randn(img.shape, generator=gen, dtype=torch.float64)
+        e = est.estimate(noisy)
+        err = float(angular_error_deg(e.direction, w))
+        radius = est.region_radius([e.tolerance - MODEL_TOLERANCE])[0]
+        errs.append(err)
+        radii.append(radius)
+        covered += err <= radius
+        covered_full += err <= e.uncertainty_deg
+        assert e.uncertainty_deg >= radius
+    assert 0.85 <= covered / trials <= 1.0
+    assert covered_full >= covered
+    assert sorted(radii)[trials // 2] < 5 * sorted(errs)[trials // 2]
+
+
 def test_srgb_domain_exposure_and_colour_scale(srgb_file):
     """Half the light in linear terms is found as intensity 0.5, the direction kept."""
     stack = open_compressed(srgb_file)
@@ -98,7 +168,7 @@ def test_noise_robustness_and_uncertainty(gravel_file):
         noisy = img + 0.02 * torch.randn(img.shape, generator=gen, dtype=torch.float64)
         e = est.estimate(noisy)
         errs.append(float(angular_error_deg(e.direction, w)))
-        sig.append(e.uncertainty_deg)
+        sig.append(e.jackknife_deg)
         assert e.formal_deg is not None and e.formal_deg > 0
     assert max(errs) < 1.5
     # the jackknife sigma is of the size of the actual errors (not 10x off either way)
@@ -181,6 +251,11 @@ def test_cli_light_png_and_refusals(gravel_file, tmp_path, capsys):
     doc = json.loads(out)
     assert float(angular_error_deg(doc["direction"], w)) < 0.1
     assert set(doc) >= {"elevation_deg", "azimuth_deg", "uncertainty_deg", "intensity"}
+    assert doc["robust"] is False and doc["uncertainty_deg"] >= 0
+    code, out, err = _cli(["light", str(gravel_file), str(photo), "--json", "--robust"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["robust"] is True and float(angular_error_deg(doc["direction"], w)) < 0.1
     small = tmp_path / "small.png"
     write_png16(small, np.zeros((10, 12, 3), np.uint16), transfer="linear")
     code, out, err = _cli(["light", str(gravel_file), str(small)], capsys)

@@ -13,7 +13,7 @@ def register(subparsers) -> None:
         description="The directional light of a photo of the same surface from the same view: "
         "a search over the hemisphere with the file's own model (in its fitting domain), then "
         "local refinement. Prints the direction, its elevation and azimuth (degrees; +x image "
-        "right, +y image up, +z toward the camera), a block-jackknife uncertainty, the "
+        "right, +y image up, +z toward the camera), a calibrated 95 % uncertainty radius, the "
         "intensity relative to the capture's exposure and a per-channel colour scale. "
         "Integer photos are on the capture's stored scale (sRGB for 8-bit captures); EXR is "
         "linear. See docs/inverse.md.",
@@ -25,6 +25,12 @@ def register(subparsers) -> None:
         default="grey",
         choices=["grey", "colour", "none"],
         help="the photo's exposure: one unknown gain, one per channel, or the capture's own",
+    )
+    p.add_argument(
+        "--robust",
+        action="store_true",
+        help="down-weight samples the model cannot explain (highlights, dust): Cauchy "
+        "reweighting of the residuals",
     )
     p.add_argument(
         "--region",
@@ -54,10 +60,11 @@ def run(args) -> dict:
             raise BtfError(f"--region: expected Y0,Y1,X0,X1 (four integers), got {args.region!r}")
     estimator = LightEstimator(stack, region=region)
     photo = read_photo(args.photo, stack)
-    result = estimator.estimate(photo, gain=args.gain, name=str(args.photo))
+    result = estimator.estimate(photo, gain=args.gain, robust=args.robust, name=str(args.photo))
     return {
         "file": str(args.file),
         "photo": str(args.photo),
         "gain_model": args.gain,
+        "robust": args.robust,
         **result.to_dict(),
     }
