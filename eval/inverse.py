@@ -180,6 +180,9 @@ def coverage(results: list[dict], level: float = LEVEL) -> list[dict]:
                 "in_region": sum(inside) / len(rows),
                 "within_radius": sum(within) / len(rows),
                 "median_radius_deg": _quantile(radii, 0.5),
+                # F(truth) > F(estimate): the search found a better fit than the truth, so
+                # the error is the model's (or the light file's), not the search's
+                "truth_fits_worse": sum(row["truth_excess"] > 0 for row in rows) / len(rows),
             }
         )
     return out
@@ -303,18 +306,18 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
             "in the region and the error within its radius (bases pooled):",
             "",
             "| capture | photos | tolerance from the others | truth in region | "
-            "error <= radius | median radius (deg) |",
-            "|---|---|---|---|---|---|",
+            "error <= radius | median radius (deg) | F(truth) > F(estimate) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for c in cal["per_capture"]:
             lines.append(
                 f"| {c['capture']} | {c['photos']} | {c['tolerance_others']:.4g} | "
                 f"{100 * c['in_region']:.0f} % | {100 * c['within_radius']:.0f} % | "
-                f"{c['median_radius_deg']:.2f} |"
+                f"{c['median_radius_deg']:.2f} | {100 * c['truth_fits_worse']:.0f} % |"
             )
         lines.append(
             f"| all (each capture left out in turn) | {cal['photos']} | - | "
-            f"{100 * cal['in_region']:.0f} % | {100 * cal['within_radius']:.0f} % | - |"
+            f"{100 * cal['in_region']:.0f} % | {100 * cal['within_radius']:.0f} % | - | - |"
         )
     lines += ["", "![errors on the dome](inverse_dome.png)", ""]
     return "\n".join(lines)
