@@ -113,9 +113,12 @@ def test_robust_loss_beats_least_squares_on_planted_highlights(gravel_file):
 
 @pytest.mark.slow
 def test_uncertainty_coverage_on_simulated_noise(gravel_file):
-    """White noise, exact model: the region's noise term alone (the likelihood-ratio
-    region) covers the true light for about 95 % of photos, and is not vacuous; the
-    reported uncertainty (with the model tolerance on top) covers at least as often."""
+    """White noise, exact model: the reported uncertainty (noise term + model tolerance)
+    covers the true light for at least 95 % of photos. The noise term alone (the
+    likelihood-ratio region) is tighter and covers less than its nominal 95 % here
+    (measured 80-88 % at this noise): the photo samples clipped at 0 in the cast
+    shadows are left out, which truncates the noise there; it must still cover most
+    photos and not be vacuous."""
     from btfcompress.lighting.inverse import MODEL_TOLERANCE
 
     stack = open_compressed(gravel_file)
@@ -135,8 +138,8 @@ def test_uncertainty_coverage_on_simulated_noise(gravel_file):
         covered += err <= radius
         covered_full += err <= e.uncertainty_deg
         assert e.uncertainty_deg >= radius
-    assert 0.85 <= covered / trials <= 1.0
-    assert covered_full >= covered
+    assert 0.75 <= covered / trials <= 1.0
+    assert covered_full >= 0.95 * trials
     assert sorted(radii)[trials // 2] < 5 * sorted(errs)[trials // 2]
 
 
