@@ -106,9 +106,12 @@ CAUCHY_C = 2.385
 SATURATED = 0.998
 #: chi-square with 2 degrees of freedom, 95 % quantile (``-2 ln 0.05``).
 CHI2_2_95 = -2.0 * math.log(0.05)
-#: The model-error part of the 95 % region's tolerance ``tau`` (relative residual).
-#: Calibrated by ``python -m eval.inverse`` (docs/inverse.md, "Uncertainty").
-MODEL_TOLERANCE = 0.05
+#: The model-error part of the 95 % region's tolerance ``tau`` (relative residual):
+#: the smallest recorded tolerance (``10^(-2/8)``) at which the error of 95 % of the
+#: withheld photos of every shared capture (bases ``hsh 3`` and ``auto``, 1,704 photos)
+#: is within the radius, by ``python -m eval.inverse --bases "hsh 3" auto``
+#: (docs/inverse.md, "Uncertainty").
+MODEL_TOLERANCE = 0.562341
 
 
 @dataclass
