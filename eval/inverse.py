@@ -250,6 +250,48 @@ def figure(results: list[dict], basis: str, path: Path) -> None:
     plt.close(fig)
 
 
+def surface_figure(label: str, basis: str, path: Path, *, crop: int, gain: str, photos=4):
+    """The residual ``F`` over the hemisphere for the first ``photos`` withheld photos of
+    fold 0 (log RMS; red +: the light file's direction, white x: the estimate)."""
+    from btfcompress.lighting.inverse import objective
+
+    btf = read(shared_data_dir() / CAPTURES[label])
+    btf, _ = _crop(btf, crop)
+    fit_idx, held_idx = stratified_folds(btf.light_dirs, FOLDS)[0]
+    plt = pyplot()
+    fig, axes = plt.subplots(
+        1, photos, subplot_kw={"projection": "polar"}, figsize=(3.4 * photos, 3.6)
+    )
+    with tempfile.TemporaryDirectory(prefix="inverse-") as tmp:
+        file = Path(tmp) / "fold0.btfc"
+        (compress if basis == "auto" else encode)(
+            btf.select_lights(fit_idx), file, quant="u8", quiet=True, **BASES[basis]
+        )
+        est = LightEstimator(open_compressed(file), grid=GRID)
+        for ax, i in zip(list(getattr(axes, "flat", [axes])), held_idx[:photos]):
+            e = est.estimate(btf.values[i].to(torch.float64), gain=gain)
+            last = est._last
+            f = objective(last["total"], est.grid_a, est.grid_b, gain)[0][0]
+            d = est.grid_dirs
+            rms = (f.clamp(min=1e-30) / e.samples).sqrt().log10()
+            theta = torch.rad2deg(torch.acos(d[:, 2].clamp(-1, 1)))
+            sc = ax.scatter(torch.atan2(d[:, 1], d[:, 0]), theta, c=rms, s=2, cmap="viridis")
+            t = btf.light_dirs[i] / btf.light_dirs[i].norm()
+            ax.plot([math.atan2(t[1], t[0])], [math.degrees(math.acos(t[2]))], "r+", ms=12)
+            w = e.direction
+            ax.plot([math.atan2(w[1], w[0])], [math.degrees(math.acos(w[2]))], "wx", ms=9)
+            err = float(angular_error_deg(w, t))
+            ax.set_ylim(0, 90)
+            ax.set_yticks([30, 60, 90])
+            ax.tick_params(labelsize=6)
+            ax.set_title(f"light {i}: error {err:.1f} deg", fontsize=8)
+            fig.colorbar(sc, ax=ax, shrink=0.6).set_label("log10 RMS residual", fontsize=7)
+    fig.suptitle(f"{label}, {basis}: the residual over the hemisphere", fontsize=9)
+    with atomic_file(path) as tmp_png:
+        fig.savefig(tmp_png, dpi=90, format="png")
+    plt.close(fig)
+
+
 def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
     lines = [
         "# Light direction of withheld photos (eval.inverse)",
@@ -337,9 +379,25 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="tabulate only the captures and bases already in DIR/cache (compute nothing)",
     )
+    ap.add_argument(
+        "--surfaces",
+        nargs="*",
+        default=[],
+        choices=list(CAPTURES),
+        metavar="CAPTURE",
+        help="also plot the residual over the hemisphere for 4 withheld photos of each "
+        "(DIR/surface_<capture>.png, the first basis)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     out = args.output
+    out.mkdir(parents=True, exist_ok=True)
+    for label in args.surfaces:
+        name = label.replace(" ", "_")
+        surface_figure(
+            label, args.bases[0], out / f"surface_{name}.png", crop=args.crop, gain=args.gain
+        )
+        print(f"wrote {out / f'surface_{name}.png'}", flush=True)
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     results = []
