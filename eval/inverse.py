@@ -156,7 +156,7 @@ def radius_at(row: dict, tau: float) -> float:
     """A photo's region radius at model tolerance ``tau``: the recorded radius at the
     smallest recorded tolerance >= ``tau`` (so never smaller than the exact one)."""
     for t, r in zip(TAUS, row["radius_profile"]):
-        if t >= tau - 1e-12:
+        if t >= tau * (1 - 1e-5):  # TAUS are rounded to 6 digits
             return r
     return 180.0
 

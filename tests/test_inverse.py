@@ -347,3 +347,32 @@ def test_envmap_through_relight_path(linear_file, tmp_path):
     est = solve_lighting(transfer, photo, ridge=1e-9)
     errs = error_per_order(est, project_lighting(lighting, 2))
     assert errs[0] < 0.05 and errs[1] < 0.2
+
+
+def test_eval_calibration_leaves_each_capture_out():
+    """eval.inverse's calibration on hand-made rows: the radius grows as 10 tau, so 95 %
+    of errors 1..20 within it needs tau >= 1.9 (the grid's next value 10^(3/8)); each
+    capture's coverage uses the tolerance of the *other* capture only."""
+    from eval.inverse import TAUS, calibrate, coverage, radius_at
+
+    def result(label, scale):
+        rows = [
+            {
+                "error_deg": scale * k,
+                "radius_profile": [10 * t for t in TAUS],
+                "truth_excess": 0.0,
+                "noise_tolerance": 0.0,
+            }
+            for k in range(1, 21)
+        ]
+        return {"capture": label, "basis": "b", "rows": rows}
+
+    a, b = result("a", 1.0), result("b", 0.1)
+    assert calibrate([a]) == pytest.approx(10 ** (3 / 8), rel=1e-5)
+    assert calibrate([b]) == pytest.approx(10 ** (-5 / 8), rel=1e-5)
+    assert radius_at(a["rows"][0], 10 ** (-5 / 8)) == pytest.approx(10 * 10 ** (-5 / 8), rel=1e-5)
+    cov = {c["capture"]: c for c in coverage([a, b])}
+    assert cov["a"]["tolerance_others"] == pytest.approx(10 ** (-5 / 8), rel=1e-5)
+    assert cov["a"]["within_radius"] == pytest.approx(2 / 20)  # errors 1, 2 <= 2.37
+    assert cov["b"]["within_radius"] == 1.0
+    assert cov["a"]["in_region"] == 1.0 and cov["a"]["truth_fits_worse"] == 0.0
