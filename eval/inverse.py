@@ -252,9 +252,7 @@ def figure(results: list[dict], basis: str, path: Path) -> None:
 
 def surface_figure(label: str, basis: str, path: Path, *, crop: int, gain: str, photos=4):
     """The residual ``F`` over the hemisphere for the first ``photos`` withheld photos of
-    fold 0 (log RMS; red +: the light file's direction, white x: the estimate)."""
-    from btfcompress.lighting.inverse import objective
-
+    fold 0 (``log10 F / F_min``; red +: the light file's direction, white x: the estimate)."""
     btf = read(shared_data_dir() / CAPTURES[label])
     btf, _ = _crop(btf, crop)
     fit_idx, held_idx = stratified_folds(btf.light_dirs, FOLDS)[0]
@@ -270,12 +268,10 @@ def surface_figure(label: str, basis: str, path: Path, *, crop: int, gain: str, 
         est = LightEstimator(open_compressed(file), grid=GRID)
         for ax, i in zip(list(getattr(axes, "flat", [axes])), held_idx[:photos]):
             e = est.estimate(btf.values[i].to(torch.float64), gain=gain)
-            last = est._last
-            f = objective(last["total"], est.grid_a, est.grid_b, gain)[0][0]
             d = est.grid_dirs
-            rms = (f.clamp(min=1e-30) / e.samples).sqrt().log10()
+            rel = (1.0 + est.excess(d)).clamp(min=1e-12).log10()  # log10 F / F_min
             theta = torch.rad2deg(torch.acos(d[:, 2].clamp(-1, 1)))
-            sc = ax.scatter(torch.atan2(d[:, 1], d[:, 0]), theta, c=rms, s=2, cmap="viridis")
+            sc = ax.scatter(torch.atan2(d[:, 1], d[:, 0]), theta, c=rel, s=2, cmap="viridis")
             t = btf.light_dirs[i] / btf.light_dirs[i].norm()
             ax.plot([math.atan2(t[1], t[0])], [math.degrees(math.acos(t[2]))], "r+", ms=12)
             w = e.direction
@@ -285,7 +281,7 @@ def surface_figure(label: str, basis: str, path: Path, *, crop: int, gain: str, 
             ax.set_yticks([30, 60, 90])
             ax.tick_params(labelsize=6)
             ax.set_title(f"light {i}: error {err:.1f} deg", fontsize=8)
-            fig.colorbar(sc, ax=ax, shrink=0.6).set_label("log10 RMS residual", fontsize=7)
+            fig.colorbar(sc, ax=ax, shrink=0.6).set_label("log10 F / F_min", fontsize=7)
     fig.suptitle(f"{label}, {basis}: the residual over the hemisphere", fontsize=9)
     with atomic_file(path) as tmp_png:
         fig.savefig(tmp_png, dpi=90, format="png")
