@@ -252,3 +252,30 @@ def test_the_docs_page_shows_the_table_of_the_code():
     assert settings_markdown() in page
     for name in DEFAULTS:
         assert f"| `{name}` | `{FLAGS[name]}` |" in page
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [{"basis": "hsh", "order": 2}, {"basis": "pca", "coeffs": 4, "quant": "u8"}, {}],
+    ids=["fixed", "pca-u8", "auto"],
+)
+def test_compress_takes_an_in_memory_btf(fields, tmp_path):
+    # an in-memory BTF has no path: the engine choice must not need one (it went to torch
+    # through an AttributeError on the missing .path before)
+    import torch
+
+    from btfcompress.core import directions
+    from btfcompress.core.btf import BTF
+
+    gen = torch.Generator().manual_seed(3)
+    btf = BTF(
+        torch.rand(30, 8, 8, 3, generator=gen),
+        directions.fibonacci_hemisphere(30),
+        color_space="srgb",
+        bit_depth=8,
+    )
+    out = tmp_path / "m.btfc"
+    report = btfcompress.compress(btf, out, EncodeSettings(**fields))
+    assert out.stat().st_size == report["bytes"]
+    decoded = codec.decode(out)
+    assert decoded.values.shape == btf.values.shape

@@ -144,7 +144,8 @@ def source_refusal(source) -> str | None:
     elif isinstance(source, NativeSource):
         itemsize = 4
     else:
-        return f"input {source.path}: format {source.format}"
+        name = getattr(source, "path", None) or type(source).__name__
+        return f"input {name}: format {getattr(source, 'format', 'in memory')}"
     size = source.num_lights * source.height * source.width * source.channels * itemsize
     if size > MEMORY_BYTES:
         return f"input {source.path}: {size} bytes of samples (more than {MEMORY_BYTES} in memory)"
