@@ -60,7 +60,7 @@ def measure(capture: str, folds: list[int], labels: list[str] | None, top: int) 
         for fi in folds:
             fit, held = pairs[fi]
             t0 = time.perf_counter()
-            cands, _ = autobasis.cross_validate(fit, quiet=True)
+            cands, _ = autobasis.cross_validate(fit, quant=None, quiet=True)
             print(f"{capture} fold {fi}: cross-validation {time.perf_counter() - t0:.1f} s")
             # the same candidates on every fold: the first fold's picks, by label
             if labels is None:
