@@ -1,7 +1,7 @@
 """Auto's targets against relight-cli at equal bytes: ``python -m eval.rate_targets -o DIR``.
 
 Per shared capture, each stratified fold of :mod:`btfcompress.core.protocol` (a fifth of
-the lights, spanning the dome; the first ``--outer`` folds, default 1) is withheld
+the lights, spanning the dome; ``--folds``, default fold 0) is withheld
 from every encode, ours and relight-cli's alike; both are scored by one code, PSNR
 on the stored 8-bit scale, on the fitted lights and on the withheld ones:
 
@@ -12,14 +12,16 @@ on the stored 8-bit scale, on the fitted lights and on the withheld ones:
 * ``default``: ``encode CAPTURE -o X.btfc`` (no flags): :func:`encode_auto` (one
   cross-validation per fold serves every auto row; the default sees only its own
   candidates);
-* ``max-bytes B*f`` for f in ``--budgets`` (default 0.1, 0.5, 1, 1.5): the budget
-  target, with ``budget_used``;
+* ``max-bytes B*f`` for f in ``--budgets`` (default 0.1, 0.5, 1, 1.5), and ``max-bytes
+  D*f`` for f in ``--default-budgets`` (default 1.5; D the default file's size): the
+  budget target, with ``budget_used``;
 * ``target T``: ``--target-psnr T``, T = relight's fitted PSNR + 3 dB (else the
   default's fitted PSNR + 1 dB), and ``pca k target T`` for k in 9, 12, 16, 20, 24
   (fixed PCA files meeting T, or the one-line refusal).
 
-Rows are pooled over the outer folds (MSE weighted by lights). Writes
-``rate_targets.json`` and ``rate_targets.md`` to ``-o DIR`` and prints the table.
+Rows are pooled over the folds (MSE weighted by lights, bytes averaged). The issue's
+measures per capture (:func:`measures`) follow the rows. Writes ``rate_targets.json``,
+``measures.json`` and ``rate_targets.md`` to ``-o DIR`` and prints both tables.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ CAPTURES = [
     "realrti/item3",
     "loewenkopf_rti",
     *(f"realrti/item{i}" for i in (1, 2, 4, 5, 6, 7, 8)),
+    "ubo2003_wallpaper_tv000_pv000",
+    "diligent_cat/catPNG",
 ]
 RELIGHT_ARGS = ["-b", "rbf", "-p", "9", "-q", "75", "-I", "srgb"]
 PCA_SIZES = (9, 12, 16, 20, 24)
@@ -59,30 +63,28 @@ def _score_file(path: Path, fit, held) -> tuple[float, float]:
     )
 
 
-def _lp_lines(capture: Path) -> tuple[Path, list[str]]:
-    lps = sorted(capture.glob("*.lp")) or sorted(capture.rglob("*.lp"))
-    lp = lps[0]
-    lines = [ln for ln in lp.read_text().splitlines()[1:] if ln.strip()]
-    return lp, lines
+def _relight(relight: str, stack, fit_idx, held_idx, tmp: Path, fold: int) -> dict:
+    """relight-cli on the fitted lights only; scored on both sets by eval.relight_format.
 
-
-def _relight(relight: str, capture: Path, fit_idx, held_idx, tmp: Path, fold: int) -> dict:
-    """relight-cli on the fitted lights only; scored on both sets by eval.relight_format."""
-    import numpy as np
-
+    The fitted images are linked flat into a folder with an ``.lp`` of their light
+    directions (the capture's own, as this library reads them), so any 8-bit capture
+    works, ``.lp`` or not. A capture whose images are divided by light intensities
+    (DiLiGenT) or not 8-bit is refused: relight-cli would fit other values.
+    """
     from eval.relight_format import score
 
-    lp, lines = _lp_lines(capture)
+    if stack.divisors is not None or stack.bit_depth != 8:
+        raise RuntimeError("relight-cli: needs 8-bit images as captured (no intensity division)")
     work = tmp / f"relight_in{fold}"
     work.mkdir()
-    names = [ln.replace(",", " ").split()[0].replace("\\", "/") for ln in lines]
-    # relight-cli reads the images beside the .lp: the fitted ones, linked flat
+    dirs = stack.light_dirs.numpy()
+    paths = [Path(ref.path).resolve() for ref in stack.images]
     keep = []
-    for i in fit_idx:
-        flat = Path(names[i]).name
-        (work / flat).symlink_to((lp.parent / names[i]).resolve())
-        keep.append(" ".join([flat, *lines[i].replace(",", " ").split()[1:4]]))
-    (work / lp.name).write_text(f"{len(keep)}\n" + "\n".join(keep) + "\n")
+    for j, i in enumerate(fit_idx):  # names without spaces: relight's .lp splits on them
+        flat = f"img{j:04d}{paths[i].suffix.lower()}"
+        (work / flat).symlink_to(paths[i])
+        keep.append(" ".join([flat, *(f"{v:.9f}" for v in dirs[i])]))
+    (work / "fitted.lp").write_text(f"{len(keep)}\n" + "\n".join(keep) + "\n")
     out = tmp / f"relight_out{fold}"
     t0 = time.perf_counter()
     done = subprocess.run(
@@ -92,16 +94,8 @@ def _relight(relight: str, capture: Path, fit_idx, held_idx, tmp: Path, fold: in
     if done.returncode != 0 or not (out / "info.json").is_file():
         tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
         raise RuntimeError(f"relight-cli failed: {tail}")
-
-    def dirs_of(idx):
-        rows = [lines[i].replace(",", " ").split()[1:4] for i in idx]
-        return np.asarray(rows, dtype=np.float64)
-
-    def images(idx):
-        return [(lp.parent / names[i]).resolve() for i in idx]
-
-    fit = score(out, images(fit_idx), dirs_of(fit_idx))
-    held = score(out, images(held_idx), dirs_of(held_idx))
+    fit = score(out, [paths[i] for i in fit_idx], dirs[fit_idx])
+    held = score(out, [paths[i] for i in held_idx], dirs[held_idx])
     return {
         "bytes": fit["bytes"],
         "fit_mse": 10 ** (-fit["psnr_db"] / 10),
@@ -151,24 +145,32 @@ class _Rows(dict):
 
 
 def run_capture(
-    root: Path, name: str, outer: int, budgets, relight: str | None, pca_rows: bool = True
+    root: Path,
+    name: str,
+    folds,
+    budgets,
+    relight: str | None,
+    pca_rows: bool = True,
+    default_budgets=(),
 ) -> list[dict]:
     from btfcompress import io
     from btfcompress.core.protocol import light_folds, split_btf
 
     capture = root / name
-    btf = io.open_stack(capture).read()
-    pairs = split_btf(btf, {"scheme": "stratified", "folds": 5})[:outer]
-    folds = light_folds(btf.light_dirs, {"scheme": "stratified", "folds": 5})[:outer]
+    stack = io.open_stack(capture)
+    btf = stack.read()
+    spec = {"scheme": "stratified", "folds": 5}
+    pairs, idx = split_btf(btf, spec), light_folds(btf.light_dirs, spec)
     acc: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory(prefix="btfc-rt-") as tmp:
         tmp = Path(tmp)
-        for f, ((fit, held), (fit_idx, held_idx)) in enumerate(zip(pairs, folds)):
+        for f in folds:
+            (fit, held), (fit_idx, held_idx) = pairs[f], idx[f]
             n = held.num_lights
             rows = _Rows(f"{name} fold {f}")
             if relight is not None:
                 try:
-                    rows["relight rbf 9"] = _relight(relight, capture, fit_idx, held_idx, tmp, f)
+                    rows["relight rbf 9"] = _relight(relight, stack, fit_idx, held_idx, tmp, f)
                 except (RuntimeError, OSError) as exc:
                     rows["relight rbf 9"] = {"error": str(exc)}
             # one search per fold, shared: the default sees its own candidates only
@@ -180,9 +182,11 @@ def run_capture(
             plain = [c for c in cands if not (c.order is None and c.num_coeffs in large)]
             rows["default"] = _ours(fit, held, tmp / "d.btfc", scored=(plain, info))
             base = rows.get("relight rbf 9", {}).get("bytes") or rows["default"].get("bytes")
-            for frac in budgets:
-                b = int(base * frac)
-                rows[f"max-bytes {frac:g}B"] = {
+            own = rows["default"].get("bytes") or base
+            for key, b in [(f"max-bytes {f:g}B", int(base * f)) for f in budgets] + [
+                (f"max-bytes {f:g}D", int(own * f)) for f in default_budgets
+            ]:
+                rows[key] = {
                     "budget": b,
                     **_ours(fit, held, tmp / "m.btfc", scored=(cands, info), max_bytes=b),
                 }
@@ -262,6 +266,71 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def measures(rows: list[dict]) -> list[dict]:
+    """Issue 22's measures per capture, from the pooled rows of :func:`run_capture`.
+
+    * ``default``: its bytes <= relight's ``B`` and its withheld PSNR >= relight's + 0.5;
+    * ``max_bytes``: every budget above the default's size uses >= 90 % of it and scores
+      within 0.1 dB of the default on the withheld lights, or better;
+    * ``target``: meets T on the fitted lights, its bytes <= 1.25 x the smallest fixed PCA
+      file that meets T (``pca_ratio``), its withheld PSNR >= the default's - 0.5.
+
+    Each is True, False, or None when a row it needs is missing.
+    """
+    out = []
+    for cap in dict.fromkeys(r["capture"] for r in rows):
+        by = {r["what"]: r for r in rows if r["capture"] == cap and "bytes" in r}
+        d, ref, t = by.get("default"), by.get("relight rbf 9"), by.get("target")
+        m: dict = {"capture": cap}
+        if d and ref:
+            m["default_vs_relight_db"] = d["withheld_db"] - ref["withheld_db"]
+            m["default_bytes_ratio"] = d["bytes"] / ref["bytes"]
+            m["default"] = d["bytes"] <= ref["bytes"] and m["default_vs_relight_db"] >= 0.5
+        budgets = [r for k, r in by.items() if k.startswith("max-bytes") and d]
+        budgets = [r for r in budgets if r["budget"] > d["bytes"]] if d else []
+        if budgets:
+            m["budget_used_min"] = min(r["bytes"] / r["budget"] for r in budgets)
+            m["budget_vs_default_db"] = min(r["withheld_db"] - d["withheld_db"] for r in budgets)
+            m["max_bytes"] = m["budget_used_min"] >= 0.9 and m["budget_vs_default_db"] >= -0.1
+        if t and d:
+            goal = t["target"] if not isinstance(t["target"], list) else min(t["target"])
+            pcas = [
+                r["bytes"] for k, r in by.items() if k.startswith("pca ") and r["fitted_db"] >= goal
+            ]
+            m["target_met"] = t["fitted_db"] >= goal - 1e-9
+            m["target_vs_default_db"] = t["withheld_db"] - d["withheld_db"]
+            m["pca_ratio"] = t["bytes"] / min(pcas) if pcas else None
+            m["target"] = (
+                m["target_met"]
+                and m["target_vs_default_db"] >= -0.5
+                and (m["pca_ratio"] is None or m["pca_ratio"] <= 1.25)
+            )
+        out.append(m)
+    return out
+
+
+def measures_markdown(ms: list[dict]) -> str:
+    def f(v, fmt):
+        return "" if v is None else format(v, fmt)
+
+    lines = [
+        "| capture | default - relight withheld (dB) | default bytes / B | met "
+        "| max-bytes used (min) | max-bytes - default (dB) | met "
+        "| target: fitted met | / smallest PCA | - default (dB) | met |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in ms:
+        lines.append(
+            f"| {m['capture']} | {f(m.get('default_vs_relight_db'), '+.2f')} "
+            f"| {f(m.get('default_bytes_ratio'), '.2f')} | {m.get('default', '')} "
+            f"| {f(m.get('budget_used_min'), '.3f')} | {f(m.get('budget_vs_default_db'), '+.2f')} "
+            f"| {m.get('max_bytes', '')} | {m.get('target_met', '')} "
+            f"| {f(m.get('pca_ratio'), '.2f')} | {f(m.get('target_vs_default_db'), '+.2f')} "
+            f"| {m.get('target', '')} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     from eval.bench_peer import find_relight
 
@@ -270,8 +339,17 @@ def main(argv: list[str] | None = None) -> int:
         "--data", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
     )
     parser.add_argument("--captures", nargs="*", default=CAPTURES)
-    parser.add_argument("--outer", type=int, default=1, help="withheld folds pooled (1-5)")
+    parser.add_argument(
+        "--folds", default="0", help="stratified folds withheld in turn and pooled, e.g. 0,1,2,3,4"
+    )
     parser.add_argument("--budgets", type=float, nargs="*", default=[0.1, 0.5, 1.0, 1.5])
+    parser.add_argument(
+        "--default-budgets",
+        type=float,
+        nargs="*",
+        default=[1.5],
+        help="budgets as fractions of the default file's size (default 1.5)",
+    )
     parser.add_argument("--no-pca", action="store_true", help="skip the fixed PCA target rows")
     parser.add_argument("-o", "--out", required=True)
     args = parser.parse_args(argv)
@@ -281,13 +359,22 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
+    folds = [int(f) for f in args.folds.split(",")]
     for name in args.captures:
         if (Path(args.data) / name).exists():
             rows += run_capture(
-                Path(args.data), name, args.outer, args.budgets, relight, not args.no_pca
+                Path(args.data),
+                name,
+                folds,
+                args.budgets,
+                relight,
+                not args.no_pca,
+                args.default_budgets,
             )
             (out / "rate_targets.json").write_text(json.dumps(rows, indent=1, default=str))
-    table = markdown(rows)
+    ms = measures(rows)
+    (out / "measures.json").write_text(json.dumps(ms, indent=1, default=str))
+    table = markdown(rows) + "\n\n" + measures_markdown(ms)
     (out / "rate_targets.md").write_text(table + "\n")
     print(table)
     return 0

@@ -657,6 +657,184 @@ def file_cv_mse(cand: Candidate, report: dict[str, Any]) -> float:
     return _mse(cand.cv_psnr_db) + coding
 
 
+def coding_loss_for(cand: Candidate, cv_loss_db: float) -> float:
+    """The coding loss on the fitted lights (dB) that costs ``cv_loss_db`` on the CV estimate.
+
+    The coding's noise adds to the model's error at every light, fitted or not. Allowed
+    ``cv_mse (10^(cv_loss_db / 10) - 1)`` of it (``cv_mse`` the model's CV estimate), the
+    fitted PSNR drops by ``10 log10(1 + that / fit_mse)``: more where the model predicts
+    unseen lights much worse than it fits the captured ones.
+
+    >>> c = Candidate("hsh", 3, {}, "rgb", None, 48, cv_psnr_db=30.0, fit_psnr_db=40.0)
+    >>> round(coding_loss_for(c, 0.2), 3)  # 10 x the fitted error: 10 x the fitted noise
+    2.02
+    >>> c.fit_psnr_db = 30.0
+    >>> round(coding_loss_for(c, 0.2), 3)
+    0.2
+    """
+    fit, cv = _mse(cand.fit_psnr_db), _mse(cand.cv_psnr_db)
+    if fit <= 0 or cv <= 0:  # an exact model: no error to measure the coding against
+        return cv_loss_db
+    allowed = cv * (10 ** (cv_loss_db / 10) - 1)
+    return 10 * math.log10(1 + allowed / fit)
+
+
+def fitted_goal(cand: Candidate, cv_goal_db: float) -> float | None:
+    """The fitted-light PSNR at which ``cand``'s file has the CV estimate ``cv_goal_db``
+    (:func:`file_cv_mse`); None if its model alone is below that goal."""
+    from ..core.protocol import psnr_from_mse
+
+    room = _mse(cv_goal_db) - _mse(cand.cv_psnr_db)
+    if room < 0:
+        return None
+    return psnr_from_mse(_mse(cand.fit_psnr_db) + room)
+
+
+@dataclass
+class _Pick:
+    """What a mode chose: the candidate, the runner-up, the trial's report, a budget note."""
+
+    chosen: Candidate
+    runner: Candidate | None
+    report: dict[str, Any]
+    note: str | None = None
+    rule: str = ""
+
+
+class _Trials:
+    """Trial encodes of candidates into a temporary folder; ``tried`` lists each one."""
+
+    def __init__(self, source, base, folder: Path, quiet: bool | None):
+        self.source, self.base, self.folder, self.quiet = source, base, folder, quiet
+        self.tried: list[dict[str, Any]] = []
+
+    def run(self, cand: Candidate, **kw) -> dict[str, Any] | None:
+        """Encode ``cand`` with the settings changed by ``kw``; None (and the error
+        in ``tried``) when the encode refuses."""
+        from .. import codec
+        from ..core.protocol import psnr_from_mse
+
+        out = self.folder / f"trial{len(self.tried)}.btfc"
+        try:
+            with warnings.catch_warnings():  # a trial's coding loss is auto's own choice
+                warnings.simplefilter("ignore", CodingLossWarning)
+                rep = codec.encode(self.source, out, cand.settings(self.base), quiet=True, **kw)
+        except BtfError as exc:
+            self.tried.append({"label": cand.label(), "error": str(exc)})
+            return None
+        rep["_file"] = out
+        self.tried.append(
+            {
+                "label": cand.label(),
+                "bytes": rep["bytes"],
+                "psnr_db": rep["psnr_db"],
+                "cv_estimate_db": psnr_from_mse(file_cv_mse(cand, rep)),
+            }
+        )
+        return rep
+
+
+def default_point(cands: list[Candidate], trials: _Trials) -> _Pick:
+    """The default operating point: :func:`choose`'s model; image-coded planes are coded
+    so that the file's CV estimate is at most ``coding_loss`` dB below the model's
+    (:func:`coding_loss_for`), not its fitted PSNR."""
+    chosen, runner = choose(cands)
+    rule = f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR"
+    base = trials.base
+    kw = {}
+    if base.quant is None and not base.lossless:
+        kw["coding_loss"] = coding_loss_for(chosen, base.coding_loss)
+        rule += (
+            f"; coded within {base.coding_loss:g} dB of its CV estimate "
+            f"({kw['coding_loss']:.2f} dB on the fitted lights)"
+        )
+    report = trials.run(chosen, **kw)
+    if report is None:
+        raise BtfError(trials.tried[-1]["error"])
+    return _Pick(chosen, runner, report, rule=rule)
+
+
+def meet_budget(
+    cands: list[Candidate], trials: _Trials, max_bytes: int, quant: str | None, shape, quiet
+) -> _Pick:
+    """``--max-bytes``: up to :data:`TRIES` :func:`frontier` candidates (``shape`` is
+    ``(lights, channels)``) encoded to spend ``max_bytes``; the best file CV estimate wins."""
+    fits = [c for c in frontier(cands) if 2 * model_bytes(c, *shape) < max_bytes]
+    if quant is not None:  # quantised planes cannot be sized: the largest that fits
+        fits = frontier(cands)
+    scored = []
+    for cand in progress(fits, desc="encode trials", quiet=quiet):
+        # down the frontier until TRIES files fit (a small budget: small models)
+        rep = trials.run(cand, **({} if quant is not None else {"max_bytes": max_bytes}))
+        if rep is not None and rep["bytes"] <= max_bytes:
+            scored.append((file_cv_mse(cand, rep), cand, rep))
+        if len(scored) >= TRIES:
+            break
+    if not scored:
+        errors = [t for t in trials.tried if "error" in t]
+        why = errors[-1]["error"] if errors else "no candidate fits"
+        why = why.removeprefix(f"max_bytes {max_bytes}: ")
+        raise BtfError(f"max_bytes {max_bytes}: impossible; {why}")
+    scored.sort(key=lambda t: t[0])
+    _, chosen, report = scored[0]
+    runner = scored[1][1] if len(scored) > 1 else None
+    rule = f"max-bytes {max_bytes}: the best CV estimate at that size"
+    return _Pick(chosen, runner, report, _budget_note(report, max_bytes, quant), rule)
+
+
+def _budget_note(report: dict[str, Any], max_bytes: int, quant: str | None) -> str | None:
+    """Why a budget file uses less than 95 % of ``max_bytes`` (None when it does not)."""
+    if report["bytes"] / max_bytes >= 0.95:
+        return None
+    lossless = (report.get("coding") or {}).get("lossless") or []
+    if quant is not None:
+        return f"quant {quant}: the planes' size is fixed by the model"
+    if len(lossless) == report["num_coeffs"] or (
+        report["psnr_db"] is None
+        or report["psnr_db"] >= (report["psnr_unquantised_db"] or math.inf) - 0.01
+    ):
+        return "the file is the unquantised model (within 0.01 dB): more bytes cannot help"
+    return "the allocation cannot spend more (finest levels reached)"
+
+
+def meet_target(
+    cands: list[Candidate], trials: _Trials, target_psnr: float, cv: bool, quiet
+) -> _Pick:
+    """``--target-psnr``: the smallest of up to :data:`TRIES` :func:`reaching` files that
+    meets the target (fitted lights; ``cv``: the file's CV estimate) and whose CV estimate,
+    coding included, stays within :data:`TARGET_MARGIN_DB` of the best model's."""
+    floor = max(_key(c) for c in cands) - TARGET_MARGIN_DB
+    met = []
+    order = reaching(cands, target_psnr, cv=cv, slack=0.05)[:TRIES]
+    for cand in progress(order, desc="encode trials", quiet=quiet):
+        kept = fitted_goal(cand, floor)  # the coding may not take the file below the floor
+        goal = fitted_goal(cand, max(target_psnr, floor)) if cv else target_psnr
+        if goal is None or kept is None:
+            continue
+        rep = trials.run(cand, target_psnr=goal if cv else max(goal, kept))
+        if rep is None:
+            continue
+        if cv:
+            reached = file_cv_mse(cand, rep) <= _mse(target_psnr)
+        else:
+            reached = _key_report(rep) >= target_psnr
+        if reached:
+            met.append((rep["bytes"], cand, rep))
+            if len(met) >= 2:
+                break
+    if not met:
+        raise BtfError(
+            f"target_psnr {target_psnr:g}: impossible; no candidate reached it on a "
+            f"real encode (tried {', '.join(t['label'] for t in trials.tried)})"
+        )
+    met.sort(key=lambda t: t[0])
+    rule = (
+        f"target-psnr {target_psnr:g}{' (cv)' if cv else ''}: the smallest file meeting it "
+        f"whose CV estimate is within {TARGET_MARGIN_DB:g} dB of the best model's"
+    )
+    return _Pick(met[0][1], met[1][1] if len(met) > 1 else None, met[0][2], rule=rule)
+
+
 def encode_auto(
     data,
     path: str | Path,
@@ -679,174 +857,87 @@ def encode_auto(
     The rule (docs/auto.md): candidates are ranked by their cross-validated
     estimate at the bytes each takes.
 
-    * no target: :func:`choose`, coded at the default coding loss;
-    * ``max_bytes``: up to :data:`TRIES` candidates of the :func:`frontier` whose
-      model fits are encoded to spend ``max_bytes``; the one of best CV estimate
-      (:func:`file_cv_mse`) is kept. ``auto.budget_used`` is bytes / ``max_bytes``;
-      ``auto.budget_note`` says why when below 0.95;
-    * ``target_psnr``: the :func:`reaching` candidates (fewest coefficients first),
-      up to :data:`TRIES` of them encoded to meet it (fitted lights; ``cv``: the
-      file's CV estimate); the smallest file that meets it is kept.
+    * no target (:func:`default_point`): :func:`choose`'s model; its coding may cost
+      ``coding_loss`` dB on the CV estimate (not on the fitted lights): the fitted-light
+      loss this takes is ``auto.coding_loss_fitted_db``;
+    * ``max_bytes`` (:func:`meet_budget`): up to :data:`TRIES` candidates of the
+      :func:`frontier` whose model fits are encoded to spend ``max_bytes``; the one of
+      best CV estimate (:func:`file_cv_mse`) is kept. ``auto.budget_used`` is bytes /
+      ``max_bytes``; ``auto.budget_note`` says why when below 0.95;
+    * ``target_psnr`` (:func:`meet_target`): the :func:`reaching` candidates (fewest
+      coefficients first), up to :data:`TRIES` of them encoded to meet it (fitted lights;
+      ``cv``: the file's CV estimate) without their file's CV estimate falling more than
+      :data:`TARGET_MARGIN_DB` below the best model's; the smallest file is kept.
 
     ``report["encode_seconds"]`` is the whole call; ``auto.search_seconds`` the
-    cross-validation, ``auto.encodes_seconds`` the trial encodes.
+    cross-validation.
     """
     from .. import codec
-    from ..core.protocol import psnr_from_mse
+    from ..infra.atomic import atomic_file
     from ..settings import EncodeSettings
 
     t0 = time.perf_counter()
     if settings is None:
         fields.setdefault("quant", "u8")
-    settings = (settings or EncodeSettings()).replace(**fields).validate()
-    target_psnr, cv, max_bytes = settings.target_psnr, settings.cv, settings.max_bytes
-    quant, domain = settings.quant, settings.domain
-    base = settings.replace(target_psnr=None, cv=False, max_bytes=None)
+    s = (settings or EncodeSettings()).replace(**fields).validate()
     source = codec.as_source(data)
     path = Path(path)
-    targeted = target_psnr is not None or max_bytes is not None
+    targeted = s.target_psnr is not None or s.max_bytes is not None
+    driven = [*DATA_DRIVEN, *(TARGET_DATA_DRIVEN if targeted else [])]
     cands, info = scored or cross_validate(
-        source,
-        folds=folds,
-        texels=texels,
-        domain=domain,
-        quant=quant,
-        families=families,
-        colors=colors,
-        data_driven=[*DATA_DRIVEN, *(TARGET_DATA_DRIVEN if targeted else [])],
-        quiet=quiet,
-    )
+        source, folds=folds, texels=texels, domain=s.domain, quant=s.quant,
+        families=families, colors=colors, data_driven=driven, quiet=quiet,
+    )  # fmt: skip
     search_seconds = time.perf_counter() - t0
-    lights, channels = source.num_lights, source.channels
-    tried: list[dict[str, Any]] = []
-    note = None
+    base = s.replace(target_psnr=None, cv=False, max_bytes=None)
     with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
-        best_file: Path | None = None
-        chosen = runner = None
-        report = None
-
-        def trial(cand: Candidate, **kw) -> dict[str, Any] | None:
-            out = Path(tmp) / f"trial{len(tried)}.btfc"
-            try:
-                with warnings.catch_warnings():  # a trial's coding loss is the budget's choice
-                    if kw:
-                        warnings.simplefilter("ignore", CodingLossWarning)
-                    rep = codec.encode(source, out, cand.settings(base), quiet=True, **kw)
-            except BtfError as exc:
-                tried.append({"label": cand.label(), "error": str(exc)})
-                return None
-            rep["_file"] = out
-            tried.append(
-                {
-                    "label": cand.label(),
-                    "bytes": rep["bytes"],
-                    "psnr_db": rep["psnr_db"],
-                    "cv_estimate_db": psnr_from_mse(file_cv_mse(cand, rep)),
-                }
-            )
-            return rep
-
-        if max_bytes is None and target_psnr is None:
-            chosen, runner = choose(cands)
-            report = trial(chosen)
-            if report is None:
-                raise BtfError(tried[-1]["error"])
-        elif max_bytes is not None:
-            fits = [c for c in frontier(cands) if 2 * model_bytes(c, lights, channels) < max_bytes]
-            if quant is not None:  # quantised planes cannot be sized: the largest that fits
-                fits = [c for c in frontier(cands)]
-            scored_files = []
-            for cand in progress(fits, desc="encode trials", quiet=quiet):
-                # down the frontier until TRIES files fit (a small budget: small models)
-                rep = trial(cand, **({} if quant is not None else {"max_bytes": max_bytes}))
-                if rep is not None and rep["bytes"] <= max_bytes:
-                    scored_files.append((file_cv_mse(cand, rep), cand, rep))
-                if len(scored_files) >= TRIES:
-                    break
-            if not scored_files:
-                sizes = [t for t in tried if "error" in t]
-                why = sizes[-1]["error"] if sizes else "no candidate fits"
-                why = why.removeprefix(f"max_bytes {max_bytes}: ")
-                raise BtfError(f"max_bytes {max_bytes}: impossible; {why}")
-            scored_files.sort(key=lambda t: t[0])
-            _, chosen, report = scored_files[0]
-            runner = scored_files[1][1] if len(scored_files) > 1 else None
-            used = report["bytes"] / max_bytes
-            if used < 0.95:
-                lossless = (report.get("coding") or {}).get("lossless") or []
-                if quant is not None:
-                    note = f"quant {quant}: the planes' size is fixed by the model"
-                elif len(lossless) == report["num_coeffs"] or (
-                    report["psnr_db"] is None
-                    or report["psnr_db"] >= (report["psnr_unquantised_db"] or math.inf) - 0.01
-                ):
-                    note = (
-                        "the file is the unquantised model (within 0.01 dB): more bytes cannot help"
-                    )
-                else:
-                    note = "the allocation cannot spend more (finest levels reached)"
+        trials = _Trials(source, base, Path(tmp), quiet)
+        if s.max_bytes is not None:
+            shape = (source.num_lights, source.channels)
+            pick = meet_budget(cands, trials, s.max_bytes, s.quant, shape, quiet)
+        elif s.target_psnr is not None:
+            pick = meet_target(cands, trials, s.target_psnr, s.cv, quiet)
         else:
-            order = reaching(cands, target_psnr, cv=cv, slack=0.05)
-            met = []
-            for cand in progress(order[:TRIES], desc="encode trials", quiet=quiet):
-                if cv:  # the coding may add what the CV estimate leaves below the target
-                    room = _mse(target_psnr) - _mse(cand.cv_psnr_db)
-                    goal = psnr_from_mse(_mse(cand.fit_psnr_db) + room)
-                else:
-                    goal = target_psnr
-                rep = trial(cand, target_psnr=goal)
-                if rep is None:
-                    continue
-                reached = (
-                    file_cv_mse(cand, rep) <= _mse(target_psnr)
-                    if cv
-                    else _key_report(rep) >= target_psnr
-                )
-                if reached:
-                    met.append((rep["bytes"], cand, rep))
-                    if len(met) >= 2:
-                        break
-            if not met:
-                raise BtfError(
-                    f"target_psnr {target_psnr:g}: impossible; no candidate reached it on a "
-                    f"real encode (tried {', '.join(t['label'] for t in tried)})"
-                )
-            met.sort(key=lambda t: t[0])
-            _, chosen, report = met[0]
-            runner = met[1][1] if len(met) > 1 else None
-        best_file = report.pop("_file")
-        for t in tried:
-            t.pop("_file", None)
-        from ..infra.atomic import atomic_file
-
+            pick = default_point(cands, trials)
+        best_file = pick.report.pop("_file")
         with atomic_file(path) as out:
             out.write_bytes(best_file.read_bytes())
+    report = pick.report
     report["path"] = str(path)
     report["encode_seconds"] = time.perf_counter() - t0
-    report["auto"] = {
+    report["auto"] = _auto_report(pick, trials.tried, info, search_seconds)
+    if s.max_bytes is not None:
+        report["auto"]["budget_used"] = report["bytes"] / s.max_bytes
+        report["auto"]["budget_note"] = pick.note
+    return report
+
+
+def _auto_report(pick: _Pick, tried: list, info: dict, search_seconds: float) -> dict[str, Any]:
+    """The report's ``"auto"`` entry: the choice, both estimates of the file, the trials."""
+    from ..core.protocol import psnr_from_mse
+
+    rep, chosen = pick.report, pick.chosen
+    return {
         "choice": chosen.to_dict(),
         "cv_psnr_db": chosen.cv_psnr_db,
-        "file_cv_estimate_db": psnr_from_mse(file_cv_mse(chosen, report)),
+        "file_cv_estimate_db": psnr_from_mse(file_cv_mse(chosen, rep)),
         "fit_psnr_estimate_db": chosen.fit_psnr_db,
-        "runner_up": None if runner is None else runner.to_dict(),
-        "rule": (
-            f"max-bytes {max_bytes}: the best CV estimate at that size"
-            if max_bytes is not None
-            else f"target-psnr {target_psnr:g}{' (cv)' if cv else ''}: the smallest file "
-            f"meeting it among models within {TARGET_MARGIN_DB:g} dB of the best CV estimate"
-            if target_psnr is not None
-            else f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR"
-        ),
+        "coding_loss_fitted_db": rep.get("coding_loss_db"),
+        "coding_loss_cv_db": _loss_db(chosen.cv_psnr_db, psnr_from_mse(file_cv_mse(chosen, rep))),
+        "runner_up": None if pick.runner is None else pick.runner.to_dict(),
+        "rule": pick.rule,
         "encodes": len(tried),
         "tried": tried,
         **info,
         "search_seconds": search_seconds,
         "seconds": search_seconds,
     }
-    if max_bytes is not None:
-        report["auto"]["budget_used"] = report["bytes"] / max_bytes
-        report["auto"]["budget_note"] = note
-    return report
+
+
+def _loss_db(before: float | None, after: float | None) -> float | None:
+    if before is None or after is None:
+        return None
+    return before - after
 
 
 def _key_report(rep: dict[str, Any]) -> float:
