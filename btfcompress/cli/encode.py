@@ -33,8 +33,9 @@ def register(subparsers) -> None:
         metavar="DB",
         help="the smallest file whose PSNR on the fitted lights meets DB. auto: only models "
         "whose cross-validated estimate (unseen lights) is within 0.5 dB of the best may meet "
-        "it; else refused, naming the nearest reachable. A fixed basis that cannot reach DB "
-        "is refused, naming what it reaches (docs/auto.md)",
+        "it, and the coding may not take the file's estimate below that (a low DB is then "
+        "exceeded); else refused, naming the nearest reachable. A fixed basis that cannot "
+        "reach DB is refused, naming what it reaches (docs/auto.md)",
     )
     p.add_argument(
         "--cv",
@@ -81,7 +82,10 @@ def register(subparsers) -> None:
         type=float,
         default=DEFAULTS["coding_loss"],
         metavar="DB",
-        help="PSNR the coding may cost against the unquantised model (default 0.2)",
+        help="PSNR the coding may cost (default 0.2). auto: on the model's cross-validated "
+        "estimate of unseen lights, which takes more on the fitted lights where the model "
+        "predicts unseen lights worse than it fits (JSON auto.coding_loss_fitted_db); "
+        "a fixed basis: against the unquantised model on the fitted lights (docs/auto.md)",
     )
     coding.add_argument("--lossless", action="store_true", help="code every plane losslessly")
     coding.add_argument(
