@@ -152,6 +152,7 @@ def run_capture(
     relight: str | None,
     pca_rows: bool = True,
     default_budgets=(),
+    coding_loss: float | None = None,
 ) -> list[dict]:
     from btfcompress import io
     from btfcompress.core.protocol import light_folds, split_btf
@@ -180,7 +181,8 @@ def run_capture(
             cands, info = autobasis.cross_validate(fit, quant=None, data_driven=every, quiet=True)
             large = {k for _, ks in autobasis.TARGET_DATA_DRIVEN for k in ks}
             plain = [c for c in cands if not (c.order is None and c.num_coeffs in large)]
-            rows["default"] = _ours(fit, held, tmp / "d.btfc", scored=(plain, info))
+            loss = {} if coding_loss is None else {"coding_loss": coding_loss}
+            rows["default"] = _ours(fit, held, tmp / "d.btfc", scored=(plain, info), **loss)
             base = rows.get("relight rbf 9", {}).get("bytes") or rows["default"].get("bytes")
             own = rows["default"].get("bytes") or base
             for key, b in [(f"max-bytes {f:g}B", int(base * f)) for f in budgets] + [
@@ -351,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
         help="budgets as fractions of the default file's size (default 1.5)",
     )
     parser.add_argument("--no-pca", action="store_true", help="skip the fixed PCA target rows")
+    parser.add_argument(
+        "--coding-loss", type=float, help="the default row's --coding-loss (default: its own)"
+    )
     parser.add_argument("-o", "--out", required=True)
     args = parser.parse_args(argv)
     relight, how = find_relight()
@@ -370,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
                 relight,
                 not args.no_pca,
                 args.default_budgets,
+                args.coding_loss,
             )
             (out / "rate_targets.json").write_text(json.dumps(rows, indent=1, default=str))
     ms = measures(rows)
