@@ -42,6 +42,9 @@ Choice rules (:func:`choose`): ``"best"`` (no target) takes the candidate with
 the fewest coefficients whose CV PSNR is within :data:`KNEE_DB` of the best;
 ``target_psnr`` the fewest coefficients meeting it (fitted-light estimate, or
 CV with ``cv=True``); byte budgets are met by real encodes (:func:`encode_auto`).
+The default codes the chosen model's planes against its CV estimate, not its fitted
+error (:func:`coding_loss_for`, :func:`default_point`); a target's file keeps its CV
+estimate within :data:`TARGET_MARGIN_DB` of the best model's (:func:`meet_target`).
 """
 
 from __future__ import annotations
@@ -65,8 +68,13 @@ __all__ = [
     "FAMILIES",
     "Candidate",
     "choose",
+    "coding_loss_for",
     "cross_validate",
+    "default_point",
     "encode_auto",
+    "fitted_goal",
+    "meet_budget",
+    "meet_target",
 ]
 
 #: (basis, options, orders) searched; legendre-fourier with and without the constant.
