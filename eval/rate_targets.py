@@ -21,7 +21,8 @@ on the stored 8-bit scale, on the fitted lights and on the withheld ones:
 
 Rows are pooled over the folds (MSE weighted by lights, bytes averaged). The issue's
 measures per capture (:func:`measures`) follow the rows. Writes ``rate_targets.json``,
-``measures.json`` and ``rate_targets.md`` to ``-o DIR`` and prints both tables.
+``measures.json`` and ``rate_targets.md`` to ``-o DIR`` and prints both tables;
+``--measures DIR/rate_targets.json`` prints the measures of a saved (or partial) run.
 """
 
 from __future__ import annotations
@@ -307,6 +308,9 @@ def measures(rows: list[dict]) -> list[dict]:
                 and m["target_vs_default_db"] >= -0.5
                 and (m["pca_ratio"] is None or m["pca_ratio"] <= 1.25)
             )
+        refused = [r for r in rows if r["capture"] == cap and r["what"] == "target"]
+        if d and not t and refused:  # refused: T not met
+            m.update(target_met=False, target=False, target_error=refused[0].get("error"))
         out.append(m)
     return out
 
@@ -356,8 +360,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--coding-loss", type=float, help="the default row's --coding-loss (default: its own)"
     )
-    parser.add_argument("-o", "--out", required=True)
+    parser.add_argument("-o", "--out")
+    parser.add_argument(
+        "--measures", metavar="JSON", help="print the measures of a saved rate_targets.json"
+    )
     args = parser.parse_args(argv)
+    if args.measures:
+        print(measures_markdown(measures(json.loads(Path(args.measures).read_text()))))
+        return 0
+    if not args.out:
+        parser.error("-o/--out is required (unless --measures)")
     relight, how = find_relight()
     if relight is None:
         print(f"relight-cli: {how}; its rows are skipped", file=sys.stderr)
@@ -378,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
                 args.coding_loss,
             )
             (out / "rate_targets.json").write_text(json.dumps(rows, indent=1, default=str))
+            ms = measures(rows)
+            (out / "measures.json").write_text(json.dumps(ms, indent=1, default=str))
     ms = measures(rows)
     (out / "measures.json").write_text(json.dumps(ms, indent=1, default=str))
     table = markdown(rows) + "\n\n" + measures_markdown(ms)

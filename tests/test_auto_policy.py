@@ -138,3 +138,6 @@ def test_rate_targets_measures():
     rows[4] = _row("target", 900, 33.1, 25.2, target=33.0)  # 1.29 x the PCA file
     (m,) = measures(rows)
     assert not m["default"] and not m["target"] and m["target_met"]
+    rows[4] = {"capture": "c", "what": "target", "folds": 1, "error": "target_psnr 33: impossible"}
+    (m,) = measures(rows)
+    assert m["target_met"] is False and m["target"] is False and "impossible" in m["target_error"]
