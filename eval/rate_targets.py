@@ -246,6 +246,13 @@ def _psnr(mse: float) -> float | None:
     return psnr_from_mse(mse)
 
 
+def _fmt(v) -> str:
+    """dB figures to 2 decimals (a list of them: one per fold)."""
+    if isinstance(v, list):
+        return ", ".join(_fmt(x) for x in v)
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
 def markdown(rows: list[dict]) -> str:
     lines = [
         "| capture | encode | bytes | fitted (dB) | withheld (dB) | chose | note |",
@@ -259,9 +266,9 @@ def markdown(rows: list[dict]) -> str:
         if r.get("budget_used") is not None:
             note.append(f"budget used {r['budget_used']}")
         if r.get("target") is not None:
-            note.append(f"target {r['target']}")
+            note.append(f"target {_fmt(r['target'])}")
         if r.get("cv_estimate_db") is not None:
-            note.append(f"CV estimate {r['cv_estimate_db']}")
+            note.append(f"CV estimate {_fmt(r['cv_estimate_db'])}")
         lines.append(
             f"| {r['capture']} | {r['what']} | {r['bytes']:,} | {r['fitted_db']:.2f} "
             f"| {r['withheld_db']:.2f} | {r.get('choice') or ''} | {'; '.join(note)} |"
