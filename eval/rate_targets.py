@@ -264,7 +264,7 @@ def markdown(rows: list[dict]) -> str:
             continue
         note = []
         if r.get("budget_used") is not None:
-            note.append(f"budget used {r['budget_used']}")
+            note.append(f"budget used {_fmt(r['budget_used'])}")
         if r.get("target") is not None:
             note.append(f"target {_fmt(r['target'])}")
         if r.get("cv_estimate_db") is not None:
