@@ -4,9 +4,10 @@
 Each stratified fold of :mod:`btfcompress.core.protocol` (a fifth of the lights,
 spanning the dome; ``--folds`` picks which) is in turn withheld;
 :func:`btfcompress.strategies.auto.cross_validate` scores the candidates on the other
-lights, and the candidates asked for (``--labels``; by default the one the default
-encode chooses and the ``--top`` best by the estimate) are encoded on them (f32 planes:
-the model, not the coding) and decoded at the withheld lights. Prints one line per fold
+lights as the default encode scores them (``quant=None``), and the candidates asked for
+(``--labels``; by default the one the default chooses on the first fold and the
+``--top`` best there) are encoded on them (f32 planes: the model, not the coding) and
+decoded at the withheld lights. Prints the default's choice per fold, one line per fold
 and candidate, then per capture the figures pooled over the folds (MSE weighted by
 lights): ``cv`` (the estimate) against ``held`` (measured), and the worst gap.
 ``--json FILE`` writes the pooled rows.
@@ -65,6 +66,8 @@ def measure(capture: str, folds: list[int], labels: list[str] | None, top: int) 
             # the same candidates on every fold: the first fold's picks, by label
             if labels is None:
                 labels = [c.label() for c in _picked(cands, None, top)]
+            default = autobasis.choose(cands)[0].label()
+            print(f"{capture} fold {fi}: the default chooses {default}")
             for c in _picked(cands, labels, top):
                 mse = _held_mse(fit, held, c, path)
                 a = acc.setdefault(c.label(), [0.0, 0.0, 0, 0])
