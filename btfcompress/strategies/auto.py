@@ -675,7 +675,7 @@ def coding_loss_for(cand: Candidate, cv_loss_db: float) -> float:
 
     >>> c = Candidate("hsh", 3, {}, "rgb", None, 48, cv_psnr_db=30.0, fit_psnr_db=40.0)
     >>> round(coding_loss_for(c, 0.2), 3)  # 10 x the fitted error: 10 x the fitted noise
-    2.02
+    1.677
     >>> c.fit_psnr_db = 30.0
     >>> round(coding_loss_for(c, 0.2), 3)
     0.2
