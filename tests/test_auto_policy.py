@@ -109,6 +109,11 @@ def test_budgets_are_monotone_and_spent(known, tmp_path):
         assert rep["bytes"] <= budget
         assert rep["auto"]["budget_used"] >= 0.9 or rep["auto"]["budget_note"]
         estimates.append(rep["auto"]["file_cv_estimate_db"])
+        if budget >= default["bytes"]:  # the default's model is among the trials
+            tried = {t["label"] for t in rep["auto"]["tried"]}
+            assert default["auto"]["choice"]["label"] in tried
+            # at B = the default's bytes the allocation lands within a level of its file
+            assert estimates[-1] >= default["auto"]["file_cv_estimate_db"] - 0.05
     assert estimates == sorted(estimates)
     assert estimates[-1] >= default["auto"]["file_cv_estimate_db"] - 1e-9
 

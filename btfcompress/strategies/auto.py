@@ -766,7 +766,8 @@ def meet_budget(
     cands: list[Candidate], trials: _Trials, max_bytes: int, quant: str | None, shape, quiet
 ) -> _Pick:
     """``--max-bytes``: up to :data:`TRIES` :func:`frontier` candidates (``shape`` is
-    ``(lights, channels)``) encoded to spend ``max_bytes``; the best file CV estimate wins."""
+    ``(lights, channels)``), and the default's model (:func:`choose`), encoded to spend
+    ``max_bytes``; the best file CV estimate wins."""
     fits = [c for c in frontier(cands) if 2 * model_bytes(c, *shape) < max_bytes]
     if quant is not None:  # quantised planes cannot be sized: the largest that fits
         fits = frontier(cands)
@@ -778,6 +779,11 @@ def meet_budget(
             scored.append((file_cv_mse(cand, rep), cand, rep))
         if len(scored) >= TRIES:
             break
+    knee = choose(cands)[0]  # the default's model: a budget it fits is never spent worse
+    if quant is None and knee in fits and knee.label() not in {t["label"] for t in trials.tried}:
+        rep = trials.run(knee, max_bytes=max_bytes)
+        if rep is not None and rep["bytes"] <= max_bytes:
+            scored.append((file_cv_mse(knee, rep), knee, rep))
     if not scored:
         errors = [t for t in trials.tried if "error" in t]
         why = errors[-1]["error"] if errors else "no candidate fits"
