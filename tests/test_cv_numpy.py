@@ -252,6 +252,7 @@ def test_both_engines_make_the_same_choice(tmp_path, pca, kind, basis):
     assert basis is None or a["auto"]["choice"]["basis"] == basis
     assert a["engine"] == "numpy" and t["engine"] == "torch"
     assert _choice(a)[1:] == pytest.approx(_choice(t)[1:], abs=1e-6)
+    assert a["auto"]["rule"] == t["auto"]["rule"]  # one default coding rule (auto.default_coding)
     assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
     _decoded_close(tmp_path / "a.btfc", tmp_path / "t.btfc")
 
@@ -346,6 +347,9 @@ def test_default_file_is_the_torch_engines(shared_data, tmp_path, monkeypatch, n
     assert _keys(a) == _keys({**t, "auto": {**t["auto"], "search_engine": "numpy"}})
     assert a["psnr_db"] == pytest.approx(t["psnr_db"], abs=0.02)
     assert a["coding"]["levels"] == t["coding"]["levels"]
+    assert a["auto"]["rule"] == t["auto"]["rule"]  # coded against the CV estimate in both
+    fitted = a["auto"]["coding_loss_fitted_db"], t["auto"]["coding_loss_fitted_db"]
+    assert fitted[0] == pytest.approx(fitted[1], abs=0.01)
     ra, rt = ContainerReader(tmp_path / "a.btfc"), ContainerReader(tmp_path / "t.btfc")
     assert _keys(ra.meta) == _keys(rt.meta) and ra.meta["model"] == rt.meta["model"]
     assert sorted(ra.tensors) == sorted(rt.tensors)

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ import numpy as np
 from .. import __version__
 from ..core.principal import gram_pca, principal_axes
 from ..core.protocol import compression_ratio, psnr_from_mse
-from ..infra.errors import BtfError
+from ..infra.errors import BtfError, CodingLossWarning
 from ..infra.threads import get_threads
 from .container import ContainerWriter, encoded_tensor
 from .header import FileHeader, SourceInfo
@@ -353,7 +354,7 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
     from threadpoolctl import threadpool_limits
 
     from ..infra.outputs import check_writable
-    from ..strategies.auto import DATA_DRIVEN, SAMPLE_TEXELS, choose
+    from ..strategies.auto import DATA_DRIVEN, SAMPLE_TEXELS, Pick, choose, default_coding
     from ..strategies.cv import cross_validate_sample
 
     path = Path(path)
@@ -379,13 +380,17 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
     search_seconds = time.perf_counter() - start
     chosen, runner = choose(scored[0])
     if _coded_runs(source, planar, chosen):
-        with threadpool_limits(limits=1, user_api="blas"):
+        coding, rule = default_coding(chosen, settings)  # the torch default's rule
+        coded = settings.replace(**coding)
+        with threadpool_limits(limits=1, user_api="blas"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", CodingLossWarning)  # the loss is auto's own choice
             if chosen.basis == "pca":
-                report = _pca_coded(source, path, planar, chosen.num_coeffs, settings, threads)
+                report = _pca_coded(source, path, planar, chosen.num_coeffs, coded, threads)
             else:
-                report = _analytic_coded(source, path, planar, chosen, settings, threads)
+                report = _analytic_coded(source, path, planar, chosen, coded, threads)
         report["encode_seconds"] = time.perf_counter() - start
-        report["auto"] = _auto_section(chosen, runner, report, scored[1], search_seconds)
+        report["auto"] = _auto_section(Pick(chosen, runner, report, rule=rule), scored[1])
+        report["auto"]["search_seconds"] = report["auto"]["seconds"] = search_seconds
         return report
     del planar
     return _torch_file(source, path, settings, scored, search_seconds, start, quiet)
@@ -803,33 +808,19 @@ def _decoded_sse(path: Path, planar: _Planar, mean_t, comps_t, threads: int = 1)
     return sse
 
 
-def _auto_section(chosen, runner, report, info, search_seconds) -> dict[str, Any]:
+def _auto_section(pick, info) -> dict[str, Any]:
     """``report["auto"]`` as :func:`btfcompress.strategies.auto.encode_auto` writes it
-    for the default encode (one encode: the choice)."""
-    from ..strategies.auto import KNEE_DB, file_cv_mse
+    for the default encode (one encode: the choice), plus ``search_engine``."""
+    from ..strategies.auto import auto_report, file_cv_mse
 
-    estimate = psnr_from_mse(file_cv_mse(chosen, report))
-    return {
-        "choice": chosen.to_dict(),
-        "cv_psnr_db": chosen.cv_psnr_db,
-        "file_cv_estimate_db": estimate,
-        "fit_psnr_estimate_db": chosen.fit_psnr_db,
-        "runner_up": None if runner is None else runner.to_dict(),
-        "rule": f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR",
-        "encodes": 1,
-        "tried": [
-            {
-                "label": chosen.label(),
-                "bytes": report["bytes"],
-                "psnr_db": report["psnr_db"],
-                "cv_estimate_db": estimate,
-            }
-        ],
-        **info,
-        "search_seconds": search_seconds,
-        "seconds": search_seconds,
-        "search_engine": "numpy",
+    rep = pick.report
+    tried = {
+        "label": pick.chosen.label(),
+        "bytes": rep["bytes"],
+        "psnr_db": rep["psnr_db"],
+        "cv_estimate_db": psnr_from_mse(file_cv_mse(pick.chosen, rep)),
     }
+    return {**auto_report(pick, [tried], info, 0.0), "search_engine": "numpy"}
 
 
 def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> dict:

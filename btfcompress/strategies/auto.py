@@ -392,7 +392,7 @@ def fitted_goal(cand: Candidate, cv_goal_db: float) -> float | None:
 
 
 @dataclass
-class _Pick:
+class Pick:
     """What a mode chose: the candidate, the runner-up, the trial's report, a budget note."""
 
     chosen: Candidate
@@ -435,13 +435,24 @@ class _Trials:
         return rep
 
 
-def default_point(cands: list[Candidate], trials: _Trials) -> _Pick:
+def default_point(cands: list[Candidate], trials: _Trials) -> Pick:
     """The default operating point: :func:`choose`'s model; image-coded planes are coded
     so that the file's CV estimate is at most ``coding_loss`` dB below the model's
     (:func:`coding_loss_for`), not its fitted PSNR."""
     chosen, runner = choose(cands)
+    kw, rule = default_coding(chosen, trials.base)
+    report = trials.run(chosen, **kw)
+    if report is None:
+        raise BtfError(trials.tried[-1]["error"])
+    return Pick(chosen, runner, report, rule=rule)
+
+
+def default_coding(chosen: Candidate, base) -> tuple[dict[str, float], str]:
+    """``(overrides, rule)`` of the default's coding of ``chosen`` (settings ``base``):
+    image-coded planes get the fitted-light ``coding_loss`` that costs ``base.coding_loss``
+    on the CV estimate (:func:`coding_loss_for`); the rule as ``auto.rule`` states it.
+    Both engines' default encodes take it from here."""
     rule = f"fewest coefficients within {KNEE_DB} dB of the best CV PSNR"
-    base = trials.base
     kw = {}
     if base.quant is None and not base.lossless:
         kw["coding_loss"] = coding_loss_for(chosen, base.coding_loss)
@@ -449,15 +460,12 @@ def default_point(cands: list[Candidate], trials: _Trials) -> _Pick:
             f"; coded within {base.coding_loss:g} dB of its CV estimate "
             f"({kw['coding_loss']:.2f} dB on the fitted lights)"
         )
-    report = trials.run(chosen, **kw)
-    if report is None:
-        raise BtfError(trials.tried[-1]["error"])
-    return _Pick(chosen, runner, report, rule=rule)
+    return kw, rule
 
 
 def meet_budget(
     cands: list[Candidate], trials: _Trials, max_bytes: int, quant: str | None, shape, quiet
-) -> _Pick:
+) -> Pick:
     """``--max-bytes``: up to :data:`TRIES` :func:`frontier` candidates (``shape`` is
     ``(lights, channels)``), and the default's model (:func:`choose`), encoded to spend
     ``max_bytes``; the best file CV estimate wins."""
@@ -486,7 +494,7 @@ def meet_budget(
     _, chosen, report = scored[0]
     runner = scored[1][1] if len(scored) > 1 else None
     rule = f"max-bytes {max_bytes}: the best CV estimate at that size"
-    return _Pick(chosen, runner, report, _budget_note(report, max_bytes, quant), rule)
+    return Pick(chosen, runner, report, _budget_note(report, max_bytes, quant), rule)
 
 
 def _budget_note(report: dict[str, Any], max_bytes: int, quant: str | None) -> str | None:
@@ -506,7 +514,7 @@ def _budget_note(report: dict[str, Any], max_bytes: int, quant: str | None) -> s
 
 def meet_target(
     cands: list[Candidate], trials: _Trials, target_psnr: float, cv: bool, quiet
-) -> _Pick:
+) -> Pick:
     """``--target-psnr``: the smallest of up to :data:`TRIES` :func:`reaching` files that
     meets the target (fitted lights; ``cv``: the file's CV estimate) and whose CV estimate,
     coding included, stays within :data:`TARGET_MARGIN_DB` of the best model's."""
@@ -539,7 +547,7 @@ def meet_target(
         f"target-psnr {target_psnr:g}{' (cv)' if cv else ''}: the smallest file meeting it "
         f"whose CV estimate is within {TARGET_MARGIN_DB:g} dB of the best model's"
     )
-    return _Pick(met[0][1], met[1][1] if len(met) > 1 else None, met[0][2], rule=rule)
+    return Pick(met[0][1], met[1][1] if len(met) > 1 else None, met[0][2], rule=rule)
 
 
 def encode_auto(
@@ -612,14 +620,14 @@ def encode_auto(
     report = pick.report
     report["path"] = str(path)
     report["encode_seconds"] = time.perf_counter() - t0
-    report["auto"] = _auto_report(pick, trials.tried, info, search_seconds)
+    report["auto"] = auto_report(pick, trials.tried, info, search_seconds)
     if s.max_bytes is not None:
         report["auto"]["budget_used"] = report["bytes"] / s.max_bytes
         report["auto"]["budget_note"] = pick.note
     return report
 
 
-def _auto_report(pick: _Pick, tried: list, info: dict, search_seconds: float) -> dict[str, Any]:
+def auto_report(pick: Pick, tried: list, info: dict, search_seconds: float) -> dict[str, Any]:
     """The report's ``"auto"`` entry: the choice, both estimates of the file, the trials."""
     from ..core.protocol import psnr_from_mse
 
