@@ -497,36 +497,8 @@ def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: i
         coding_loss=settings.coding_loss,
     )
     sse = _decoded_sse(path, planar, mean_t, comps_t, threads)
-    mse = sse / count
-    size = path.stat().st_size
-    raw, files = source.raw_bytes(), source.files_bytes()
-    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(base_mse)
-    report = {
-        "basis": "pca",
-        "num_coeffs": k,
-        "counts": None,
-        "bytes": size,
-        "raw_bytes": raw,
-        "ratio": compression_ratio(raw, size),
-        "files_bytes": files,
-        "ratio_vs_files": compression_ratio(files, size) if files else None,
-        "psnr_db": psnr,
-        "rmse": math.sqrt(mse),
-        "lights": "fitted",
-        "encode_seconds": None,
-        "quant": None,
-        "codec": "image",
-        "color": "rgb",
-        "spatial_rank": None,
-        "spatial_energy": None,
-        "tiles": len(block_tiles),
-        "path": str(path),
-        "psnr_unquantised_db": psnr_unq,
-        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
-        "texel_orders": result.texel_orders,
-        "coding": result.coding,
-        "engine": "numpy",
-    }
+    report = _coded_report(source, path, sse / count, base_mse, result, len(block_tiles))
+    report.update(basis="pca", num_coeffs=k, color="rgb")
     warn_loss(path, report, result.plane_mse)
     return report
 
@@ -628,7 +600,8 @@ def _warn_condition(name: str, design: np.ndarray) -> None:
 
 
 def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles: int) -> dict:
-    """The encode report of an image-coded file (the model's fields filled by the caller)."""
+    """The encode report of the file at ``path`` (the model's fields filled by the caller):
+    image-coded planes (``result``, the coding stage's), or u8 planes (``result`` None)."""
     size = path.stat().st_size
     raw, files = source.raw_bytes(), source.files_bytes()
     psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(base_mse)
@@ -645,8 +618,8 @@ def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles
         "rmse": math.sqrt(mse),
         "lights": "fitted",
         "encode_seconds": None,
-        "quant": None,
-        "codec": "image",
+        "quant": None if result is not None else "u8",
+        "codec": "image" if result is not None else None,
         "color": None,
         "spatial_rank": None,
         "spatial_energy": None,
@@ -654,8 +627,8 @@ def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles
         "path": str(path),
         "psnr_unquantised_db": psnr_unq,
         "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
-        "texel_orders": result.texel_orders,
-        "coding": result.coding,
+        "texel_orders": None if result is None else result.texel_orders,
+        "coding": None if result is None else result.coding,
         "engine": "numpy",
     }
 
@@ -830,36 +803,8 @@ def _encode_learned(source, path, planar, mean, comps, eig, total, threads) -> d
     sse, unq_sse = _errors(planar, mean, comps, planes, codes, low, scale, threads)
     tiles = _write(source, path, codes, (mean, comps, eig, total, t), (low, high, scale), threads)
     count = d * t
-    mse, unq_mse = sse / count, unq_sse / count
-    size = path.stat().st_size
-    raw, files = source.raw_bytes(), source.files_bytes()
-    psnr, psnr_unq = psnr_from_mse(mse), psnr_from_mse(unq_mse)
-    report = {
-        "basis": "pca",
-        "num_coeffs": comps.shape[0],
-        "counts": None,
-        "bytes": size,
-        "raw_bytes": raw,
-        "ratio": compression_ratio(raw, size),
-        "files_bytes": files,
-        "ratio_vs_files": compression_ratio(files, size) if files else None,
-        "psnr_db": psnr,
-        "rmse": math.sqrt(mse),
-        "lights": "fitted",
-        "encode_seconds": None,
-        "quant": "u8",
-        "codec": None,
-        "color": "rgb",
-        "spatial_rank": None,
-        "spatial_energy": None,
-        "tiles": len(tiles),
-        "path": str(path),
-        "psnr_unquantised_db": psnr_unq,
-        "coding_loss_db": None if psnr is None or psnr_unq is None else psnr_unq - psnr,
-        "texel_orders": None,
-        "coding": None,
-        "engine": "numpy",
-    }
+    report = _coded_report(source, path, sse / count, unq_sse / count, None, len(tiles))
+    report.update(basis="pca", num_coeffs=comps.shape[0], color="rgb")
     _warn_loss(path, report, scale)
     return report
 
@@ -916,18 +861,7 @@ def _write(source, path: Path, codes, model, quant, threads: int) -> list[list[i
         "explained_variance": (eig[:k] / (t - 1)).reshape(1, 1, k),
         "total_variance": np.array([[total / (t - 1)]]),
     }
-    config = {
-        "kind": "pca",
-        "channels": source.channels,
-        "num_coeffs": k,
-        "joint": _PCA_DEFAULTS["joint"],
-        "clusters": _PCA_DEFAULTS["clusters"],
-        "method": _PCA_DEFAULTS["method"],
-        "extension": _extension(source.num_lights),
-        "extension_ridge": _PCA_DEFAULTS["extension_ridge"],
-        "kmeans_iters": _PCA_DEFAULTS["kmeans_iters"],
-        "seed": _PCA_DEFAULTS["seed"],
-    }
+    config = _pca_config(source, k)
     grid = codes.reshape(k, h, w)
     with ContainerWriter(path) as writer:
         for name, array in tensors.items():
