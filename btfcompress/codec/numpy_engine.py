@@ -339,16 +339,19 @@ def _linear_sample(source, planar: _Planar, texels: int) -> np.ndarray:
 
 
 def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None = None) -> dict:
-    """The default encode (``basis=auto``) of ``source`` (one :func:`source_refusal`
-    accepts): the stack read once, the search (:func:`btfcompress.strategies.cv.
-    cross_validate_sample`, NumPy) on its texel sample, :func:`~btfcompress.strategies.
-    auto.choose`, then the chosen model's file.
+    """The default encode (``basis=auto``) of ``source``, one :func:`source_refusal`
+    accepts, without torch: the stack read once, the search on its texel sample
+    (:func:`~btfcompress.strategies.cv.cross_validate_sample`), the choice
+    (:func:`~btfcompress.strategies.auto.choose`), then the chosen model's file.
 
-    A ``pca`` choice is learned (every texel, as the torch model), projected and coded
-    here (:func:`btfcompress.codec.coded.encode_planes`, the torch encoder's coding
-    stage): no torch. Any other choice is written by the torch encoder, handed the
-    scored candidates (no second search; ``report["auto"]["search_engine"]`` says
-    ``"numpy"``). ``search_seconds`` covers the read and the search.
+    A ``pca`` choice is learned (every texel, as the torch model) and an analytic one
+    (legendre-fourier, hsh, ptm) fitted by least squares; either is coded here by the
+    torch encoder's coding stage (:func:`btfcompress.codec.coded.encode_planes`) at the
+    default's coding rule (:func:`~btfcompress.strategies.auto.default_coding`). Where
+    that is not possible (:func:`_coded_runs`: a float stack stored sRGB-encoded) the
+    torch encoder writes the choice, handed the scored candidates (no second search;
+    ``report["auto"]["search_engine"]`` says ``"numpy"``). ``search_seconds`` covers
+    the read and the search.
     """
     start = time.perf_counter()
     from threadpoolctl import threadpool_limits

@@ -34,8 +34,9 @@ def ptm_terms(order: int) -> list[tuple[int, int]]:
 
 
 def legendre_values(x: np.ndarray, degree: int) -> np.ndarray:
-    """``P_0(x) .. P_degree(x)`` ``(N, degree + 1)`` by the recurrence of
-    :func:`btfcompress.bases.legendre.legendre_table` (the same operations)."""
+    """The Legendre polynomials ``P_j(x)``, ``j = 0..degree``, as ``(N, degree + 1)``, by
+    the recurrence of :func:`btfcompress.bases.legendre.legendre_table` (the same
+    operations)."""
     x = np.asarray(x, dtype=np.float64)
     return np.stack(_legendre(x, degree), axis=-1)
 

@@ -24,7 +24,7 @@ import numpy as np
 from ..core.design import design_matrix, num_functions
 from ..infra.errors import BtfError
 from ..infra.progress import progress
-from .auto import COLORS, DATA_DRIVEN, FAMILIES, LOO_TOL, RANK_TOL, Candidate
+from .candidates import COLORS, DATA_DRIVEN, FAMILIES, LOO_TOL, RANK_TOL, Candidate
 
 __all__ = [
     "cross_validate_sample",
