@@ -276,6 +276,11 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _mean(v) -> float:
+    """A pooled row's figure: one per fold when the folds differ (bytes are averaged)."""
+    return sum(v) / len(v) if isinstance(v, list) else v
+
+
 def measures(rows: list[dict]) -> list[dict]:
     """Issue 22's measures per capture, from the pooled rows of :func:`run_capture`.
 
@@ -297,9 +302,9 @@ def measures(rows: list[dict]) -> list[dict]:
             m["default_bytes_ratio"] = d["bytes"] / ref["bytes"]
             m["default"] = d["bytes"] <= ref["bytes"] and m["default_vs_relight_db"] >= 0.5
         budgets = [r for k, r in by.items() if k.startswith("max-bytes") and d]
-        budgets = [r for r in budgets if r["budget"] > d["bytes"]] if d else []
+        budgets = [r for r in budgets if _mean(r["budget"]) > d["bytes"]] if d else []
         if budgets:
-            m["budget_used_min"] = min(r["bytes"] / r["budget"] for r in budgets)
+            m["budget_used_min"] = min(r["bytes"] / _mean(r["budget"]) for r in budgets)
             m["budget_vs_default_db"] = min(r["withheld_db"] - d["withheld_db"] for r in budgets)
             m["max_bytes"] = m["budget_used_min"] >= 0.9 and m["budget_vs_default_db"] >= -0.1
         if t and d:

@@ -146,3 +146,19 @@ def test_rate_targets_measures():
     rows[4] = {"capture": "c", "what": "target", "folds": 1, "error": "target_psnr 33: impossible"}
     (m,) = measures(rows)
     assert m["target_met"] is False and m["target"] is False and "impossible" in m["target_error"]
+
+
+def test_rate_targets_measures_pooled_folds():
+    """Rows pooled over several folds hold one budget per fold: the mean one is judged."""
+    from eval.rate_targets import measures
+
+    rows = [
+        _row("relight rbf 9", 1000, 30.0, 25.0),
+        _row("default", 900, 33.0, 25.6),
+        _row("max-bytes 1B", 950, 33.5, 25.7, budget=[990, 1010]),
+    ]
+    (m,) = measures(rows)
+    assert m["max_bytes"] and math.isclose(m["budget_used_min"], 950 / 1000)
+    rows[2] = _row("max-bytes 1B", 850, 33.5, 25.7, budget=[800, 880])  # below the default
+    (m,) = measures(rows)
+    assert "budget_used_min" not in m
