@@ -22,23 +22,28 @@ from btfcompress.core.design import design_matrix
 from btfcompress.io import open_stack, write_native, write_stack
 from btfcompress.models import build_light_model
 from btfcompress.models.pca import PCAModel, auto_extension, pca_fit
+from btfcompress.settings import EncodeSettings
 from btfcompress.strategies import auto, cv
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _values(lights: int, h: int, w: int, rank: int = 4, seed: int = 0, pca: bool = False):
+def _values(lights: int, h: int, w: int, rank: int = 4, seed: int = 0, pca: bool | str = False):
     """A low-rank light stack in [0, 1] plus noise: (L, H, W, 3) float64, and its lights.
 
     The shading functions are low-order polynomials (auto chooses ptm), or with ``pca``
     three random functions of legendre-fourier order 3 (+ the constant), which PCA's
-    extension spans and which every texel mixes: auto chooses PCA."""
+    extension spans and which every texel mixes: auto chooses PCA (``pca="hsh"``: of hsh
+    order 3, and auto chooses PCA extended by hsh 3)."""
     gen = torch.Generator().manual_seed(seed)
     dirs = directions.fibonacci_hemisphere(lights)
     shade = torch.stack([dirs[:, 2], dirs[:, 0], dirs[:, 1], dirs[:, 2] ** 3], 1)[:, :rank]
     if pca:
         rank = 3
-        b = torch.from_numpy(design_matrix("legendre-fourier", 3, dirs.numpy(), constant=True))
+        if pca == "hsh":
+            b = torch.from_numpy(design_matrix("hsh", 3, dirs.numpy()))
+        else:
+            b = torch.from_numpy(design_matrix("legendre-fourier", 3, dirs.numpy(), constant=True))
         shade = b @ torch.randn(b.shape[1], rank, generator=gen, dtype=torch.float64)
         shade = (shade - shade.min(0).values) / (shade.max(0).values - shade.min(0).values)
     albedo = torch.rand(h, w, 3, rank, generator=gen, dtype=torch.float64)
@@ -116,9 +121,14 @@ def test_pca_learn_and_extension_are_the_models():
         m, c = cv.pca_learn(x.numpy(), 5)
         np.testing.assert_allclose(m, mean.numpy(), atol=1e-12)
         np.testing.assert_allclose(c, comps.numpy(), atol=1e-9)
+    from btfcompress.models.pca import RBF_SIGMA
+    from btfcompress.strategies.candidates import default_extension
+
     for n in range(1, 400):
         assert auto_extension(n)["order"] == cv.extension_order(n)
+        assert auto_extension(n) == default_extension(n)
     assert PCAModel(channels=3, num_coeffs=2).extension_ridge == cv.EXTENSION_RIDGE
+    assert RBF_SIGMA == cv.RBF_SIGMA
 
 
 # --------------------------------------------------------------------------- the estimates
@@ -192,7 +202,117 @@ def test_pca_loo_is_a_refit_without_each_light():
         assert err[i] == pytest.approx(want, rel=1e-8)
 
 
+@pytest.mark.parametrize(
+    "extension",
+    [{"name": "hsh", "order": 3}, {"name": "hsh", "order": 5}, {"name": "rbf", "sigma": 0.4}],
+)
+def test_pca_loo_with_another_extension_is_a_refit_without_each_light(extension):
+    """The extension is a parameter of the leave-one-out: with hsh (a ridge fit in another
+    basis) or relight's rbf (interpolation), each light's prediction is that of the model
+    rebuilt without the light (brute force: the torch model's own extension, refitted on
+    the other lights), and it differs from the default extension's."""
+    from btfcompress.fit import FitOperator
+    from btfcompress.models.pca import RBFExtension
+
+    values, dirs = _values(26, 8, 8, rank=3)
+    x = values.reshape(26, -1, 3).numpy()
+    n, k = 26, 3
+    model = build_light_model("pca", channels=3, coeffs=k, options={"extension": extension})
+    model.learn(dirs, torch.from_numpy(x).permute(1, 2, 0).float())
+    mean, comps = model.mean[0, 0].numpy(), model.components[0, 0].numpy()
+    unit = model.light_dirs.numpy()
+    err, _ = cv.pca_loo(mean, comps, unit, x, x, "linear", "linear", 32, extension=extension)
+    default, _ = cv.pca_loo(mean, comps, unit, x, x, "linear", "linear", 32)
+    assert not np.allclose(err, default, rtol=1e-3)
+    mu, v = mean.reshape(3, n), comps.reshape(k, 3, n)
+    for i in (0, 7, 25):
+        keep = [j for j in range(n) if j != i]
+        if extension["name"] == "rbf":  # the values at the other lights, interpolated
+            w = RBFExtension(model.light_dirs[keep], extension["sigma"])
+            at_i = w.evaluate(model.light_dirs[i : i + 1])[0].numpy()
+            mu_i, v_i = mu[:, keep] @ at_i, v[:, :, keep] @ at_i
+        else:
+            basis = model._ext_basis
+            op = FitOperator(basis, model.light_dirs[keep], ridge=model.extension_ridge)
+            at_i = basis.evaluate(model.light_dirs[i : i + 1])[0].numpy()
+            mu_i = (mu[:, keep] @ op.matrix.numpy().T) @ at_i
+            v_i = (v[:, :, keep] @ op.matrix.numpy().T) @ at_i
+        a = v[:, :, keep].reshape(k, -1).T
+        rhs = (x[keep] - mu[:, keep].T[:, None, :]).transpose(1, 2, 0).reshape(x.shape[1], -1)
+        z = np.linalg.lstsq(a, rhs.T, rcond=None)[0].T
+        want = float(np.square(mu_i + z @ v_i - x[i]).sum())
+        assert err[i] == pytest.approx(want, rel=1e-8)
+
+
+def test_each_pca_size_is_a_candidate_with_each_extension():
+    """Every PCA size is scored with every extension of ``PCA_EXTENSIONS`` (one equal to
+    the default counted once, as the default); the candidates of one size share their
+    fitted estimate, and each one's CV estimate is :func:`cv.pca_loo`'s with its extension;
+    ``reaching`` keeps one per fitted model."""
+    from btfcompress.strategies.candidates import PCA_EXTENSIONS, default_extension
+
+    values, dirs = _values(30, 8, 8, rank=3)
+    vals = values.reshape(30, -1, 3).numpy()
+    exts = [None, default_extension(30), {"name": "hsh", "order": 2}]
+    cands, _ = cv.cross_validate_sample(
+        vals, dirs.numpy(), color_space="linear", bit_depth=32, quant="f32", families=[],
+        data_driven=[("pca", [2, 3])], extensions=exts,
+    )  # fmt: skip
+    assert [c.label() for c in cands] == [
+        "pca k=2", "pca k=2 ext=hsh K=2", "pca k=3", "pca k=3 ext=hsh K=2"
+    ]  # fmt: skip
+    assert cands[0].fit_psnr_db == cands[1].fit_psnr_db != cands[2].fit_psnr_db
+    assert cands[1].settings(EncodeSettings()).model_options == {"extension": exts[2]}
+    mean, comps = cv.pca_learn(vals.astype(np.float32).transpose(1, 2, 0).reshape(-1, 90), 3)
+    unit = dirs.numpy() / np.linalg.norm(dirs.numpy(), axis=1, keepdims=True)
+    for cand in cands:
+        ext = cand.options.get("extension")
+        sse, _ = cv.pca_loo(mean, comps[: cand.num_coeffs], unit, vals, vals, "linear",
+                            "linear", 32, extension=ext)  # fmt: skip
+        assert cand.cv_psnr_db == pytest.approx(10 * np.log10(vals.size / sse.sum()), abs=1e-9)
+    both = [c for c in cands if c.num_coeffs == 3]
+    assert auto.reaching(both, 0.0) == [max(both, key=lambda c: c.cv_psnr_db)]
+    assert len(PCA_EXTENSIONS) == len({repr(e) for e in PCA_EXTENSIONS}) and None in PCA_EXTENSIONS
+
+
 # --------------------------------------------------------------------------- the engines
+
+
+def test_a_file_with_another_extension_decodes_as_the_model_predicts(tmp_path):
+    """A PCA file whose extension is hsh 3: the torch encoder's and the NumPy engine's
+    (:func:`_pca_coded`, the default encode's PCA path) store the same model config, and
+    both decode at unseen lights as the torch ``PCAModel`` with that extension predicts
+    (not as the default extension does)."""
+    from btfcompress.codec import encode
+    from btfcompress.codec.container import ContainerReader
+    from btfcompress.codec.numpy_engine import _pca_coded
+
+    ext = {"name": "hsh", "order": 3}
+    values, dirs = _values(40, 12, 10, pca=True)
+    src = write_stack(BTF(values.float(), dirs), tmp_path / "s", format="png16", quiet=True)
+    stack = open_stack(src)
+    encode(stack, tmp_path / "t.btfc", basis="pca", coeffs=3, quant="f32",
+           model_options={"extension": ext}, quiet=True)  # fmt: skip
+    _pca_coded(stack, tmp_path / "n.btfc", _Planar(stack), 3, EncodeSettings(), 1, ext)
+    config = {}
+    for name in ("t.btfc", "n.btfc"):  # (the image-coded file reads light_dirs from its source)
+        config[name] = dict(ContainerReader(tmp_path / name).meta["model"]["config"])
+        config[name].pop("from_source", None)
+    assert config["t.btfc"]["extension"] == ext and config["n.btfc"] == config["t.btfc"]
+    x = stack.read().values  # (L, H, W, C) as the encoders read it
+    texels = x.permute(1, 2, 3, 0).reshape(-1, 3, 40).double()
+    unseen = directions.fibonacci_hemisphere(11) * torch.tensor([1.0, -1.0, 1.0])
+    want = {}
+    for name, options in (("hsh", {"extension": ext}), ("default", {})):
+        model = build_light_model("pca", channels=3, coeffs=3, options=options)
+        model.learn(stack.light_dirs, texels)
+        pred = model.decode(model.encode(stack.light_dirs, texels), unseen, dtype=torch.float64)
+        want[name] = pred.reshape(12, 10, 3, 11).permute(3, 0, 1, 2)
+    gap = float((want["hsh"] - want["default"]).abs().max())
+    assert gap > 0.02  # the extension matters at these lights
+    for name, tol in (("t.btfc", 2e-3), ("n.btfc", 2e-2)):  # f32 planes; image-coded planes
+        got = open_compressed(tmp_path / name).decode(unseen).values.double()
+        assert float((got - want["hsh"]).abs().max()) < min(tol, gap / 2), name
 
 
 def _decoded_close(a: Path, b: Path) -> None:
@@ -230,7 +350,13 @@ def _choice(report: dict) -> tuple:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("pca", "kind", "basis"),
-    [(True, "png8", "pca"), (False, "png8", "ptm"), (True, "btfd", None), (True, "png16", None)],
+    [
+        (True, "png8", "pca"),
+        (False, "png8", "ptm"),
+        (True, "btfd", None),
+        (True, "png16", None),
+        ("hsh", "png8", "pca"),
+    ],
 )
 def test_both_engines_make_the_same_choice(tmp_path, pca, kind, basis):
     """The default encode in the NumPy engine and in the torch engine: the same choice and
@@ -250,6 +376,11 @@ def test_both_engines_make_the_same_choice(tmp_path, pca, kind, basis):
     assert a["auto"]["search_engine"] == "numpy" and "search_engine" not in t["auto"]
     assert _choice(a)[0] == _choice(t)[0]
     assert basis is None or a["auto"]["choice"]["basis"] == basis
+    if pca == "hsh":  # the extension is chosen too, and both files carry it
+        ext = a["auto"]["choice"]["options"]["extension"]
+        assert ext["name"] == "hsh" and t["auto"]["choice"]["options"]["extension"] == ext
+        for name in ("a.btfc", "t.btfc"):
+            assert open_compressed(tmp_path / name).model.extension == ext
     assert a["engine"] == "numpy" and t["engine"] == "torch"
     assert _choice(a)[1:] == pytest.approx(_choice(t)[1:], abs=1e-6)
     assert a["auto"]["rule"] == t["auto"]["rule"]  # one default coding rule (auto.default_coding)

@@ -84,7 +84,6 @@ _PCA_DEFAULTS = {
     "kmeans_iters": 20,
     "seed": 0,
 }
-_MAX_EXTENSION_ORDER = 8
 
 
 def refusal(settings) -> str | None:
@@ -270,12 +269,12 @@ def _tile_rows(source) -> int:
 
 
 def _extension(num_lights: int) -> dict[str, Any]:
-    """:func:`btfcompress.models.pca.auto_extension` (legendre-fourier with the constant has
-    ``(K + 1)^2 + 1`` functions; a test checks the two agree)."""
-    order = 0
-    while order < _MAX_EXTENSION_ORDER and (order + 2) ** 2 + 1 <= num_lights / 2:
-        order += 1
-    return {"name": "legendre-fourier", "order": order, "constant": True, "even": False}
+    """:func:`btfcompress.models.pca.auto_extension`
+    (:func:`btfcompress.strategies.candidates.default_extension`; a test checks the two
+    agree)."""
+    from ..strategies.candidates import default_extension
+
+    return default_extension(num_lights)
 
 
 def encode_numpy(source, path: str | Path, *, coeffs: int, quiet: bool | None = None) -> dict:
@@ -388,7 +387,8 @@ def encode_numpy_auto(source, path: str | Path, settings, *, quiet: bool | None 
         with threadpool_limits(limits=1, user_api="blas"), warnings.catch_warnings():
             warnings.simplefilter("ignore", CodingLossWarning)  # the loss is auto's own choice
             if chosen.basis == "pca":
-                report = _pca_coded(source, path, planar, chosen.num_coeffs, coded, threads)
+                ext = chosen.options.get("extension")  # None: the model's default
+                report = _pca_coded(source, path, planar, chosen.num_coeffs, coded, threads, ext)
             else:
                 report = _analytic_coded(source, path, planar, chosen, coded, threads)
         report["encode_seconds"] = time.perf_counter() - start
@@ -438,8 +438,11 @@ def _stored_values(planar: _Planar, rows: slice) -> np.ndarray:
     return raw * np.float32(1.0 / 65535.0)
 
 
-def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: int) -> dict:
-    """The torch encoder's file of ``encode(source, path, basis="pca", coeffs=k)`` with
+def _pca_coded(
+    source, path: Path, planar: _Planar, k: int, settings, threads: int, extension=None
+) -> dict:
+    """The torch encoder's file of ``encode(source, path, basis="pca", coeffs=k)`` (with
+    ``model_options={"extension": extension}`` unless None) with
     image-coded planes (the default coding): the model on the stored light directions,
     its tables rounded as a compact file stores them (float16 for integer samples), the
     planes projected with those tables, coded by :func:`btfcompress.codec.coded.
@@ -472,7 +475,7 @@ def _pca_coded(source, path: Path, planar: _Planar, k: int, settings, threads: i
         source=SourceInfo.of(source, dirs),
         color="rgb",
         transfer="srgb" if source.color_space == "srgb" else "linear",
-        model_config=_pca_config(source, k),
+        model_config=_pca_config(source, k, extension),
         model_tensors=tensors,
         from_source=["light_dirs"],
         num_latents=k,
@@ -705,8 +708,9 @@ def _analytic_sse(planar, full, z, counts, color, base: int, threads: int) -> fl
     return sum(_parallel(part, z.shape[1], CHUNK, threads))
 
 
-def _pca_config(source, k: int) -> dict[str, Any]:
-    """The ``pca`` model's config as :meth:`btfcompress.models.pca.PCAModel.state_config`."""
+def _pca_config(source, k: int, extension: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``pca`` model's config as :meth:`btfcompress.models.pca.PCAModel.state_config`
+    (``extension``: the model's ``extension=``; None, its default)."""
     return {
         "kind": "pca",
         "channels": source.channels,
@@ -714,7 +718,7 @@ def _pca_config(source, k: int) -> dict[str, Any]:
         "joint": _PCA_DEFAULTS["joint"],
         "clusters": _PCA_DEFAULTS["clusters"],
         "method": _PCA_DEFAULTS["method"],
-        "extension": _extension(source.num_lights),
+        "extension": _extension(source.num_lights) if extension is None else dict(extension),
         "extension_ridge": _PCA_DEFAULTS["extension_ridge"],
         "kmeans_iters": _PCA_DEFAULTS["kmeans_iters"],
         "seed": _PCA_DEFAULTS["seed"],

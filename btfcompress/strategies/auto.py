@@ -267,7 +267,10 @@ def reaching(
     cands: list[Candidate], target_psnr: float, *, cv: bool = False, slack: float = 0.0
 ) -> list[Candidate]:
     """:func:`eligible` candidates whose estimate (fitted, or CV with ``cv``) exceeds
-    ``target_psnr + slack``, fewest coefficients first; :class:`BtfError` if none."""
+    ``target_psnr + slack``, fewest coefficients first, one per fitted model (the best
+    CV estimate of those that differ only in their extension to unseen lights,
+    :meth:`~btfcompress.strategies.candidates.Candidate.model_key`); :class:`BtfError`
+    if none."""
     pool = eligible(cands)
     meets = [c for c in pool if _key(c, cv) > target_psnr + slack]
     if not meets:
@@ -278,7 +281,12 @@ def reaching(
             f"models within {TARGET_MARGIN_DB:g} dB of the best cross-validated one is "
             f"{_key(best, cv):.2f} dB ({best.label()})"
         )
-    return sorted(meets, key=lambda c: (c.num_coeffs, -_key(c)))
+    out, seen = [], set()
+    for c in sorted(meets, key=lambda c: (c.num_coeffs, -_key(c))):
+        if c.model_key() not in seen:
+            seen.add(c.model_key())
+            out.append(c)
+    return out
 
 
 def frontier(cands: list[Candidate]) -> list[Candidate]:

@@ -24,7 +24,16 @@ import numpy as np
 from ..core.design import design_matrix, num_functions
 from ..infra.errors import BtfError
 from ..infra.progress import progress
-from .candidates import COLORS, DATA_DRIVEN, FAMILIES, LOO_TOL, RANK_TOL, Candidate
+from .candidates import (
+    COLORS,
+    DATA_DRIVEN,
+    FAMILIES,
+    LOO_TOL,
+    PCA_EXTENSIONS,
+    RANK_TOL,
+    Candidate,
+    default_extension,
+)
 
 __all__ = [
     "cross_validate_sample",
@@ -36,7 +45,8 @@ __all__ = [
 #: The ``pca`` model's extension ridge (:class:`btfcompress.models.pca.PCAModel`'s default;
 #: a test checks they agree).
 EXTENSION_RIDGE = 1e-3
-_MAX_EXTENSION_ORDER = 8
+#: :data:`btfcompress.models.pca.RBF_SIGMA` (relight's default width; a test checks).
+RBF_SIGMA = 0.125
 
 
 # --------------------------------------------------------------------------- conventions
@@ -233,6 +243,7 @@ def cross_validate_sample(
     method: str = "loo",
     quiet: bool | None = None,
     threads: int = 1,
+    extensions: list | None = None,
 ) -> tuple[list[Candidate], dict[str, Any]]:
     """Score every candidate on a texel sample; return them (unsorted) and facts about
     the run (:func:`btfcompress.strategies.auto.cross_validate` describes both).
@@ -249,6 +260,9 @@ def cross_validate_sample(
         real encodes: :func:`btfcompress.strategies.auto.cross_validate` does that).
     threads : int
         The analytic families and the data-driven models are scored on this many threads.
+    extensions : list, optional
+        The ``pca`` extensions scored (default :data:`PCA_EXTENSIONS`; ``[None]``: the
+        model's default only).
     """
     if method not in ("loo", "kfold"):
         raise BtfError(f"cross-validation method {method!r}: expected 'loo' or 'kfold'")
@@ -283,7 +297,7 @@ def cross_validate_sample(
             return []
         return _data_driven_candidates(
             forward, values, dirs, fold_list, cs, bd, domain, quant,
-            DATA_DRIVEN if data_driven is None else data_driven, quiet,
+            DATA_DRIVEN if data_driven is None else data_driven, quiet, extensions,
         )  # fmt: skip
 
     jobs = [*(lambda f=f: family(f) for f in fam_list), data_driven_jobs]
@@ -453,36 +467,85 @@ def _psnr(mse: float) -> float | None:
 
 
 def _data_driven_candidates(
-    forward, values, dirs, fold_list, cs, bd, domain, quant, models, quiet
+    forward, values, dirs, fold_list, cs, bd, domain, quant, models, quiet, extensions=None
 ):  # fmt: skip
     """Leave-one-out candidates of data-driven models: one PCA of the largest size, each
-    light predicted from the others with its components held (:func:`pca_loo`)."""
+    light predicted from the others with its components held (:func:`pca_loo`), for each
+    extension of :data:`PCA_EXTENSIONS` (``extensions``; one equal to the default is the
+    default, None). A candidate's non-default extension is its ``options["extension"]``:
+    the same fitted model (:meth:`Candidate.model_key`), extended another way."""
     out = []
     jobs = [(basis, k) for basis, sizes in models for k in sizes]
     sizes = sorted(k for basis, k in jobs if basis == "pca")
-    loo_all = _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant) if sizes else {}
+    default = default_extension(dirs.shape[0])
+    exts = []
+    for ext in PCA_EXTENSIONS if extensions is None else extensions:
+        ext = None if ext == default else ext
+        if ext not in exts:
+            exts.append(ext)
+    loo_all = (
+        _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant, exts) if sizes else {}
+    )
     per_light = values.shape[1] * values.shape[2]
+    counts = [len(h) * per_light for _, h in fold_list]
     for basis, k in jobs:
         if (basis, k) not in loo_all:
             continue
-        loo, real = loo_all[basis, k]
-        sses = [float(loo[h].sum()) for _, h in fold_list]
-        counts = [len(h) * per_light for _, h in fold_list]
-        cand = Candidate(basis, None, {}, "rgb", None, k)
-        cand.cv_psnr_db = _psnr(sum(sses) / sum(counts))
-        cand.fit_psnr_db = _psnr(real)
-        cand.cv_fold_psnr_db = [_psnr(a / b) for a, b in zip(sses, counts)]
-        out.append(cand)
+        per_ext, real = loo_all[basis, k]
+        for ext, loo in per_ext:
+            sses = [float(loo[h].sum()) for _, h in fold_list]
+            options = {} if ext is None else {"extension": dict(ext)}
+            cand = Candidate(basis, None, options, "rgb", None, k)
+            cand.cv_psnr_db = _psnr(sum(sses) / sum(counts))
+            cand.fit_psnr_db = _psnr(real)
+            cand.cv_fold_psnr_db = [_psnr(a / b) for a, b in zip(sses, counts)]
+            out.append(cand)
     return out
 
 
 def extension_order(num_lights: int) -> int:
-    """:func:`btfcompress.models.pca.auto_extension`'s order (legendre-fourier with the
-    constant has ``(K + 1)^2 + 1`` functions; a test checks the two agree)."""
-    order = 0
-    while order < _MAX_EXTENSION_ORDER and (order + 2) ** 2 + 1 <= num_lights / 2:
-        order += 1
-    return order
+    """:func:`btfcompress.strategies.candidates.default_extension`'s order."""
+    return default_extension(num_lights)["order"]
+
+
+def extension_loo(extension: dict[str, Any] | None, unit_dirs: np.ndarray):
+    """Leave-one-out of the ``pca`` model's extension (``None``: its default) over the lights
+    ``unit_dirs`` ``(L, 3)``: ``held(f)`` ``(..., L)`` gives each light's value of the
+    extension fitted to (rbf: interpolated from) the other lights, as decoding at a light
+    the model never saw.
+
+    A basis: its ridge fit (ridge :data:`EXTENSION_RIDGE`, as
+    :class:`btfcompress.fit.FitOperator`) has hat matrix ``G``; the fit without light
+    ``i`` predicts ``(g_i - G_ii f_i) / (1 - G_ii)`` there (``g = G f``). ``rbf``
+    (:class:`btfcompress.models.pca.RBFExtension`): the normalised Gaussian weights of the
+    other lights at light ``i``, those ``<= 0.001`` dropped and the rest renormalised.
+    :class:`BtfError` when a light alone fixes the basis fit.
+    """
+    n = unit_dirs.shape[0]
+    config = default_extension(n) if extension is None else extension
+    if config.get("name") == "rbf":
+        sigma = float(config.get("sigma", RBF_SIGMA))
+        d2 = np.square(unit_dirs[:, None, :] - unit_dirs[None, :, :]).sum(-1)
+        w = np.exp(-d2 / sigma**2)
+        np.fill_diagonal(w, 0.0)  # light i is not among the lights it is predicted from
+        w = w / w.sum(1, keepdims=True)
+        w = np.where(w > 0.001, w, 0.0)
+        w = w / w.sum(1, keepdims=True)
+        return lambda f: f @ w.T
+    options = {key: v for key, v in config.items() if key not in ("name", "order")}
+    basis = design_matrix(config["name"], config["order"], unit_dirs, **options)
+    nb = basis.shape[1]
+    aug = np.concatenate([basis, math.sqrt(EXTENSION_RIDGE) * np.eye(nb)])
+    q, r = np.linalg.qr(aug, mode="reduced")
+    hat = basis @ _solve_upper(r, q[:n].T)  # (L, L): the ridge fit's values at the lights
+    g = np.diagonal(hat)
+    if float(g.max()) >= 1 - LOO_TOL:
+        raise BtfError("leave-one-out: a light alone fixes the extension")
+
+    def held(f):  # (..., L): each light's value from the ridge fit to the others
+        return (f @ hat.T - g * f) / (1.0 - g)
+
+    return held
 
 
 def pca_learn(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -506,15 +569,17 @@ def pca_learn(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, comps
 
 
-def _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant) -> dict:
-    """Leave-one-out of joint RGB PCA of every size in ``sizes``, from one learned PCA.
+def _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant, extensions=(None,)):
+    """Leave-one-out of joint RGB PCA of every size in ``sizes``, from one learned PCA, for
+    each of ``extensions`` (:func:`extension_loo`).
 
     The PCA of the largest size is learned once on the sample (``values`` ``(L, T, C)``
     linear, ``forward`` the same in the fitting domain, whose float32 values, channel-major
     per texel, it learns from, as the encoder's ``pca`` model does); a smaller size's mean
-    and components are its prefix. Returns ``{("pca", k): (per-light squared errors (L,)
-    on the stored scale, fitted-light MSE)}`` with the ``quant`` rounding's MSE added
-    (:func:`_pca_quant_mse`). Sizes the sample cannot support are left out.
+    and components are its prefix. Returns ``{("pca", k): ([(extension, per-light squared
+    errors (L,) on the stored scale), ...], fitted-light MSE)}`` with the ``quant``
+    rounding's MSE added (:func:`_pca_quant_mse`); an extension a light alone fixes is left
+    out. Sizes the sample cannot support are left out.
     """
     n, t, c = values.shape
     top = [k for k in sizes if k <= min(t, c * n) and k < n]
@@ -527,14 +592,23 @@ def _pca_loo_sizes(forward, values, dirs, sizes, cs, bd, domain, quant) -> dict:
     # the stored scale: the fitting domain under the sRGB transfer (only for an sRGB capture)
     truth = stored_scale(values, cs, bd) if transfer != "srgb" else stored_scale(x, "linear", bd)
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    helds = []
+    for ext in extensions:  # each extension's leave-one-out operator, once for every size
+        try:
+            helds.append((ext, extension_loo(ext, unit)))
+        except BtfError:
+            continue
     out = {}
     for k in top:
         try:
-            sse, fit_mse = pca_loo(mean, comps[:k], unit, x, truth, transfer, cs, bd)
+            errs, fit_mse = _pca_loo_many(mean, comps[:k], [h for _, h in helds], x, truth,
+                                          (transfer, cs, bd))  # fmt: skip
         except BtfError:
             continue
         qm = _pca_quant_mse(mean, comps[:k], x, quant)
-        out["pca", k] = (sse + qm * t * c, fit_mse + qm)
+        per_ext = [(ext, sse + qm * t * c) for (ext, _), sse in zip(helds, errs)]
+        if per_ext:
+            out["pca", k] = (per_ext, fit_mse + qm)
     return out
 
 
@@ -554,37 +628,36 @@ def _pca_quant_mse(mean, comps, x, quant) -> float:
     return float(var.sum()) / (c * n)
 
 
-def pca_loo(mean, comps, unit_dirs, x, truth, transfer, cs, bd) -> tuple[np.ndarray, float]:
+def pca_loo(
+    mean, comps, unit_dirs, x, truth, transfer, cs, bd, extension=None
+) -> tuple[np.ndarray, float]:  # fmt: skip
     """Leave-one-out of a learned (joint, unclustered) PCA, its components held fixed.
 
     ``mean`` ``(C L,)`` and ``comps`` ``(k, C L)`` (channel-major), ``unit_dirs`` ``(L, 3)``.
     For light ``i``: the latents are the least-squares fit to the other lights
     (``z_-i = (I - W W^T)^-1 (z - W r_i)``, ``W`` the components at light ``i``,
     ``r_i`` the centred values there), and the mean and components at ``i``
-    are the extension's ridge fit to the other lights (``(g_i - G_ii f_i) / (1 - G_ii)``
-    for the extension's hat matrix ``G``), as decoding at a light the model
-    never saw. ``x`` ``(L, T, C)`` is the sample in the fitting domain, ``truth`` on the
-    stored scale. Returns the per-light squared errors ``(L,)`` on the stored scale
-    and the fitted-light MSE of the reconstruction. :class:`BtfError` when a light
-    alone fixes a latent (``I - W W^T`` singular).
+    are the ``extension``'s fit to the other lights (:func:`extension_loo`; None: the
+    model's default), as decoding at a light the model never saw. ``x`` ``(L, T, C)`` is
+    the sample in the fitting domain, ``truth`` on the stored scale. Returns the per-light
+    squared errors ``(L,)`` on the stored scale and the fitted-light MSE of the
+    reconstruction. :class:`BtfError` when a light alone fixes a latent (``I - W W^T``
+    singular) or the extension.
     """
+    held = extension_loo(extension, unit_dirs)
+    errs, fit_mse = _pca_loo_many(mean, comps, [held], x, truth, (transfer, cs, bd))
+    return errs[0], fit_mse
+
+
+def _pca_loo_many(mean, comps, helds, x, truth, scale) -> tuple[list[np.ndarray], float]:
+    """:func:`pca_loo` for several extensions' leave-one-out operators ``helds`` at once: the
+    left-out latents do not depend on the extension, so they are solved once."""
+    transfer, cs, bd = scale
     n, _, c = x.shape
     k = comps.shape[0]
     mu = mean.reshape(c, n)
     v = comps.reshape(k, c, n)
-    basis = design_matrix("legendre-fourier", extension_order(n), unit_dirs, constant=True)
-    nb = basis.shape[1]
-    aug = np.concatenate([basis, math.sqrt(EXTENSION_RIDGE) * np.eye(nb)])
-    q, r = np.linalg.qr(aug, mode="reduced")
-    hat = basis @ _solve_upper(r, q[:n].T)  # (L, L): the ridge fit's values at the lights
-    g = np.diagonal(hat)
-    if float(g.max()) >= 1 - LOO_TOL:
-        raise BtfError("leave-one-out: a light alone fixes the extension")
-
-    def held(f):  # (..., L): each light's value from the ridge fit to the others
-        return (f @ hat.T - g * f) / (1.0 - g)
-
-    mu_x, v_x = held(mu), held(v)
+    extended = [(held(mu), held(v)) for held in helds]  # mean and components at each light
     res = x - mu.T[:, None, :]  # (L, T, C) centred
     z = np.einsum("ltc,kcl->tk", res, v)  # the projection: latents from every light
     w = v.transpose(2, 0, 1)  # (L, k, C): the components at each light
@@ -593,16 +666,17 @@ def pca_loo(mean, comps, unit_dirs, x, truth, transfer, cs, bd) -> tuple[np.ndar
     if float(np.linalg.eigvalsh(small).min()) <= LOO_TOL:
         raise BtfError("leave-one-out: a light alone fixes a latent")
     inner = np.linalg.inv(small)  # (L, C, C)
-    err = np.empty(n)
+    errs = [np.empty(n) for _ in helds]
     step = max(1, (1 << 22) // max(1, z.size))  # lights per batch: bounded memory
     for i0 in range(0, n, step):
         i1 = min(n, i0 + step)
         wb = w[i0:i1]  # (B, k, C)
         rhs = z[None] - res[i0:i1] @ wb.transpose(0, 2, 1)  # (B, T, k)
         zi = rhs + ((rhs @ wb) @ inner[i0:i1].transpose(0, 2, 1)) @ wb.transpose(0, 2, 1)
-        pred = mu_x[:, i0:i1].T[:, None, :] + zi @ v_x[:, :, i0:i1].transpose(2, 0, 1)
-        got = _to_stored(pred, "rgb", transfer, cs, bd)  # (B, T, C)
-        err[i0:i1] = np.square(got - truth[i0:i1]).sum(axis=(1, 2))
+        for err, (mu_x, v_x) in zip(errs, extended):
+            pred = mu_x[:, i0:i1].T[:, None, :] + zi @ v_x[:, :, i0:i1].transpose(2, 0, 1)
+            got = _to_stored(pred, "rgb", transfer, cs, bd)  # (B, T, C)
+            err[i0:i1] = np.square(got - truth[i0:i1]).sum(axis=(1, 2))
     recon = mu.T[:, None, :] + np.einsum("tk,kcl->ltc", z, v)
     fit_mse = float(np.square(_to_stored(recon, "rgb", transfer, cs, bd) - truth).mean())
-    return err, fit_mse
+    return errs, fit_mse
