@@ -22,7 +22,8 @@ on the stored 8-bit scale, on the fitted lights and on the withheld ones:
 Rows are pooled over the folds (MSE weighted by lights, bytes averaged). The issue's
 measures per capture (:func:`measures`) follow the rows. Writes ``rate_targets.json``,
 ``measures.json`` and ``rate_targets.md`` to ``-o DIR`` and prints both tables;
-``--measures DIR/rate_targets.json`` prints the measures of a saved (or partial) run.
+``--measures DIR/rate_targets.json`` prints the measures of a saved (or partial) run
+(``--pca-from OTHER.json``: with the fixed PCA rows of another run, for a ``--no-pca`` one).
 """
 
 from __future__ import annotations
@@ -322,6 +323,24 @@ def measures(rows: list[dict]) -> list[dict]:
     return out
 
 
+def with_pca_rows(rows: list[dict], other: list[dict]) -> list[dict]:
+    """``rows`` with the fixed PCA rows (``pca k target``) of ``other`` for each capture of
+    ``rows`` that has none (a ``--no-pca`` run), each after that capture's rows.
+
+    >>> a = [{"capture": "x", "what": "default"}]
+    >>> b = [{"capture": "x", "what": "pca 9 target"}, {"capture": "y", "what": "pca 9 target"}]
+    >>> [(r["capture"], r["what"]) for r in with_pca_rows(a, b)]
+    [('x', 'default'), ('x', 'pca 9 target')]
+    """
+    out = []
+    for cap in dict.fromkeys(r["capture"] for r in rows):
+        own = [r for r in rows if r["capture"] == cap]
+        if not any(r["what"].startswith("pca ") for r in own):
+            own += [r for r in other if r["capture"] == cap and r["what"].startswith("pca ")]
+        out += own
+    return out
+
+
 def measures_markdown(ms: list[dict]) -> str:
     def f(v, fmt):
         return "" if v is None else format(v, fmt)
@@ -371,9 +390,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--measures", metavar="JSON", help="print the measures of a saved rate_targets.json"
     )
+    parser.add_argument(
+        "--pca-from",
+        metavar="JSON",
+        help="with --measures: the fixed PCA rows of captures that lack them from another "
+        "saved run (of a --no-pca run; fixed PCA files do not depend on auto)",
+    )
     args = parser.parse_args(argv)
     if args.measures:
-        print(measures_markdown(measures(json.loads(Path(args.measures).read_text()))))
+        rows = json.loads(Path(args.measures).read_text())
+        if args.pca_from:
+            rows = with_pca_rows(rows, json.loads(Path(args.pca_from).read_text()))
+        print(measures_markdown(measures(rows)))
         return 0
     if not args.out:
         parser.error("-o/--out is required (unless --measures)")

@@ -44,7 +44,9 @@ or relight's RBF interpolant, ``{"name": "rbf", "sigma": 0.125}``
 (:class:`RBFExtension`: normalised Gaussians ``exp(-|l - l_i|^2 / sigma^2)``
 over the measured lights, weights under 0.001 dropped and the rest
 renormalised; the interpolation of relight's ``rbf`` type, so such a file
-exports to relight's format as it decodes).
+exports to relight's format as it decodes). ``--basis auto`` chooses the extension
+by leave-one-out among :data:`btfcompress.strategies.candidates.PCA_EXTENSIONS`
+(the default and hsh orders 2-5; docs/auto.md).
 :meth:`PCAModel.decode` uses the **exact** eigenvectors at every requested
 direction that equals a measured light (to ``1e-9``) and the extension
 elsewhere, so decoding at the measured lights is exactly the PCA

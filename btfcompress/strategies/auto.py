@@ -14,10 +14,12 @@ the prediction at light ``i`` from a refit on the others is
 candidates of one family are prefixes, so ``h_ii`` of order ``p`` is the sum
 of the first ``p`` squared entries of row ``i`` of ``Q``: one QR serves every
 order. A candidate with some ``h_ii`` within :data:`LOO_TOL` of 1 (a light
-that alone fixes a coefficient) is not scored. PCA (:func:`_pca_loo`): one
-encode of every light; its components are held fixed while each light's
+that alone fixes a coefficient) is not scored. PCA (:func:`btfcompress.strategies.cv.pca_loo`):
+one learned PCA; its components are held fixed while each light's
 latents and the extension of the mean and components to that light are
-refitted without it (both closed form). Per-fold figures
+refitted without it (both closed form). Each PCA size is a candidate with each
+extension of :data:`~btfcompress.strategies.candidates.PCA_EXTENSIONS` (the latents
+are solved once for all of them). Per-fold figures
 (``cv_fold_psnr_db``) pool the leave-one-out errors of each stratified fold's
 lights.
 
