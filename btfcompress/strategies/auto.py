@@ -14,10 +14,12 @@ the prediction at light ``i`` from a refit on the others is
 candidates of one family are prefixes, so ``h_ii`` of order ``p`` is the sum
 of the first ``p`` squared entries of row ``i`` of ``Q``: one QR serves every
 order. A candidate with some ``h_ii`` within :data:`LOO_TOL` of 1 (a light
-that alone fixes a coefficient) is not scored. PCA (:func:`_pca_loo`): one
-encode of every light; its components are held fixed while each light's
+that alone fixes a coefficient) is not scored. PCA (:func:`btfcompress.strategies.cv.pca_loo`):
+one learned PCA; its components are held fixed while each light's
 latents and the extension of the mean and components to that light are
-refitted without it (both closed form). Per-fold figures
+refitted without it (both closed form). Each PCA size is a candidate with each
+extension of :data:`~btfcompress.strategies.candidates.PCA_EXTENSIONS` (the latents
+are solved once for all of them). Per-fold figures
 (``cv_fold_psnr_db``) pool the leave-one-out errors of each stratified fold's
 lights.
 
@@ -267,7 +269,10 @@ def reaching(
     cands: list[Candidate], target_psnr: float, *, cv: bool = False, slack: float = 0.0
 ) -> list[Candidate]:
     """:func:`eligible` candidates whose estimate (fitted, or CV with ``cv``) exceeds
-    ``target_psnr + slack``, fewest coefficients first; :class:`BtfError` if none."""
+    ``target_psnr + slack``, fewest coefficients first, one per fitted model (the best
+    CV estimate of those that differ only in their extension to unseen lights,
+    :meth:`~btfcompress.strategies.candidates.Candidate.model_key`); :class:`BtfError`
+    if none."""
     pool = eligible(cands)
     meets = [c for c in pool if _key(c, cv) > target_psnr + slack]
     if not meets:
@@ -278,7 +283,12 @@ def reaching(
             f"models within {TARGET_MARGIN_DB:g} dB of the best cross-validated one is "
             f"{_key(best, cv):.2f} dB ({best.label()})"
         )
-    return sorted(meets, key=lambda c: (c.num_coeffs, -_key(c)))
+    out, seen = [], set()
+    for c in sorted(meets, key=lambda c: (c.num_coeffs, -_key(c))):
+        if c.model_key() not in seen:
+            seen.add(c.model_key())
+            out.append(c)
+    return out
 
 
 def frontier(cands: list[Candidate]) -> list[Candidate]:
