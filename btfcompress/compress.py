@@ -60,7 +60,9 @@ SELECTORS = {
 }
 
 #: The multi-view coding settings: they work once ``encode_multiview`` takes them.
-MULTI_CODING = ("codec", "coding_loss", "lossless", "codec_effort", "max_bytes", "target_psnr")
+MULTI_CODING = (
+    "codec", "coding_loss", "lossless", "codec_effort", "max_bytes", "target_psnr", "cv",
+)  # fmt: skip
 #: What the NumPy engine runs: basis=pca, coeffs=K, quant=u8 (it refuses any other value).
 NUMPY_FIELDS = ("basis", "coeffs", "quant", "engine")
 NUMPY_VALUES = {"basis": ("pca",), "quant": ("u8",)}
@@ -71,8 +73,8 @@ _NOT_SCENE = "not supported with a scene"
 _SINGLE_ONLY = "not available with multi-view encoding"
 _REMOTE = "a single light stack is spread over workers only with a fixed basis"
 
-#: field -> {scope: reason}. Scopes: a strategy, an engine or a layout; a cell is refused
-#: when any of its scopes has a reason. (NumPy: :data:`NUMPY_FIELDS`; multi-view coding:
+#: field -> {scope: reason}. Scopes: a strategy, an engine, a layout or
+#: ``"strategy/layout"``; a cell is refused when any of its scopes has a reason. (NumPy: :data:`NUMPY_FIELDS`; multi-view coding:
 #: :data:`MULTI_CODING`, checked against ``encode_multiview``'s signature.)
 _TABLE: dict[str, dict[str, str]] = {
     "order": {"auto": _AUTO_CHOOSES},
@@ -96,13 +98,13 @@ _TABLE: dict[str, dict[str, str]] = {
     "cv": {
         "fixed": "only with basis=auto (a fixed basis meets target_psnr exactly)",
         "scene": "only with basis=auto",
-        "multi": "not for multi-view files (their auto meets target_psnr on the fitted lights)",
     },
     "scene_tol": {"fixed": "needs a scene", "auto": "needs a scene"},
     "view_rank": {"single": "only for multi-view input (give all_views)"},
     "view_energy": {"single": "only for multi-view input (give all_views)"},
-    "workers": {"auto": _REMOTE, "scene": _REMOTE},
-    "dask": {"auto": _REMOTE, "scene": _REMOTE},
+    # multi-view auto: its trial encodes spread the views over the workers
+    "workers": {"auto/single": _REMOTE, "scene": _REMOTE},
+    "dask": {"auto/single": _REMOTE, "scene": _REMOTE},
 }
 
 
@@ -133,7 +135,7 @@ def capability(
         return "not supported by engine=numpy (it runs basis=pca coeffs=K quant=u8 only)"
     if layout == "multi" and field in MULTI_CODING and field not in multiview_parameters():
         return "not supported for multi-view files yet"
-    for scope in cell:
+    for scope in (*cell, f"{strategy}/{layout}"):
         reason = _TABLE.get(field, {}).get(scope)
         if reason is not None:
             return reason

@@ -317,6 +317,9 @@ def _check_coding_rules(c: dict[str, Any], strategy: str, spatial: bool) -> None
         _fail(
             f"codec_effort: only the jpegxl codec has an effort, not {c['codec']}", "codec_effort"
         )
+    for name in ("target_psnr", "max_bytes"):  # else silently ignored: a lossless file
+        if c["lossless"] and c[name] is not None:  # is as large as it is
+            _fail(f"{name}: a lossless file meets no size or quality target; drop lossless", name)
     quant = c["quant"]
     if quant is not None:
         # basis=auto meets a target with quantised planes too (by its choice of model)

@@ -87,20 +87,29 @@ def test_unquantised_base_is_the_light_model_and_view_rank(tmp_path, mv):
 
 
 @pytest.mark.slow
-def test_max_bytes_bounds_the_whole_file(tmp_path, mv):
+def test_max_bytes_is_spent_on_the_whole_file(tmp_path, mv):
+    """A budget is a target, as for one stack: the file takes 95-100 % of it (header
+    included), more bytes give a better file, and a budget below the header is refused."""
     import re
 
-    with pytest.raises(BtfError, match=r"max_bytes 3000: even the smallest file takes \d+") as e:
+    with pytest.raises(BtfError, match=r"max_bytes 3000: the model and header alone take \d+"):
+        encode_multiview(mv, tmp_path / "x.btfc", max_bytes=3000, **LF)
+    with pytest.raises(BtfError) as e:
         encode_multiview(mv, tmp_path / "x.btfc", max_bytes=3000, **LF)
     assert "\n" not in str(e.value) and not (tmp_path / "x.btfc").exists()
-    smallest = int(re.search(r"takes (\d+) bytes", str(e.value)).group(1))
+    smallest = int(re.search(r"take (\d+) bytes", str(e.value)).group(1))
     free = encode_multiview(mv, tmp_path / "f.btfc", **LF)  # the coding loss's bytes
-    budget = (smallest + free["bytes"]) // 2
-    rep = encode_multiview(mv, tmp_path / "b.btfc", max_bytes=budget, **LF)
-    size = (tmp_path / "b.btfc").stat().st_size
-    assert size == rep["bytes"] <= budget and size > budget - 0.1 * (budget - smallest)
-    assert rep["psnr_db"] < free["psnr_db"]
-    assert sorted(q.name for q in tmp_path.iterdir()) == ["b.btfc", "f.btfc"]  # no trial left
+    lossless = encode_multiview(mv, tmp_path / "l.btfc", lossless=True, **LF)
+    previous = -math.inf
+    for budget in ((smallest + free["bytes"]) // 2, (free["bytes"] + lossless["bytes"]) // 2):
+        rep = encode_multiview(mv, tmp_path / "b.btfc", max_bytes=budget, **LF)
+        size = (tmp_path / "b.btfc").stat().st_size
+        assert size == rep["bytes"] <= budget and size >= 0.95 * budget, (size, budget)
+        assert rep["psnr_db"] > previous
+        previous = rep["psnr_db"]
+        (tmp_path / "b.btfc").unlink()
+    assert previous > free["psnr_db"]  # above the coding loss's size: spent, not ignored
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["f.btfc", "l.btfc"]  # no trial left
 
 
 def test_target_psnr_is_met_or_refused(tmp_path, mv):
@@ -168,6 +177,7 @@ def test_auto_chooses_as_the_single_view_chooser(tmp_path):
     file is the one its keywords give."""
     from btfcompress.codec.multiview import _model_fields, choose_model
     from btfcompress.core.multiview_btf import MultiViewBTF
+    from btfcompress.settings import EncodeSettings
     from btfcompress.strategies import auto as autobasis
 
     one = simulate_views("gravel", views=1, size=10, lights=20, seed=2, quiet=True)
@@ -179,9 +189,15 @@ def test_auto_chooses_as_the_single_view_chooser(tmp_path):
     got = choose_model(m)
     want, _ = autobasis.choose(autobasis.cross_validate(one.view(0))[0])
     assert got["choice"] == want.label() and got["encode"] == _model_fields(want)
+    # the encode scores as the single-view default does (image-coded: quant None), and
+    # codes by its rule (autobasis.default_coding: against the CV estimate)
+    want, _ = autobasis.choose(autobasis.cross_validate(one.view(0), quant=None)[0])
+    kw, rule = autobasis.default_coding(want, EncodeSettings())
+    assert kw["coding_loss"] > 0.2
     rep = encode_multiview(m, tmp_path / "a.btfc", basis="auto", view_rank=0, quiet=True)
-    assert rep["auto"]["choice"] == want.label()
-    encode_multiview(m, tmp_path / "b.btfc", view_rank=0, quiet=True, **_model_fields(want))
+    assert rep["auto"]["choice"]["label"] == want.label() and rep["auto"]["rule"] == rule
+    fields = _model_fields(want)
+    encode_multiview(m, tmp_path / "b.btfc", view_rank=0, quiet=True, **fields, **kw)
     assert (tmp_path / "a.btfc").read_bytes() == (tmp_path / "b.btfc").read_bytes()
     with pytest.raises(BtfError, match="basis 'auto' chooses the order"):
         encode_multiview(m, tmp_path / "c.btfc", basis="auto", order=2)

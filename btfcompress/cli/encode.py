@@ -371,6 +371,7 @@ DOC_CELLS = {
     "scene": ("scene", "torch", "single"),
     "numpy": ("fixed", "numpy", "single"),
     "multi-view": ("fixed", "torch", "multi"),
+    "multi-view auto": ("auto", "torch", "multi"),
 }
 
 

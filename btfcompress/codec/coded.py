@@ -270,11 +270,14 @@ def write_within(
     parts: FileParts,
     plan: Any,
     target_mse: float | None = None,
+    write=None,
 ) -> None:
     """Write a file of at most ``max_bytes`` that spends it: sized in a temporary file,
     re-allocated with what the header and tensors really take (until the file is within
     :data:`BUDGET_SLACK` of ``max_bytes``, or the allocation stops growing), then moved to
-    ``path`` (nothing is written there if it cannot fit)."""
+    ``path`` (nothing is written there if it cannot fit). ``write(path, parts, plan)``
+    writes one file (default :func:`write_coded`; the multi-view encoder passes its own)."""
+    write = write_coded if write is None else write
     from ..infra.atomic import commit
 
     path = Path(path)
@@ -283,7 +286,7 @@ def write_within(
         best = Path(tmp) / "best.btfc"
         have = 0
         for _ in range(6):
-            write_coded(trial, parts, plan)
+            write(trial, parts, plan)
             size = trial.stat().st_size
             fixed = size - plan.allocation.bytes
             if size <= max_bytes:

@@ -81,9 +81,11 @@ from ..core.protocol import compression_ratio, psnr_from_mse, stored_scale
 from ..infra.errors import BtfError, CodingLossWarning
 from ..infra.progress import progress
 from ..models import build_light_model, model_from_state
+from ..strategies.auto import _Trials
 from . import planes as pc
 from .container import ContainerReader, ContainerWriter
 from .decode import reconstruct_planes
+from .coded import write_within
 from .encode import CODING_LOSS_DB, CODING_TILE_ROWS
 from .limits import check_multiview_meta
 from .stages import Colour, Transfer
@@ -279,6 +281,7 @@ def encode_multiview(
     codec: str = "jpegxl",
     coding_loss: float = CODING_LOSS_DB,
     target_psnr: float | None = None,
+    cv: bool = False,
     max_bytes: int | None = None,
     lossless: bool = False,
     codec_effort: int | None = None,
@@ -300,13 +303,16 @@ def encode_multiview(
     data : MultiViewBTF, MultiViewSource or a path :func:`btfcompress.io.open_btf` reads
     basis, order, coeffs, chroma_coeffs, ridge, model_options, color, domain
         As for :func:`btfcompress.codec.encode`; one light model for all views.
-    quant, codec, coding_loss, target_psnr, max_bytes, lossless, codec_effort
+    quant, codec, coding_loss, target_psnr, cv, max_bytes, lossless, codec_effort
         As for :func:`btfcompress.codec.encode`: by default the mean and component
         planes are image-coded (JPEG XL) with the rate allocated over all of them;
-        ``target_psnr`` is met on the fitted (view, light) pairs and ``max_bytes``
-        bounds the whole file, or the encode is refused in one line. ``quant``
-        (``u8``, ``u16``, ``f16``, ``f32``) stores them uniformly quantised and
-        zstd-compressed instead (header version 1).
+        ``target_psnr`` is met on the fitted (view, light) pairs and ``max_bytes`` is
+        spent on the whole file (the least error within it), or the encode is refused
+        in one line. ``quant`` (``u8``, ``u16``, ``f16``, ``f32``) stores them uniformly
+        quantised and zstd-compressed instead (header version 1). With
+        ``basis="auto"`` they mean what they mean for one stack
+        (:func:`encode_auto_views`; ``cv``: ``target_psnr`` on the cross-validated
+        estimate, auto only).
     view_rank, view_energy : optional
         Components of the cross-view PCA: a rank (0 .. V - 1), or the smallest
         rank keeping this fraction of the variance. Default: all ``V - 1`` for
@@ -338,9 +344,6 @@ def encode_multiview(
         "color": color,
         "model_options": model_options,
     }
-    auto = None
-    if basis == "auto":  # the light model the single-view chooser picks on a few views
-        fields, auto = _auto_model(src, fields, domain, target_psnr)
     coding = {
         "quant": quant,
         "codec": codec,
@@ -350,7 +353,21 @@ def encode_multiview(
         "lossless": lossless,
         "codec_effort": codec_effort,
     }
-    plane_codec = _check_arguments(src, path, coding, view_rank, view_energy, tile_rows)
+    strategy = "auto" if basis == "auto" else "fixed"
+    plane_codec = _check_arguments(
+        src, path, coding, view_rank, view_energy, tile_rows, strategy=strategy, cv=cv
+    )
+    if basis == "auto":  # the single-view rules, on trial encodes of every view
+        rest = {
+            "domain": domain,
+            "ridge": ridge,
+            "view_rank": view_rank,
+            "view_energy": view_energy,
+            "tile_rows": tile_rows,
+            "learn_texels": learn_texels,
+            "mapper": mapper,
+        }
+        return encode_auto_views(src, path, fields, coding, rest, cv=cv, quiet=quiet)
     job = _prepare(src, fields, domain, ridge, learn_texels, mapper, quiet)
     if quant is not None:
         report = _encode_quantised(job, path, quant, view_rank, view_energy, tile_rows or 64)
@@ -361,21 +378,7 @@ def encode_multiview(
             job, path, plane_codec, targets, max_bytes, view_rank, view_energy, rows
         )
     report.update(basis=fields["basis"], encode_seconds=time.perf_counter() - start)
-    if auto is not None:
-        report["auto"] = auto
     return report
-
-
-def _auto_model(src, fields: dict[str, Any], domain: str, target_psnr) -> tuple[dict, dict]:
-    """``basis="auto"``: the light-model fields :func:`choose_model` picks (the caller's
-    ``model_options`` on top of the chosen ones), and its record for the report."""
-    if any(fields[name] is not None for name in ("order", "coeffs", "chroma_coeffs")):
-        raise BtfError("basis 'auto' chooses the order and coefficients; give neither")
-    auto = choose_model(src, domain=domain, target_psnr=target_psnr)
-    chosen = dict(auto["encode"])
-    options = {**(chosen["model_options"] or {}), **(fields["model_options"] or {})} or None
-    names = ("basis", "order", "coeffs", "color", "chroma_coeffs")
-    return {**{name: chosen[name] for name in names}, "model_options": options}, auto
 
 
 def _prepare(src, fields: dict[str, Any], domain, ridge, learn_texels, mapper, quiet) -> _Job:
@@ -417,39 +420,46 @@ def _model_fields(cand) -> dict[str, Any]:
     return {name: getattr(s, name) for name in names}
 
 
-def choose_model(
-    data, *, views: int = AUTO_VIEWS, domain: str = "stored", target_psnr: float | None = None
-) -> dict[str, Any]:
-    """The light model ``basis="auto"`` encodes every view with.
+def scored_views(
+    data,
+    *,
+    views: int = AUTO_VIEWS,
+    domain: str = "stored",
+    quant: str | None = "u8",
+    targeted: bool = False,
+    quiet: bool | None = None,
+) -> tuple[list, dict[str, Any]]:
+    """Every auto candidate scored on ``views`` views spread evenly over the file.
 
-    :func:`btfcompress.strategies.auto.cross_validate` scores every candidate on ``views``
-    views spread evenly over the file (their own lights); a candidate's score is the
-    PSNR of its mean cross-validated MSE over those views, and
-    :func:`btfcompress.strategies.auto.choose` picks as for one stack (the fewest
-    coefficients within the knee of the best, or the fewest meeting ``target_psnr``
-    on the fitted lights). Data-driven candidates only when every view has the same
-    lights (the multi-view encoder learns one model for all).
+    :func:`btfcompress.strategies.auto.cross_validate` scores each view at its own lights
+    (leave-one-light-out, ``quant`` as for one stack); a candidate's ``cv_psnr_db`` is
+    the PSNR of its mean CV MSE over those views (**the multi-view CV estimate**: the
+    error at a light not captured, at a measured view), its ``fit_psnr_db`` the same
+    mean of the fitted-light MSEs. Data-driven candidates only when every view has the
+    same lights (the multi-view encoder learns one model for all); a target's or a
+    budget's (``targeted``) larger ones as for one stack.
 
     Returns
     -------
-    dict
-        ``encode`` (the keywords for :func:`encode_multiview`: basis, order, coeffs,
-        model_options, color, chroma_coeffs), ``choice`` and ``runner_up`` (labels),
-        ``views`` (the indices scored), ``cv_psnr_db``.
+    (candidates, info)
+        The combined candidates and facts about the run (``views``: the indices scored).
     """
     import dataclasses
 
     from ..strategies import auto as autobasis
+    from ..strategies.candidates import DATA_DRIVEN, TARGET_DATA_DRIVEN
 
     src = _as_source(data)
     nv = src.num_views
     picks = sorted({round(i * (nv - 1) / max(1, views - 1)) for i in range(min(views, nv))})
     same = all(torch.equal(src.light_dirs[v], src.light_dirs[0]) for v in range(nv))
-    driven = None if same else []
+    driven = [*DATA_DRIVEN, *(TARGET_DATA_DRIVEN if targeted else [])] if same else []
     with warnings.catch_warnings():  # the chooser's own trial encodes are not the file
         warnings.simplefilter("ignore", CodingLossWarning)
         runs = [
-            autobasis.cross_validate(src.read_view(v), domain=domain, data_driven=driven)
+            autobasis.cross_validate(
+                src.read_view(v), domain=domain, quant=quant, data_driven=driven, quiet=quiet
+            )
             for v in picks
         ]
     combined = []
@@ -461,16 +471,146 @@ def choose_model(
                 cands[0],
                 cv_psnr_db=_mean_psnr([c.cv_psnr_db for c in cands]),
                 fit_psnr_db=_mean_psnr([c.fit_psnr_db for c in cands]),
+                cv_fold_psnr_db=[],
             )
         )
-    chosen, runner = autobasis.choose(combined, target_psnr=target_psnr)
+    info = {
+        **{k: v for k, v in runs[0][1].items() if k not in ("seconds", "candidates")},
+        "views": picks,
+        "estimate": "mean leave-one-light-out MSE over the views scored",
+        "candidates": len(combined),
+        "seconds": sum(i["seconds"] for _, i in runs),
+    }
+    return combined, info
+
+
+def choose_model(
+    data,
+    *,
+    views: int = AUTO_VIEWS,
+    domain: str = "stored",
+    target_psnr: float | None = None,
+    quant: str | None = "u8",
+) -> dict[str, Any]:
+    """The light model :func:`btfcompress.strategies.auto.choose` picks from
+    :func:`scored_views` (the fewest coefficients within the knee of the best, or the
+    fewest meeting ``target_psnr`` on the fitted lights), on the estimates alone.
+
+    Returns
+    -------
+    dict
+        ``encode`` (the keywords for :func:`encode_multiview`: basis, order, coeffs,
+        model_options, color, chroma_coeffs), ``choice`` and ``runner_up`` (labels),
+        ``views`` (the indices scored), ``cv_psnr_db``.
+    """
+    from ..strategies import auto as autobasis
+
+    cands, info = scored_views(
+        data, views=views, domain=domain, quant=quant, targeted=target_psnr is not None
+    )
+    chosen, runner = autobasis.choose(cands, target_psnr=target_psnr)
     return {
         "encode": _model_fields(chosen),
         "choice": chosen.label(),
         "runner_up": None if runner is None else runner.label(),
-        "views": picks,
+        "views": info["views"],
         "cv_psnr_db": chosen.cv_psnr_db,
     }
+
+
+def encode_auto_views(
+    src, path: Path, fields: dict[str, Any], coding: dict[str, Any], rest: dict[str, Any],
+    *, cv: bool = False, quiet: bool | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """``basis="auto"`` on every view: the single-view rules of
+    :mod:`btfcompress.strategies.auto`, on :func:`scored_views`' candidates, each trial a
+    whole multi-view encode (:class:`_ViewTrials`).
+
+    No target: :func:`~btfcompress.strategies.auto.default_point` (its planes coded so
+    that the file's CV estimate is at most ``coding_loss`` below the model's);
+    ``max_bytes``: :func:`~btfcompress.strategies.auto.meet_budget` (spent, the best
+    file CV estimate kept; ``auto.budget_used``, ``auto.budget_note``); ``target_psnr``:
+    :func:`~btfcompress.strategies.auto.meet_target` (``cv``: on the file's CV
+    estimate). The file's CV estimate is the candidate's plus the coding's measured
+    error over every (view, light) (:func:`~btfcompress.strategies.auto.file_cv_mse`).
+    ``fields``: the light-model keywords (all None but ``model_options``, which is laid
+    over the chosen model's); ``coding``: the coding keywords; ``rest``: the others.
+    """
+    from ..infra.atomic import atomic_file
+    from ..settings import EncodeSettings
+    from ..strategies import auto as autobasis
+
+    t0 = time.perf_counter()
+    if any(fields[name] is not None for name in ("order", "coeffs", "chroma_coeffs")):
+        raise BtfError("basis 'auto' chooses the order and coefficients; give neither")
+    max_bytes, target = coding["max_bytes"], coding["target_psnr"]
+    cands, info = scored_views(
+        src,
+        domain=rest["domain"],
+        quant=coding["quant"],
+        targeted=max_bytes is not None or target is not None,
+        quiet=quiet,
+    )
+    search_seconds = time.perf_counter() - t0
+    untargeted = {**coding, "target_psnr": None, "max_bytes": None}
+    base = EncodeSettings(**{k: v for k, v in untargeted.items()})
+    with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
+        trials = _ViewTrials(src, base, Path(tmp), quiet)
+        trials.keywords = {**untargeted, **rest, "model_options": fields["model_options"]}
+        trials.target, trials.cv = target, cv
+        if max_bytes is not None:
+            shape = (src.num_lights, src.channels)
+            pick = autobasis.meet_budget(cands, trials, max_bytes, coding["quant"], shape, quiet)
+        elif target is not None:
+            pick = autobasis.meet_target(cands, trials, target, cv, quiet)
+        else:
+            pick = autobasis.default_point(cands, trials)
+        best = pick.report.pop("_file")
+        with atomic_file(path) as out:
+            out.write_bytes(best.read_bytes())
+    report = pick.report
+    report["path"] = str(path)
+    report["encode_seconds"] = time.perf_counter() - t0
+    report["auto"] = autobasis.auto_report(pick, trials.tried, info, search_seconds)
+    if max_bytes is not None:
+        report["auto"]["budget_used"] = report["bytes"] / max_bytes
+        report["auto"]["budget_note"] = pick.note
+    return report
+
+
+class _ViewTrials(_Trials):
+    """Auto's trial encodes (:class:`btfcompress.strategies.auto._Trials`), each a whole
+    multi-view encode: ``keywords`` are :func:`encode_multiview`'s besides the model
+    (the caller's ``model_options`` laid over the candidate's)."""
+
+    keywords: dict[str, Any]
+    #: the user's fitted-light target (a goal auto derives is any other ``target_psnr``)
+    target: float | None = None
+    cv: bool = False
+
+    def encode(self, cand, out: Path, **kw) -> dict[str, Any]:
+        rep = self._encode(cand, out, **kw)
+        goal = kw.get("target_psnr")
+        if goal is None or rep.get("psnr_unquantised_db") is None:
+            return rep
+        if not self.cv and goal == self.target:  # the user's own fitted target
+            return rep
+        # a goal auto set from the candidate's fitted estimate (autobasis.fitted_goal): the
+        # coding noise it allows, mse(goal) - that estimate, over the file's own unquantised
+        # error (the views scored need not fit as the whole file does)
+        room = 10 ** (-goal / 10) - 10 ** (-(cand.fit_psnr_db or math.inf) / 10)
+        real = psnr_from_mse(10 ** (-rep["psnr_unquantised_db"] / 10) + max(room, 0.0))
+        if room > 0 and abs(real - goal) > 0.01:
+            out.unlink()
+            rep = self._encode(cand, out, **{**kw, "target_psnr": real})
+        return rep
+
+    def _encode(self, cand, out: Path, **kw) -> dict[str, Any]:
+        chosen = _model_fields(cand)
+        given = self.keywords.get("model_options") or {}
+        keywords = {**self.keywords, **chosen, **kw}
+        keywords["model_options"] = {**(chosen["model_options"] or {}), **given} or None
+        return encode_multiview(self.source, out, quiet=True, **keywords)
 
 
 def _mean_psnr(values: list[float | None]) -> float | None:
@@ -480,13 +620,20 @@ def _mean_psnr(values: list[float | None]) -> float | None:
     return psnr_from_mse(sum(10 ** (-v / 10) for v in values) / len(values))
 
 
-def _check_arguments(src, path, coding: dict[str, Any], view_rank, view_energy, tile_rows):
+def _check_arguments(
+    src, path, coding: dict[str, Any], view_rank, view_energy, tile_rows, *, strategy, cv
+):
     """One-line errors for bad arguments (``coding``: the coding fields,
-    :func:`btfcompress.settings.check_coding`); the plane codec (None with ``quant``)."""
+    :func:`btfcompress.settings.check_coding`, for ``strategy`` "fixed" or "auto"); the
+    plane codec (None with ``quant``)."""
     from ..settings import check_coding
     from .encode import _check_output
 
-    check_coding(coding)  # as for a fixed light model: a quantised file meets no target
+    check_coding(coding, strategy=strategy)  # fixed: a quantised file meets no target
+    if cv and strategy != "auto":
+        raise BtfError("cv: only with basis='auto' (a fixed basis meets target_psnr exactly)")
+    if cv and coding["target_psnr"] is None:
+        raise BtfError("cv: only with target_psnr (the cross-validated estimate meets it)")
     quant, codec = coding["quant"], coding["codec"]
     plane_codec = None if quant is not None else pc.get_codec(codec, effort=coding["codec_effort"])
     if view_rank is not None and view_energy is not None:
@@ -830,10 +977,11 @@ def _encode_coded(job, path, plane_codec, targets, max_bytes, view_rank, view_en
             f"target_psnr {targets['target_psnr']}: the light model and view rank reach at "
             f"most {psnr_from_mse(base):.2f} dB on the fitted (view, light) pairs"
         )
-    target_mse, _ = _coding_target(base, max_bytes=None, **targets)
+    # a budget is a target, as for one stack: the least error within it
+    target_mse, within = _coding_target(base, max_bytes=max_bytes, **targets)
     gains = np.concatenate([setup.gains, np.tile(setup.gains / nv, pca.rank)])
     tiles = _Stacked(pca, p, h, w, [[y0, min(h, y0 + rows)] for y0 in range(0, h, rows)])
-    budget = None if max_bytes is None else max(0, max_bytes - _overhead(job, pca))
+    budget = None if within is None else max(0, within - _overhead(job, pca))
     plan = pc.plan_coding(
         tiles,
         len(tiles),
@@ -847,7 +995,11 @@ def _encode_coded(job, path, plane_codec, targets, max_bytes, view_rank, view_en
     )
     with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
         trial = Path(tmp) / "trial.btfc"
-        _write_within(trial, max_bytes, job, plan, tiles, pca, setup.rotation, target_mse)
+        parts = (job, tiles, pca, setup.rotation)
+        if within is None:
+            _write_parts(trial, parts, plan)
+        else:  # re-allocated on the written size until it spends the budget
+            write_within(trial, within, parts, plan, write=_write_parts)
         sse, count = _decoded_error(job, trial)
         mse = sse / max(count, 1)
         if targets["target_psnr"] is not None and psnr_from_mse(mse) < targets["target_psnr"]:
@@ -888,22 +1040,11 @@ def _overhead(job: _Job, pca: _ViewPCA) -> int:
     )
 
 
-def _write_within(trial, max_bytes, job, plan, tiles, pca, rotation, target_mse) -> None:
-    """Write ``trial``; with ``max_bytes``, re-allocate with what the header and tensors
-    really take until the whole file fits, or refuse in one line."""
-    for _ in range(6):
-        _write_coded(trial, job, plan, tiles, pca, rotation)
-        size = trial.stat().st_size
-        if max_bytes is None or size <= max_bytes:
-            return
-        fixed = size - plan.allocation.bytes
-        if fixed > max_bytes:
-            raise BtfError(
-                f"max_bytes {max_bytes}: even the smallest file takes {fixed} bytes "
-                f"(header, light model, view scores)"
-            )
-        plan.reallocate(max_bytes=max_bytes - fixed - 16, target_mse=target_mse)
-    raise BtfError(f"max_bytes {max_bytes}: the allocation did not converge; raise it")
+def _write_parts(path, parts, plan) -> None:
+    """:func:`_write_coded` of ``parts`` ``(job, tiles, pca, rotation)``: the writer
+    :func:`btfcompress.codec.coded.write_within` calls."""
+    job, tiles, pca, rotation = parts
+    _write_coded(path, job, plan, tiles, pca, rotation)
 
 
 def _write_coded(path, job: _Job, plan, tiles: _Stacked, pca: _ViewPCA, rotation) -> None:

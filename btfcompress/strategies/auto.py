@@ -357,17 +357,23 @@ class _Trials:
         self.source, self.base, self.folder, self.quiet = source, base, folder, quiet
         self.tried: list[dict[str, Any]] = []
 
+    def encode(self, cand: Candidate, out: Path, **kw) -> dict[str, Any]:
+        """One trial file: ``cand`` encoded to ``out`` (the multi-view encoder's trials,
+        :mod:`btfcompress.codec.multiview`, override this and nothing else)."""
+        from .. import codec
+
+        return codec.encode(self.source, out, cand.settings(self.base), quiet=True, **kw)
+
     def run(self, cand: Candidate, **kw) -> dict[str, Any] | None:
         """Encode ``cand`` with the settings changed by ``kw``; None (and the error
         in ``tried``) when the encode refuses."""
-        from .. import codec
         from ..core.protocol import psnr_from_mse
 
         out = self.folder / f"trial{len(self.tried)}.btfc"
         try:
             with warnings.catch_warnings():  # a trial's coding loss is auto's own choice
                 warnings.simplefilter("ignore", CodingLossWarning)
-                rep = codec.encode(self.source, out, cand.settings(self.base), quiet=True, **kw)
+                rep = self.encode(cand, out, **kw)
         except BtfError as exc:
             self.tried.append({"label": cand.label(), "error": str(exc)})
             return None
