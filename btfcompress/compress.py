@@ -74,8 +74,9 @@ _SINGLE_ONLY = "not available with multi-view encoding"
 _REMOTE = "a single light stack is spread over workers only with a fixed basis"
 
 #: field -> {scope: reason}. Scopes: a strategy, an engine, a layout or
-#: ``"strategy/layout"``; a cell is refused when any of its scopes has a reason. (NumPy: :data:`NUMPY_FIELDS`; multi-view coding:
-#: :data:`MULTI_CODING`, checked against ``encode_multiview``'s signature.)
+#: ``"strategy/layout"``; a cell is refused when any of its scopes has a reason. (NumPy:
+#: :data:`NUMPY_FIELDS`; multi-view coding: :data:`MULTI_CODING`, checked against
+#: ``encode_multiview``'s signature.)
 _TABLE: dict[str, dict[str, str]] = {
     "order": {"auto": _AUTO_CHOOSES},
     "coeffs": {"auto": _AUTO_CHOOSES},

@@ -83,9 +83,9 @@ from ..infra.progress import progress
 from ..models import build_light_model, model_from_state
 from ..strategies.auto import _Trials
 from . import planes as pc
+from .coded import write_within
 from .container import ContainerReader, ContainerWriter
 from .decode import reconstruct_planes
-from .coded import write_within
 from .encode import CODING_LOSS_DB, CODING_TILE_ROWS
 from .limits import check_multiview_meta
 from .stages import Colour, Transfer
