@@ -1,6 +1,6 @@
 """Cross-view against per-view coding of a multi-view BTF: bytes at equal PSNR.
 
-``python -m eval.multiview [--views 16 --size 32 --lights 150 --json]``
+``python -m eval.multiview [--views 16 --size 32 --lights 150 --json] [--auto]``
 
 The simulated gravel BTF (``btfcompress simulate gravel --views N``: views on
 whole degrees up to 75 degrees from the normal, Fibonacci lights) is coded two
@@ -15,6 +15,14 @@ Each cross-view point's bytes are compared with the per-view bytes at the same
 PSNR, interpolated on the per-view (log bytes, PSNR) curve over the orders
 (points outside the per-view curve's PSNR range are not compared). PSNR on the
 stored scale (linear float input: peak 1.0), every view, light, texel and channel.
+
+``--auto`` measures multi-view ``basis="auto"`` against held-out lights instead: the
+lights of stratified fold 0 (a fifth, spanning the dome) are withheld from every view,
+the rest encoded (``compress``, no options), the file decoded at the withheld lights.
+Before: the code before [plan] (the light model of ``choose_model``, scored with the u8
+estimate, coded at ``--coding-loss`` on the fitted lights); after: the default today
+(scored as coded, coded against the CV estimate); and ``--max-bytes`` at 1.5 times the
+default's bytes. Bytes, fitted PSNR, held-out PSNR, and the report's estimates.
 
 ``--coded`` adds the image-coded planes (the default of both encoders, JPEG XL, the
 rate allocated at ``--coding-loss``): the coded multi-view file (every component, the
@@ -150,6 +158,79 @@ def run(
     }
 
 
+def held_out(mv, fold: int = 0):
+    """``(fitted, held)``: ``mv`` at the lights of stratified fold ``fold``'s fitted set,
+    and the withheld light indices (the same lights in every view)."""
+    import torch
+
+    from btfcompress.core.multiview_btf import MultiViewBTF
+    from btfcompress.core.protocol import stratified_folds
+
+    dirs = mv.light_dirs[0]
+    if not all(torch.equal(d, dirs) for d in mv.light_dirs):
+        raise SystemExit("--auto: needs the same lights in every view")
+    fit, held = stratified_folds(dirs.double(), 5)[fold]
+    sub = MultiViewBTF(
+        mv.values[:, fit].contiguous(), mv.view_dirs, mv.light_dirs[:, fit].contiguous()
+    )
+    return sub, held
+
+
+def held_out_psnr(path: Path, mv, held: list[int]) -> float:
+    """PSNR of the multi-view file at the withheld lights, over every view (stored scale)."""
+    from btfcompress.codec.multiview import open_multiview
+
+    stack = open_multiview(path)
+    sse, n = 0.0, 0
+    for v in range(mv.num_views):
+        d = stack.decode(v, mv.light_dirs[v, held]).values.double()
+        sse += float((d - mv.values[v, held].double()).square().sum())
+        n += d.numel()
+    return -10 * math.log10(sse / n)
+
+
+def auto_rule(mv, tmp: Path, coding_loss: float = 0.2) -> list[dict]:
+    """The rows of ``--auto`` (module docstring)."""
+    import btfcompress
+    from btfcompress.codec.multiview import choose_model, encode_multiview
+
+    fitted, held = held_out(mv)
+    rows = []
+
+    def row(name, path, rep, **extra):
+        auto = rep.get("auto") or {}
+        rows.append(
+            {
+                "encode": name,
+                "bytes": rep["bytes"],
+                "psnr_db": rep["psnr_db"],
+                "held_out_psnr_db": held_out_psnr(path, mv, held),
+                "choice": (auto.get("choice") or {}).get("label", extra.pop("choice", None)),
+                "cv_psnr_db": auto.get("cv_psnr_db", extra.pop("cv_psnr_db", None)),
+                "file_cv_estimate_db": auto.get("file_cv_estimate_db"),
+                "coding_loss_fitted_db": rep.get("coding_loss_db"),
+                "coding_loss_cv_db": auto.get("coding_loss_cv_db"),
+                "budget_used": auto.get("budget_used"),
+                "seconds": rep["encode_seconds"],
+                **extra,
+            }
+        )
+
+    old = choose_model(fitted)  # the code before: u8-scored, coded on the fitted lights
+    path = tmp / "before.btfc"
+    rep = encode_multiview(fitted, path, coding_loss=coding_loss, quiet=True, **old["encode"])
+    row("before: auto, coded on the fitted lights", path, rep, choice=old["choice"],
+        cv_psnr_db=old["cv_psnr_db"])  # fmt: skip
+    path = tmp / "after.btfc"
+    rep = btfcompress.compress(fitted, path, coding_loss=coding_loss, quiet=True)
+    row("after: auto, coded against the CV estimate", path, rep)
+    budget = int(1.5 * rep["bytes"])
+    path = tmp / "budget.btfc"
+    rep = btfcompress.compress(fitted, path, max_bytes=budget, quiet=True)
+    row(f"after: --max-bytes {budget:,} (1.5 x)", path, rep)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m eval.multiview", description=__doc__.splitlines()[0]
@@ -161,14 +242,54 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--coded", action="store_true", help="add the image-coded files")
     p.add_argument("--coding-loss", type=float, default=0.2)
+    p.add_argument("--auto", action="store_true", help="basis=auto against held-out lights")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    if a.auto:
+        return _main_auto(a)
     orders = [int(k) for k in a.orders.split(",")]
     doc = run(a.views, a.size, a.lights, orders, a.seed, a.coding_loss if a.coded else None)
     if a.json:
         print(json.dumps(doc, allow_nan=False))
         return 0
     print_tables(doc)
+    return 0
+
+
+def _main_auto(a) -> int:
+    """``--auto``: the rows of :func:`auto_rule`, as JSON or a Markdown table."""
+    import warnings
+
+    from btfcompress.infra.errors import CodingLossWarning
+    from btfcompress.simulate import simulate_views
+
+    mv = simulate_views(
+        "gravel", views=a.views, size=a.size, lights=a.lights, seed=a.seed, quiet=True
+    )
+    with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():
+        warnings.simplefilter("ignore", CodingLossWarning)
+        rows = auto_rule(mv, Path(d), a.coding_loss)
+    if a.json:
+        print(json.dumps({"views": a.views, "size": a.size, "lights": a.lights, "rows": rows}))
+        return 0
+
+    def num(x, fmt=".2f"):
+        return "-" if x is None else format(x, fmt)
+
+    print(f"gravel, {a.views} views x {a.lights} lights (a fifth withheld), {a.size}x{a.size}")
+    print(
+        "| encode | model | bytes | fitted PSNR | held-out PSNR | CV estimate (model) | "
+        "CV estimate (file) | coding loss fitted / CV | budget used |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        used = "-" if r["budget_used"] is None else f"{100 * r['budget_used']:.1f} %"
+        print(
+            f"| {r['encode']} | {r['choice']} | {r['bytes']:,} | {r['psnr_db']:.2f} | "
+            f"{r['held_out_psnr_db']:.2f} | {num(r['cv_psnr_db'])} | "
+            f"{num(r['file_cv_estimate_db'])} | {num(r['coding_loss_fitted_db'])} / "
+            f"{num(r['coding_loss_cv_db'])} | {used} |"
+        )
     return 0
 
 

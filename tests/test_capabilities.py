@@ -59,7 +59,7 @@ EXAMPLES: dict[str, dict] = {
     "cv": {"cv": True, "target_psnr": 20.0},
     "max_bytes": {"max_bytes": 60000},
     "scene_tol": {"scene_tol": 0.01},
-    "view_rank": {"view_rank": 1},
+    "view_rank": {"view_rank": 0},
     "view_energy": {"view_energy": 0.9},
     "workers": {"workers": 2},
     "dask": {"dask": "tcp://127.0.0.1:9"},  # not run: the same cells as workers
@@ -164,3 +164,37 @@ def test_cell(inputs, tmp_path, capsys, cell, field):
         assert not out.exists() and list(tmp_path.iterdir()) == []
         named = [FLAGS[n] for n in settings.changed()]
         assert any(flag in err for flag in named), err
+
+
+#: Options that work but cannot change this input's multi-view file (why), in
+#: :func:`test_multi_view_options_take_effect`.
+NO_OP = {
+    "domain": "the simulated input is linear: its stored scale is the linear one",
+    "view_energy": "two views: one component holds all the variance, at any energy",
+    "workers": "the same bytes by design (tests/test_determinism.py)",
+    "dask": "the same bytes by design",
+}
+
+
+@pytest.mark.parametrize("strategy", ["fixed", "auto"])
+def test_multi_view_options_take_effect(inputs, tmp_path, strategy):
+    """No option the table lets through on a multi-view input is silently ignored: each
+    one changes the file (or, in :data:`NO_OP`, cannot on this input)."""
+    import hashlib
+
+    import btfcompress
+
+    base = BASES[strategy, "torch"]
+
+    def digest(changes: dict, name: str) -> str:
+        out = tmp_path / f"{name}.btfc"
+        btfcompress.compress(inputs["multi"], out, quiet=True, **changes)
+        return hashlib.sha256(out.read_bytes()).hexdigest()
+
+    plain = digest(base, "base")
+    for field in FIELDS:
+        changes = {**base, **EXAMPLES[field]}
+        settings = EncodeSettings(**changes)
+        if field in NO_OP or expected(settings, "multi") is not None:
+            continue
+        assert digest(changes, field) != plain, f"{strategy}: {field} changed nothing"
