@@ -7,10 +7,12 @@ Per shared capture, on the lights of a stratified fold's fitted part (fold 0 by 
 each PCA size with each extension of
 :data:`btfcompress.strategies.candidates.PCA_EXTENSIONS`. Prints one Markdown row per
 capture and size: the leave-one-out estimate with the default extension, with each other
-one, and the best analytic candidate's (label and coefficients) for comparison.
-``--withheld K ...``: also encode ``--basis pca --coeffs K`` (``f32`` planes: the model,
-not the coding) with each extension from the fold's fitted lights and print its PSNR on
-the fitted and on the withheld lights (the stored 8-bit scale, as :mod:`eval.rate_targets`).
+one, and the best analytic candidate's (label and coefficients) for comparison
+(``--more``: also legendre-fourier 2 and 3 with the constant and relight's rbf, which
+auto does not score). ``--withheld K ...``: also encode ``--basis pca --coeffs K``
+(``f32`` planes: the model, not the coding) with each extension from the fold's fitted
+lights and print its PSNR on the fitted and on the withheld lights (the stored 8-bit
+scale, as :mod:`eval.rate_targets`).
 """
 
 from __future__ import annotations
@@ -21,17 +23,36 @@ from pathlib import Path
 SIZES = (3, 6, 9, 12, 16, 20, 24)
 
 
-def rows(root: Path, name: str, fold: int = 0) -> list[dict]:
+#: ``--more``: extensions scored beside :data:`PCA_EXTENSIONS` (not auto's candidates).
+MORE = [
+    {"name": "legendre-fourier", "order": 2, "constant": True, "even": False},
+    {"name": "legendre-fourier", "order": 3, "constant": True, "even": False},
+    {"name": "rbf", "sigma": 0.125},
+]
+
+
+def rows(root: Path, name: str, fold: int = 0, more: bool = False) -> list[dict]:
     """``[{"capture", "k", "default", "<extension label>": dB, ..., "analytic", "analytic_db",
-    "analytic_coeffs"}]`` for every PCA size the sample supports."""
-    from btfcompress import io
+    "analytic_coeffs"}]`` for every PCA size the sample supports (``more``: the
+    :data:`MORE` extensions too)."""
+    from btfcompress import codec, io
     from btfcompress.core.protocol import split_btf
     from btfcompress.strategies import auto as autobasis
-    from btfcompress.strategies.candidates import extension_label
+    from btfcompress.strategies import cv
+    from btfcompress.strategies.candidates import PCA_EXTENSIONS, extension_label
 
     btf = io.open_stack(root / name).read()
     fit, _ = split_btf(btf, {"scheme": "stratified", "folds": 5})[fold]
-    cands, _ = autobasis.cross_validate(fit, quant=None, data_driven=[("pca", list(SIZES))])
+    source = codec.as_source(fit)
+    cands, _ = cv.cross_validate_sample(
+        autobasis._sample(source, autobasis.SAMPLE_TEXELS),
+        source.light_dirs.double().numpy(),
+        color_space=source.color_space,
+        bit_depth=source.bit_depth,
+        quant=None,
+        data_driven=[("pca", list(SIZES))],
+        extensions=PCA_EXTENSIONS + (MORE if more else []),
+    )
     analytic = max((c for c in cands if c.order is not None), key=lambda c: c.cv_psnr_db)
     out = []
     for k in SIZES:
@@ -109,10 +130,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--fold", type=int, default=0)
     parser.add_argument("--withheld", type=int, nargs="*", default=[], metavar="K")
+    parser.add_argument("--more", action="store_true", help="also score the MORE extensions")
     args = parser.parse_args(argv)
     table = []
     for name in args.captures:
-        table += rows(Path(args.data), name, args.fold)
+        table += rows(Path(args.data), name, args.fold, args.more)
     print(markdown(table))
     if args.withheld:
         print("\n| capture | PCA k | extension | fitted (dB) | withheld (dB) |")
