@@ -96,11 +96,13 @@ __all__ = [
     "CompressedBTF",
     "choose_model",
     "MultiViewHeader",
+    "encode_auto_views",
     "encode_multiview",
     "describe_multiview",
     "is_multiview_file",
     "multiview_bound",
     "open_multiview",
+    "scored_views",
 ]
 
 #: ``meta["kind"]`` of a multi-view ``.btfc``.
