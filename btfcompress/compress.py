@@ -218,7 +218,7 @@ def layout_of(source: Any, settings: EncodeSettings) -> str:
 
 def _resolve(settings: EncodeSettings, layout: str) -> EncodeSettings:
     """The default model (no basis given): ``basis="auto"`` on every layout (multi-view: the
-    light model chosen on a few views, :func:`btfcompress.codec.multiview.choose_model`)."""
+    light model scored on a few views, :func:`btfcompress.codec.multiview.encode_auto_views`)."""
     if settings.basis is None:
         return settings.replace(basis="auto")
     return settings
