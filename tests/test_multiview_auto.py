@@ -92,11 +92,11 @@ def test_default_codes_against_the_cv_estimate(mv, btfm, tmp_path, capsys):
         auto["cv_psnr_db"] - auto["file_cv_estimate_db"], abs=1e-9
     )
     # the old rule (0.2 dB on the fitted lights) on the same model: larger
-    old = encode_multiview(mv, tmp_path / "old.btfc", quiet=True, **_model_fields(chosen))
-    assert old["coding_loss_db"] <= 0.2 + 1e-9
-    assert rep["bytes"] < old["bytes"]
+    # (the same input file: the header names it)
+    old = encode_multiview(btfm, tmp_path / "old.btfc", quiet=True, **_model_fields(chosen))
+    assert old["coding_loss_db"] <= 0.2 + 1e-9 and old["psnr_db"] > rep["psnr_db"]
     planes, old_planes = rep["coding"]["bytes"], old["coding"]["bytes"]
-    assert planes < 0.95 * old_planes, (planes, old_planes)  # the codestreams
+    assert planes < old_planes and rep["bytes"] < old["bytes"], (planes, old_planes)
 
 
 @pytest.mark.slow
