@@ -123,25 +123,38 @@ def test_max_bytes_is_spent_for_the_best_cv_estimate(btfm, default, tmp_path, ca
     assert not small.exists()
 
 
+@pytest.fixture(scope="module")
+def mixed(mv):
+    """``mv`` with other lights in every view (48 of the 60, each view leaving out another
+    fifth): no data-driven candidate (one learned model needs the same lights), so the
+    best-fitting candidates are the high orders that predict unseen lights worst."""
+    import torch
+
+    from btfcompress.core.multiview_btf import MultiViewBTF
+
+    keep = [[i for i in range(60) if (i + v) % 5] for v in range(mv.num_views)]
+    values = torch.stack([mv.values[v, k] for v, k in enumerate(keep)])
+    dirs = torch.stack([mv.light_dirs[v, k] for v, k in enumerate(keep)])
+    return MultiViewBTF(values.contiguous(), mv.view_dirs, dirs.contiguous())
+
+
 @pytest.mark.slow
-def test_target_bought_with_unseen_quality_is_refused(mv, btfm, scored, tmp_path, capsys):
+def test_target_bought_with_unseen_quality_is_refused(mixed, tmp_path):
     """A target only models that predict unseen lights > 0.5 dB worse than the best reach
     on the fitted lights: refused in one line, though such a fixed model meets it."""
-    cands, _ = scored
+    cands, _ = scored_views(mixed, quant=None, targeted=True, quiet=True)
     best = max(c.cv_psnr_db for c in cands)
     pool = autobasis.eligible(cands)
     target = round(max(c.fit_psnr_db for c in pool) + 0.5, 1)
     worse = [c for c in cands if c.fit_psnr_db > target + 0.5 and c not in pool]
     assert worse, "the data must have a model that buys fitted PSNR with unseen PSNR"
     out = tmp_path / "t.btfc"
-    capsys.readouterr()
-    rc = cli_main(["encode", str(btfm), "-o", str(out), "--quiet", "--target-psnr", str(target)])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and "impossible" in err, err
-    assert not out.exists() and list(tmp_path.iterdir()) == []
+    with pytest.raises(BtfError, match=f"target_psnr {target:g}: impossible") as e:
+        encode_multiview(mixed, out, basis="auto", target_psnr=target, quiet=True)
+    assert "\n" not in str(e.value) and not out.exists() and list(tmp_path.iterdir()) == []
     cheat = min(worse, key=lambda c: c.num_coeffs)  # the fixed model meets it, worse unseen
     rep = encode_multiview(
-        mv, tmp_path / "f.btfc", target_psnr=target, quiet=True, **_model_fields(cheat)
+        mixed, tmp_path / "f.btfc", target_psnr=target, quiet=True, **_model_fields(cheat)
     )
     assert rep["psnr_db"] >= target and cheat.cv_psnr_db < best - autobasis.TARGET_MARGIN_DB
 
