@@ -62,7 +62,7 @@ SELECTORS = {
 #: The multi-view coding settings: they work once ``encode_multiview`` takes them.
 MULTI_CODING = ("codec", "coding_loss", "lossless", "codec_effort", "max_bytes", "target_psnr")
 #: What the NumPy engine runs: basis=pca, coeffs=K, quant=u8 (it refuses any other value).
-NUMPY_FIELDS = ("basis", "coeffs", "quant", "engine")
+NUMPY_FIELDS = ("basis", "coeffs", "quant", "engine", "light_errors")
 NUMPY_VALUES = {"basis": ("pca",), "quant": ("u8",)}
 _ANY = object()
 
@@ -102,6 +102,7 @@ _TABLE: dict[str, dict[str, str]] = {
     "view_rank": {"single": "only for multi-view input (give all_views)"},
     "view_energy": {"single": "only for multi-view input (give all_views)"},
     "workers": {"auto": _REMOTE, "scene": _REMOTE},
+    "light_errors": {"multi": "not for multi-view files (the light search reads one view)"},
     "dask": {"auto": _REMOTE, "scene": _REMOTE},
 }
 
@@ -294,6 +295,15 @@ def _open_single(source, read_options):
 
 def _run_single(source, path, settings, engine, quiet, read_options) -> dict[str, Any]:
     stack = _open_single(source, read_options)
+    report = _encode_single(stack, path, settings, engine, quiet)
+    if settings.light_errors is not None:  # after any engine: from the file and the stack
+        from .lighting.error_model import store_error_model
+
+        report["light_errors_bytes"] = store_error_model(path, stack, settings.light_errors)
+    return report
+
+
+def _encode_single(stack, path, settings, engine, quiet) -> dict[str, Any]:
     if engine == "numpy":
         from .codec.numpy_engine import (
             auto_refusal,

@@ -65,7 +65,9 @@ class EncodeSettings:
     ``spatial_energy``, ``spatial_block``. ``tile_rows``. Targets: ``target_psnr`` (dB,
     fitted lights; ``cv``: on the cross-validated estimate), ``max_bytes``. Scene:
     ``scene`` (a path or a :class:`btfcompress.lighting.scene.Scene`), ``scene_tol``. Views:
-    ``all_views``, ``view_rank``, ``view_energy``. Where it runs: ``engine``, ``workers``
+    ``all_views``, ``view_rank``, ``view_energy``. Inverse lighting: ``light_errors``
+    (store the model's error at unseen lights with that many modes, for
+    :mod:`btfcompress.lighting.inverse`). Where it runs: ``engine``, ``workers``
     (a local Dask cluster) or ``dask`` (a scheduler address).
     """
 
@@ -103,6 +105,8 @@ class EncodeSettings:
     all_views: bool = False
     view_rank: int | None = None
     view_energy: float | None = None
+    # inverse lighting: the model's error at unseen lights, stored for ``btfcompress light``
+    light_errors: int | None = None
     # where it runs
     engine: str = "auto"
     workers: int | None = None
@@ -278,6 +282,7 @@ def _check_numbers(s: EncodeSettings) -> None:
         _positive_int(name, getattr(s, name), 0 if name == "order" else 1)
     _positive_int("workers", s.workers)
     _positive_int("view_rank", s.view_rank, 0)
+    _positive_int("light_errors", s.light_errors, 0)
     _positive_int("spatial_block", s.spatial_block)
     _finite("spatial_energy", s.spatial_energy, 0.0, 1.0 + 1e-12)
     _finite("view_energy", s.view_energy, 0.0, 1.0 + 1e-12)
@@ -374,5 +379,6 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "targets": ("target_psnr", "cv", "max_bytes"),
     "scene": ("scene", "scene_tol"),
     "views": ("all_views", "view_rank", "view_energy"),
+    "inverse lighting": ("light_errors",),
     "where it runs": ("engine", "workers", "dask"),
 }

@@ -376,3 +376,148 @@ def test_eval_calibration_leaves_each_capture_out():
     assert cov["a"]["within_radius"] == pytest.approx(2 / 20)  # errors 1, 2 <= 2.37
     assert cov["b"]["within_radius"] == 1.0
     assert cov["a"]["in_region"] == 1.0 and cov["a"]["truth_fits_worse"] == 0.0
+
+
+# --------------------------------------------------------------------------- error model
+
+
+def test_loo_residuals_match_brute_force_refits():
+    """The closed form ``r_i / (1 - h_ii)`` against refitting without each light."""
+    from btfcompress.bases import get_basis
+    from btfcompress.lighting.error_model import loo_residuals
+
+    gen = torch.Generator().manual_seed(3)
+    dirs = fibonacci_hemisphere(30)
+    values = torch.rand(30, 7, 3, generator=gen, dtype=torch.float64)
+    loo = loo_residuals(values, dirs, order=3)
+    design = get_basis("hsh", order=3).evaluate(dirs)
+    for i in (0, 11, 29):
+        keep = [j for j in range(30) if j != i]
+        coef = torch.linalg.lstsq(design[keep], values[keep].reshape(29, -1)).solution
+        pred = (design[i] @ coef).reshape(7, 3)
+        assert torch.allclose(loo[i], values[i] - pred, atol=1e-10)
+
+
+def _random_error_model(est, k=4, seed=0):
+    from btfcompress.lighting.error_model import ErrorModel
+
+    gen = torch.Generator().manual_seed(seed)
+    t, c = est.z.shape[1], est.shape[2]
+    resid = torch.randn(12, t, c, generator=gen, dtype=torch.float64)
+    resid = resid * (0.5 + torch.rand(t, c, generator=gen, dtype=torch.float64))
+    return ErrorModel.from_residuals(resid, modes=k)
+
+
+@pytest.mark.parametrize("gain", ["none", "grey", "colour"])
+def test_gls_objective_matches_dense_covariance(gravel_file, gain):
+    """``F`` with an error model equals ``min_g r^T Sigma^-1 r`` with the dense
+    ``Sigma^-1 = V^1/2 (I - U D U^T) V^1/2`` (and the gain that minimises it)."""
+    stack = open_compressed(gravel_file)
+    base = LightEstimator(stack, blocks=1)
+    em = _random_error_model(base)
+    est = LightEstimator(stack, blocks=1, error_model=em)
+    img = stack.decode(_unit(UNFITTED[1])[None]).values[0].to(torch.float64)
+    gen = torch.Generator().manual_seed(8)
+    img = img * 0.8 + 0.02 * torch.rand(img.shape, generator=gen, dtype=torch.float64)
+    fit = est.fitting_domain(img.reshape(-1, 3))
+    v = em.weights
+    stats = est.statistics(fit, v).total()
+    dirs = fibonacci_hemisphere(4)
+    a, b = est.parts(dirs)
+    f, g = objective(stats, a, b, gain, em.shrink)
+    vals = stack.decode(dirs).values.to(torch.float64).reshape(4, -1, 3)
+    sv = v.sqrt().reshape(-1)
+    u = em.modes.reshape(em.modes.shape[0], -1)
+    prec = (
+        torch.diag(sv)
+        @ (torch.eye(sv.shape[0], dtype=torch.float64) - u.T @ torch.diag(em.shrink) @ u)
+        @ torch.diag(sv)
+    )
+    ch = torch.arange(3).repeat(vals.shape[1])  # the channel of each flattened sample
+    for n in range(4):
+        y = vals[n].reshape(-1)
+        p = fit.reshape(-1)
+        if gain == "none":
+            gn = torch.ones(3, dtype=torch.float64)
+        else:
+            basis = torch.stack([(ch == c).to(torch.float64) * y for c in range(3)], 1)
+            if gain == "grey":
+                basis = basis.sum(1, keepdim=True)
+            gn = torch.linalg.solve(basis.T @ prec @ basis, basis.T @ prec @ p)
+            gn = gn.expand(3) if gain == "grey" else gn
+        r = p - gn[ch] * y
+        assert math.isclose(float(f[0, n]), float(r @ prec @ r), rel_tol=1e-6)
+        assert torch.allclose(g[0, :, n], gn, rtol=1e-6)
+
+
+def test_error_model_keeps_exact_recovery(gravel_file):
+    """A decoded light is still found exactly with an error model (any weights/modes)."""
+    stack = open_compressed(gravel_file)
+    base = LightEstimator(stack)
+    est = LightEstimator(stack, error_model=_random_error_model(base, k=6, seed=4))
+    for light in UNFITTED:
+        w = _unit(light)
+        img = stack.decode(w[None]).values[0].to(torch.float64)
+        e = est.estimate(img, gain="grey")
+        assert float(angular_error_deg(e.direction, w)) < 0.02
+
+
+def test_error_model_projects_out_a_known_error_pattern(gravel_file):
+    """A photo off the model by a pattern the error model knows: plain least squares is
+    pulled away by degrees, the generalised least squares is not."""
+    from btfcompress.lighting.error_model import ErrorModel
+
+    stack = open_compressed(gravel_file)
+    base = LightEstimator(stack)
+    w = _unit(torch.tensor([0.4, -0.2, 0.6]))
+    img = stack.decode(w[None]).values[0].to(torch.float64)
+    # the pattern: a quarter of the image brighter (a lamp's uneven beam, a moved reflector)
+    quarter = torch.zeros(img.shape[:2], dtype=torch.float64)
+    quarter[: img.shape[0] // 2, : img.shape[1] // 2] = 1.0
+    pattern = (img * quarter[..., None]).reshape(-1, 3)
+    gen = torch.Generator().manual_seed(2)
+    amp = torch.randn(20, 1, 1, generator=gen, dtype=torch.float64)
+    noise = 1e-3 * torch.randn(20, *pattern.shape, generator=gen, dtype=torch.float64)
+    em = ErrorModel.from_residuals(amp * pattern[None] + noise, modes=2)
+    photo = (img.reshape(-1, 3) + 0.5 * pattern).reshape(img.shape)
+    plain = base.estimate(photo, gain="none")
+    gls = LightEstimator(stack, error_model=em).estimate(photo, gain="none")
+    assert float(angular_error_deg(plain.direction, w)) > 2.0
+    assert float(angular_error_deg(gls.direction, w)) < 0.5
+
+
+def test_light_errors_stored_through_the_front_door(tmp_path):
+    """``light_errors=K`` stores the error model of the fitted lights (quantised) in the
+    file, at the reported byte cost; the estimator reads it by default."""
+    import btfcompress
+    from btfcompress.codec.container import ContainerReader
+    from btfcompress.lighting.error_model import estimate_error_model, read_error_model
+
+    btf = simulate_surface("gravel", size=16, lights=40, seed=4, quiet=True)
+    plain, withe = tmp_path / "p.btfc", tmp_path / "e.btfc"
+    btfcompress.compress(btf, plain, basis="hsh", order=2, quant="u8", quiet=True)
+    rep = btfcompress.compress(
+        btf, withe, basis="hsh", order=2, quant="u8", quiet=True, light_errors=3
+    )
+    assert rep["light_errors_bytes"] == withe.stat().st_size - plain.stat().st_size > 0
+    a, b = open_compressed(plain), open_compressed(withe)
+    w = _unit(UNFITTED[0])[None]
+    assert torch.equal(a.decode(w).values, b.decode(w).values)  # the model is untouched
+    stored = read_error_model(ContainerReader(withe))
+    exact = estimate_error_model(btf, b.transfer, modes=3)
+    assert stored.modes.shape == (3, 16 * 16, 3)
+    assert torch.allclose(stored.strength, exact.strength)
+    assert float((stored.weights / exact.weights - 1).abs().max()) < 0.05  # 8-bit log scale
+    assert float((stored.modes - exact.modes).abs().max()) < 0.01 * float(exact.modes.abs().max())
+    est = LightEstimator(b)
+    assert est.error is not None and LightEstimator(b, error_model=False).error is None
+    assert LightEstimator(a).error is None
+    img = b.decode(w).values[0].to(torch.float64)
+    assert float(angular_error_deg(est.estimate(img, gain="none").direction, w[0])) < 0.05
+
+
+def test_light_errors_refused_for_multiview():
+    from btfcompress.compress import capability
+
+    assert capability("light_errors", "fixed", "torch", "multi") is not None
+    assert capability("light_errors", "fixed", "numpy", "single") is None

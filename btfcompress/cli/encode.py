@@ -195,6 +195,16 @@ def register(subparsers) -> None:
         "(default 0.001)",
     )
     p.add_argument(
+        "--light-errors",
+        type=int,
+        metavar="K",
+        default=None,
+        help="also store the model's error at unseen lights (per-sample weights and K "
+        "error modes, from the fitted lights' leave-one-out residuals), which `btfcompress "
+        "light` uses to weigh its search; costs about K + 1 bytes per texel and channel "
+        "before zstd (docs/inverse.md)",
+    )
+    p.add_argument(
         "--engine",
         default=DEFAULTS["engine"],
         choices=ENGINES,
@@ -239,6 +249,7 @@ FLAGS = {
     "all_views": "--all-views",
     "view_rank": "--view-rank",
     "view_energy": "--view-energy",
+    "light_errors": "--light-errors",
     "engine": "--engine",
     "workers": "--workers",
     "dask": "--dask",

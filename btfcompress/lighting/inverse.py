@@ -73,6 +73,7 @@ import numpy as np
 import torch
 
 from ..infra.errors import BtfError
+from .error_model import read_error_model
 
 __all__ = [
     "GAINS",
@@ -191,9 +192,20 @@ class Statistics:
     pz: torch.Tensor
     psum: torch.Tensor
     pp: torch.Tensor
+    #: with an :class:`ErrorModel`'s modes ``u_k`` (whitened, ``u~ = u sqrt(v)``):
+    #: ``qp`` ``(B, C, K)`` = ``sum u~ p``, ``qz`` ``(B, C, K, P)`` = ``sum u~ z``,
+    #: ``qs`` ``(B, C, K)`` = ``sum u~``; None without modes
+    qp: torch.Tensor | None = None
+    qz: torch.Tensor | None = None
+    qs: torch.Tensor | None = None
 
     def _map(self, fn) -> Statistics:
-        return Statistics(*(fn(getattr(self, k)) for k in self.__dataclass_fields__))
+        return Statistics(
+            *(
+                None if getattr(self, k) is None else fn(getattr(self, k))
+                for k in self.__dataclass_fields__
+            )
+        )
 
     def total(self) -> Statistics:
         return self._map(lambda t: t.sum(0, keepdim=True))
@@ -203,11 +215,18 @@ class Statistics:
 
 
 def objective(
-    stats: Statistics, a: torch.Tensor, b: torch.Tensor, gain: str = "grey"
+    stats: Statistics,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    gain: str = "grey",
+    shrink: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``F`` ``(S, N)`` and the gains ``(S, C, N)`` at ``N`` directions for ``S`` statistics.
 
-    ``a`` ``(C, N, P)``, ``b`` ``(C, N)``: the affine parts at the directions.
+    ``a`` ``(C, N, P)``, ``b`` ``(C, N)``: the affine parts at the directions. With
+    ``shrink`` ``(K,)`` (an :class:`ErrorModel`'s ``d_k``) and the modes' sums in
+    ``stats``, ``F = sum v r^2 - sum_k d_k (u~_k . r)^2``: the generalised least
+    squares of the error model's covariance; the gain minimises that ``F``.
     """
     py = torch.einsum("scp,cnp->scn", stats.pz, a) + stats.psum[..., None] * b
     ag = torch.einsum("cnp,scpq->scnq", a, stats.gram)
@@ -217,16 +236,37 @@ def objective(
         + b * b * stats.count[..., None]
     )
     pp = stats.pp.sum(1)[:, None]  # (S, 1)
+    if gain not in GAINS:
+        raise BtfError(f"--gain: expected one of {', '.join(GAINS)}, got {gain!r}")
+    if shrink is None or stats.qp is None:
+        if gain == "none":
+            g = torch.ones_like(py)
+        elif gain == "colour":
+            g = (py / yy.clamp(min=1e-300)).clamp(min=0.0)
+        else:
+            g = (py.sum(1, keepdim=True) / yy.sum(1, keepdim=True).clamp(min=1e-300)).clamp(min=0.0)
+            g = g.expand_as(py)
+        f = pp - (2 * g * py - g * g * yy).sum(1)
+        return f, g
+    # F(g) = const - 2 g . lin + g^T quad g (per statistics and direction)
+    d = shrink.to(py)
+    qy = torch.einsum("sckp,cnp->sckn", stats.qz, a) + stats.qs[..., None] * b[:, None]
+    qp = stats.qp.sum(1)  # (S, K): u~ . p over channels
+    lin = py - torch.einsum("k,sk,sckn->scn", d, qp, qy)
+    quad = torch.diag_embed(yy.transpose(1, 2)) - torch.einsum(
+        "k,sckn,sekn->snce", d, qy, qy
+    )  # (S, N, C, C)
+    const = pp - (d * qp * qp).sum(1)[:, None]
     if gain == "none":
         g = torch.ones_like(py)
     elif gain == "colour":
-        g = (py / yy.clamp(min=1e-300)).clamp(min=0.0)
-    elif gain == "grey":
-        g = (py.sum(1, keepdim=True) / yy.sum(1, keepdim=True).clamp(min=1e-300)).clamp(min=0.0)
-        g = g.expand_as(py)
+        eye = torch.eye(quad.shape[-1], dtype=quad.dtype) * 1e-300
+        g = torch.linalg.solve(quad + eye, lin.transpose(1, 2)[..., None])[..., 0]
+        g = g.transpose(1, 2).clamp(min=0.0)
     else:
-        raise BtfError(f"--gain: expected one of {', '.join(GAINS)}, got {gain!r}")
-    f = pp - (2 * g * py - g * g * yy).sum(1)
+        den = quad.sum((-1, -2)).clamp(min=1e-300)  # (S, N)
+        g = (lin.sum(1) / den).clamp(min=0.0)[:, None].expand_as(py)
+    f = const - 2 * (g * lin).sum(1) + torch.einsum("scn,snce,sen->sn", g, quad, g)
     return f, g
 
 
@@ -277,9 +317,13 @@ class LightEstimator:
         Fibonacci directions of the hemisphere search.
     blocks : int
         The jackknife uses ``blocks x blocks`` spatial blocks.
+    error_model : ErrorModel or False, optional
+        The model's error at unseen lights (:mod:`btfcompress.lighting.error_model`);
+        default: the one the file holds (``EncodeSettings.light_errors``), if any;
+        False: plain least squares.
     """
 
-    def __init__(self, stack, *, region=None, grid: int = GRID, blocks: int = 8):
+    def __init__(self, stack, *, region=None, grid: int = GRID, blocks: int = 8, error_model=None):
         from ..core.directions import fibonacci_hemisphere
         from .relight import _affine_parts, color_matrix
 
@@ -309,6 +353,21 @@ class LightEstimator:
         bx = torch.div(torch.arange(ww) * nb, ww, rounding_mode="floor")
         self.block_of = (by[:, None] * nb + bx[None]).reshape(-1)  # (T,)
         self.num_blocks = nb * nb
+        if error_model is None:  # the file's own, if it holds one
+            error_model = read_error_model(stack.reader) if hasattr(stack, "reader") else None
+        if error_model is False:
+            error_model = None
+        if error_model is not None:
+            full = (0, h, 0, w)
+            if error_model.weights.shape[0] == h * w and self.region != full:
+                error_model = error_model.crop((h, w), self.region)
+            if tuple(error_model.weights.shape) != (hh * ww, stack.channels):
+                raise BtfError(
+                    f"error model: expected {hh * ww} x {stack.channels} weights, got "
+                    f"{tuple(error_model.weights.shape)}"
+                )
+        self.error = error_model
+        self._shrink = None if error_model is None else error_model.shrink
 
     def parts(self, dirs: torch.Tensor, *, check: bool = False):
         """Affine parts ``a`` ``(C, N, P)``, ``b`` ``(C, N)`` at ``dirs`` in the fitting domain."""
@@ -360,12 +419,23 @@ class LightEstimator:
         count = torch.zeros(b, c, dtype=f64).index_add_(0, self.block_of, weights)
         psum = torch.zeros(b, c, dtype=f64).index_add_(0, self.block_of, weights * fit)
         pp = torch.zeros(b, c, dtype=f64).index_add_(0, self.block_of, weights * fit * fit)
-        return Statistics(gram, zsum, count, pz, psum, pp)
+        if self.error is None:
+            return Statistics(gram, zsum, count, pz, psum, pp)
+        u = self.error.modes * weights.clamp(min=0.0).sqrt()[None]  # (K, T, C)
+        k = u.shape[0]
+        qp = torch.zeros(b, c, k, dtype=f64).index_add_(
+            0, self.block_of, (u * fit[None]).permute(1, 2, 0)
+        )
+        qs = torch.zeros(b, c, k, dtype=f64).index_add_(0, self.block_of, u.permute(1, 2, 0))
+        qz = torch.zeros(b, c, k, p, dtype=f64).index_add_(
+            0, self.block_of, torch.einsum("ktc,tp->tckp", u, z)
+        )
+        return Statistics(gram, zsum, count, pz, psum, pp, qp, qz, qs)
 
     # ------------------------------------------------------------------ search
     def _f(self, stats: Statistics, dirs: torch.Tensor, gain: str) -> torch.Tensor:
         a, b = self.parts(dirs)
-        return objective(stats, a, b, gain)[0]
+        return objective(stats, a, b, gain, self._shrink)[0]
 
     def estimate(
         self, photo: torch.Tensor, *, gain: str = "grey", robust: bool = False, name: str = "photo"
@@ -382,12 +452,14 @@ class LightEstimator:
         # clipped samples say only "at or beyond the end of the range": left out
         weights = ((stored > 0) & (stored < SATURATED)).to(torch.float64)
         used = int(weights.sum())
+        if self.error is not None:  # the error model's inverse variances
+            weights = weights * self.error.weights
         if used < 8:
             raise BtfError(f"{name}: fewer than 8 unclipped samples; nothing to fit")
         fit = self.fitting_domain(linear)
         blocks = self.statistics(fit, weights)
         total = blocks.total()
-        f_grid = objective(total, self.grid_a, self.grid_b, gain)[0][0]  # (N,)
+        f_grid = objective(total, self.grid_a, self.grid_b, gain, self._shrink)[0][0]  # (N,)
         starts: list[torch.Tensor] = []
         cos_sep = math.cos(math.radians(10.0))
         for i in torch.argsort(f_grid).tolist():
@@ -440,7 +512,7 @@ class LightEstimator:
         ``c`` = :data:`CAUCHY_C` (95 % efficiency under Gaussian noise).
         """
         a, b = self.parts(w[None])
-        g = objective(total, a, b, gain)[1][0, :, 0]  # (C,)
+        g = objective(total, a, b, gain, self._shrink)[1][0, :, 0]  # (C,)
         y = torch.einsum("cp,pt->tc", a[:, 0], self.z) + b[:, 0]
         r = fit - g * y
         sigma = 1.4826 * float(r.abs()[saturated > 0].median())
@@ -499,7 +571,7 @@ class LightEstimator:
         whichever is larger (half the grid spacing when the curvature is not positive).
         """
         last = self._last
-        f = objective(last["total"], self.grid_a, self.grid_b, last["gain"])[0][0]
+        f = objective(last["total"], self.grid_a, self.grid_b, last["gain"], self._shrink)[0][0]
         ang = angular_error_deg(self.grid_dirs, last["w"][None].expand_as(self.grid_dirs))
         lam = float(torch.linalg.eigvalsh(last["hess"]).min())
         f_min = max(last["f_min"], 0.0)
@@ -536,7 +608,7 @@ class LightEstimator:
         uv = _STENCIL * h
         d9 = _on_hemisphere(w, e1, e2, uv)
         a, b = self.parts(d9)
-        f_all, g_all = objective(total, a, b, gain)
+        f_all, g_all = objective(total, a, b, gain, self._shrink)
         grad, hess = _quadratic(uv, f_all)
         f_min = float(f_all[0, 4])
         g = g_all[0, :, 4]
@@ -551,7 +623,7 @@ class LightEstimator:
         if self.num_blocks > 1:
             loo = blocks.leave_one_out()
             keep = loo.count.sum(1) > 0
-            f_loo, _ = objective(loo, a, b, gain)
+            f_loo, _ = objective(loo, a, b, gain, self._shrink)
             gl, hl = _quadratic(uv, f_loo[keep])
             ok = torch.linalg.eigvalsh(hl).min(dim=1).values > 0
             if int(ok.sum()) >= 2:
