@@ -38,6 +38,7 @@ from btfcompress.core.protocol import stratified_folds
 from btfcompress.infra.atomic import atomic_file
 from btfcompress.io import read
 from btfcompress.lighting.inverse import (
+    ERROR_MODEL_TOLERANCE,
     MODEL_TOLERANCE,
     LightEstimator,
     angular_error_deg,
@@ -85,9 +86,17 @@ def _crop(btf, size: int):
 
 
 def run_capture(
-    label: str, basis: str, *, crop: int, gain: str, robust: bool = False, folds: int = FOLDS
+    label: str,
+    basis: str,
+    *,
+    crop: int,
+    gain: str,
+    robust: bool = False,
+    folds: int = FOLDS,
+    light_errors: int | None = None,
 ) -> dict:
-    """Every withheld photo's estimate for one capture and basis."""
+    """Every withheld photo's estimate for one capture and basis (``light_errors``: the
+    files hold the error model of that many modes, and the search uses it)."""
     btf = read(shared_data_dir() / CAPTURES[label])
     btf, box = _crop(btf, crop)
     rows = []
@@ -97,16 +106,20 @@ def run_capture(
             path = Path(tmp) / f"fold{f}.btfc"
             fit = btf.select_lights(fit_idx)
             # auto goes through the front door (its cross-validation); a fixed basis is encoded
-            (compress if basis == "auto" else encode)(
-                fit, path, quant="u8", quiet=True, **BASES[basis]
-            )
+            # there too when the file gets an error model (the front door's post-step)
+            if basis == "auto" or light_errors is not None:
+                compress(
+                    fit, path, quant="u8", quiet=True, light_errors=light_errors, **BASES[basis]
+                )
+            else:
+                encode(fit, path, quant="u8", quiet=True, **BASES[basis])
             est = LightEstimator(open_compressed(path), grid=GRID)
             for i in held_idx:
                 e = est.estimate(btf.values[i].to(torch.float64), gain=gain, robust=robust)
                 truth = btf.light_dirs[i]
                 err = float(angular_error_deg(e.direction, truth))
                 unit = (truth / truth.norm()).to(torch.float64)
-                noise_tau = e.tolerance - MODEL_TOLERANCE
+                noise_tau = e.tolerance - e.model_tolerance
                 elev = 90.0 - math.degrees(math.acos(max(-1.0, min(1.0, float(truth[2])))))
                 rows.append(
                     {
@@ -125,7 +138,8 @@ def run_capture(
                 )
     return {
         "capture": label,
-        "basis": basis,
+        "basis": method_label(basis, light_errors),
+        "light_errors": light_errors,
         "crop": list(box),
         "lights": btf.num_lights,
         "gain": gain,
@@ -133,6 +147,15 @@ def run_capture(
         "seconds": time.perf_counter() - start,
         "rows": rows,
     }
+
+
+def method_label(basis: str, light_errors: int | None) -> str:
+    """``"hsh 3"``, or ``"hsh 3 + errors 16"`` with the file's error model."""
+    return basis if light_errors is None else f"{basis} + errors {light_errors}"
+
+
+def _model_tolerance(result: dict) -> float:
+    return MODEL_TOLERANCE if result.get("light_errors") is None else ERROR_MODEL_TOLERANCE
 
 
 def _quantile(values: list[float], q: float) -> float:
@@ -192,7 +215,7 @@ def summarize(result: dict) -> dict:
     errs = [r["error_deg"] for r in result["rows"]]
     # the radius at the code's tolerance, from the recorded profile (a cached result
     # re-tabulated after MODEL_TOLERANCE changed stays consistent)
-    unc = [(r["error_deg"], radius_at(r, MODEL_TOLERANCE)) for r in result["rows"]]
+    unc = [(r["error_deg"], radius_at(r, _model_tolerance(result))) for r in result["rows"]]
     within = [e <= u for e, u in unc if u is not None]
     low = [r["error_deg"] for r in result["rows"] if r["truth_elevation_deg"] < LOW_DEG]
     high = [r["error_deg"] for r in result["rows"] if r["truth_elevation_deg"] >= LOW_DEG]
@@ -330,13 +353,15 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
             f"| {basis} | {o['photos']} | {o['median_deg']:.2f} | {o['p95_deg']:.2f} | "
             f"{o['worst_deg']:.2f} |"
         )
-    cal = settings.get("calibration")
-    if cal:
+    for group, cal in settings.get("calibrations", {}).items():
         lines += [
             "",
-            f"Uncertainty (`uncertainty_deg`, the radius of the region "
+            f"Uncertainty, {group} ({', '.join(cal['methods'])}): "
+            f"`uncertainty_deg`, the radius of the region "
             "`F <= (1 + tau) F_min`, `tau` = the white-noise term + the model tolerance): "
-            f"the code's `MODEL_TOLERANCE` is {MODEL_TOLERANCE:g}; calibrated on every photo "
+            f"the code's tolerance is {cal['code_tolerance']:g} ("
+            + ("`MODEL_TOLERANCE`" if group == "plain" else "`ERROR_MODEL_TOLERANCE`")
+            + "); calibrated on every photo "
             "here (the smallest recorded tolerance at which the error of "
             f"{100 * LEVEL:.0f} % of the photos is within the radius, pooled) it is "
             f"**{cal['tolerance_all']:.4g}**. Per capture, the "
@@ -384,7 +409,20 @@ def main(argv: list[str] | None = None) -> int:
         help="also plot the residual over the hemisphere for 4 withheld photos of each "
         "(DIR/surface_<capture>.png, the first basis)",
     )
+    ap.add_argument(
+        "--light-errors",
+        nargs="*",
+        default=["off"],
+        metavar="K",
+        help="encode each fold's file with the error model of K modes (EncodeSettings."
+        "light_errors) and estimate with it; 'off': plain least squares (default); several "
+        "values: each is a method of the table",
+    )
     args = ap.parse_args(argv)
+    try:
+        errors_list = [None if v == "off" else int(v) for v in args.light_errors]
+    except ValueError:
+        ap.error(f"--light-errors: expected integers or 'off', got {args.light_errors}")
     torch.set_num_threads(args.threads)
     out = args.output
     out.mkdir(parents=True, exist_ok=True)
@@ -397,10 +435,12 @@ def main(argv: list[str] | None = None) -> int:
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     results = []
+    methods = [(b, k) for k in errors_list for b in args.bases]
     for label in args.captures:
-        for basis in args.bases:
+        for basis, k in methods:
             robust = "-robust" if args.robust else ""
-            key = f"{label}-{basis}-crop{args.crop}-{args.gain}{robust}-{CACHE_VERSION}"
+            errs = "" if k is None else f"-errors{k}"
+            key = f"{label}-{basis}-crop{args.crop}-{args.gain}{robust}{errs}-{CACHE_VERSION}"
             key = key.replace(" ", "_").replace("+", "p")
             path = cache / f"{key}.json"
             if path.is_file():
@@ -408,19 +448,26 @@ def main(argv: list[str] | None = None) -> int:
             elif args.cached_only:
                 continue
             else:
-                res = run_capture(label, basis, crop=args.crop, gain=args.gain, robust=args.robust)
+                res = run_capture(
+                    label,
+                    basis,
+                    crop=args.crop,
+                    gain=args.gain,
+                    robust=args.robust,
+                    light_errors=k,
+                )
                 with atomic_file(path) as tmp:
                     Path(tmp).write_text(json.dumps(res))
             s = summarize(res)
             print(
-                f"{label:20s} {basis:14s} median {s['median_deg']:.2f}  p95 {s['p95_deg']:.2f}  "
-                f"worst {s['worst_deg']:.2f} deg  ({res['seconds']:.0f} s)",
+                f"{label:20s} {res['basis']:22s} median {s['median_deg']:.2f}  "
+                f"p95 {s['p95_deg']:.2f}  worst {s['worst_deg']:.2f} deg  ({res['seconds']:.0f} s)",
                 flush=True,
             )
             results.append(res)
     summaries = [summarize(r) for r in results]
     overall = {}
-    for basis in args.bases:
+    for basis in dict.fromkeys(method_label(b, k) for b, k in methods):
         errs = [row["error_deg"] for r in results if r["basis"] == basis for row in r["rows"]]
         if errs:
             overall[basis] = {
@@ -430,16 +477,22 @@ def main(argv: list[str] | None = None) -> int:
                 "worst_deg": max(errs),
             }
     settings = {"crop": args.crop, "gain": args.gain, "robust": args.robust, "folds": FOLDS}
-    if len({r["capture"] for r in results}) > 1:
-        per = coverage(results)
-        n = sum(c["photos"] for c in per)
-        settings["calibration"] = {
-            "tolerance_all": calibrate(results),
-            "per_capture": per,
-            "photos": n,
-            "in_region": sum(c["in_region"] * c["photos"] for c in per) / n,
-            "within_radius": sum(c["within_radius"] * c["photos"] for c in per) / n,
-        }
+    # the uncertainty's calibration, apart for plain least squares and the error model
+    settings["calibrations"] = {}
+    for group, tol in (("plain", MODEL_TOLERANCE), ("errors", ERROR_MODEL_TOLERANCE)):
+        own = [r for r in results if (r.get("light_errors") is None) == (group == "plain")]
+        if len({r["capture"] for r in own}) > 1:
+            per = coverage(own)
+            n = sum(c["photos"] for c in per)
+            settings["calibrations"][group] = {
+                "code_tolerance": tol,
+                "methods": sorted({r["basis"] for r in own}),
+                "tolerance_all": calibrate(own),
+                "per_capture": per,
+                "photos": n,
+                "in_region": sum(c["in_region"] * c["photos"] for c in per) / n,
+                "within_radius": sum(c["within_radius"] * c["photos"] for c in per) / n,
+            }
     doc = {"settings": settings, "summary": summaries, "overall": overall, "results": results}
     with atomic_file(out / "inverse.json") as tmp:
         Path(tmp).write_text(json.dumps(doc, allow_nan=False))
@@ -452,11 +505,11 @@ def main(argv: list[str] | None = None) -> int:
             f"OVERALL {basis}: median angular error {o['median_deg']:.2f} deg over "
             f"{o['photos']} withheld photos (p95 {o['p95_deg']:.2f}, worst {o['worst_deg']:.2f})"
         )
-    cal = settings.get("calibration")
-    if cal:
+    for group, cal in settings["calibrations"].items():
         print(
-            f"UNCERTAINTY: model tolerance calibrated on all photos {cal['tolerance_all']:.4g} "
-            f"(code: {MODEL_TOLERANCE:g}); each capture left out in turn: truth in the "
+            f"UNCERTAINTY ({group}: {', '.join(cal['methods'])}): model tolerance calibrated "
+            f"on all photos {cal['tolerance_all']:.4g} "
+            f"(code: {cal['code_tolerance']:g}); each capture left out in turn: truth in the "
             f"{100 * LEVEL:.0f} % region for {100 * cal['in_region']:.0f} %, error <= radius "
             f"for {100 * cal['within_radius']:.0f} % of {cal['photos']} photos"
         )

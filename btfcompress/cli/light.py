@@ -33,6 +33,11 @@ def register(subparsers) -> None:
         "reweighting of the residuals",
     )
     p.add_argument(
+        "--no-error-model",
+        action="store_true",
+        help="plain least squares even if the file holds an error model (encode --light-errors K)",
+    )
+    p.add_argument(
         "--region",
         metavar="Y0,Y1,X0,X1",
         help="use only these texels (the photo is then the region's crop)",
@@ -58,7 +63,9 @@ def run(args) -> dict:
             region = ()
         if len(region) != 4:
             raise BtfError(f"--region: expected Y0,Y1,X0,X1 (four integers), got {args.region!r}")
-    estimator = LightEstimator(stack, region=region)
+    estimator = LightEstimator(
+        stack, region=region, error_model=False if args.no_error_model else None
+    )
     photo = read_photo(args.photo, stack)
     result = estimator.estimate(photo, gain=args.gain, robust=args.robust, name=str(args.photo))
     return {
@@ -66,5 +73,7 @@ def run(args) -> dict:
         "photo": str(args.photo),
         "gain_model": args.gain,
         "robust": args.robust,
+        # the file's error model weighed the search (encode --light-errors K)
+        "error_model": estimator.error is not None,
         **result.to_dict(),
     }

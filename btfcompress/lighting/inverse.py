@@ -113,6 +113,10 @@ CHI2_2_95 = -2.0 * math.log(0.05)
 #: is within the radius, by ``python -m eval.inverse --bases "hsh 3" auto``
 #: (docs/inverse.md, "Uncertainty").
 MODEL_TOLERANCE = 0.562341
+#: The same with the file's error model (``light_errors``: the generalised least squares
+#: residual), calibrated the same way on the files encoded with ``light_errors``
+#: (``python -m eval.inverse --bases "hsh 3" auto --light-errors 16``, docs/inverse.md).
+ERROR_MODEL_TOLERANCE = 0.562341
 
 
 @dataclass
@@ -128,7 +132,9 @@ class LightEstimate:
     uncertainty_deg : float
         Radius of the 95 % region (see the module docstring), degrees.
     tolerance : float
-        The region's ``tau``: the white-noise term plus :data:`MODEL_TOLERANCE`.
+        The region's ``tau``: the white-noise term plus ``model_tolerance``.
+    model_tolerance : float
+        :data:`MODEL_TOLERANCE`, or :data:`ERROR_MODEL_TOLERANCE` with an error model.
     jackknife_deg : float or None
         Block-jackknife RMS angular standard error (None with one block).
     formal_deg : float or None
@@ -150,6 +156,7 @@ class LightEstimate:
     azimuth_deg: float
     uncertainty_deg: float
     tolerance: float
+    model_tolerance: float
     jackknife_deg: float | None
     formal_deg: float | None
     gain: list[float]
@@ -633,7 +640,8 @@ class LightEstimator:
                 cov = dev.T @ dev * (nb - 1) / nb
                 jack = math.degrees(math.sqrt(float(torch.trace(cov))))
         self._last = {"total": total, "gain": gain, "w": w, "f_min": f_min, "hess": hess[0]}
-        tau = CHI2_2_95 / max(used - dof, 1) + MODEL_TOLERANCE
+        model_tol = MODEL_TOLERANCE if self.error is None else ERROR_MODEL_TOLERANCE
+        tau = CHI2_2_95 / max(used - dof, 1) + model_tol
         radius = self.region_radius([tau])[0]
         theta, phi = dirs_to_angles(w)
         per = self._linear_scale(w, linear, weights, per_channel=True)
@@ -645,6 +653,7 @@ class LightEstimator:
             azimuth_deg=math.degrees(float(phi)),
             uncertainty_deg=radius,
             tolerance=tau,
+            model_tolerance=model_tol,
             jackknife_deg=jack,
             formal_deg=formal,
             gain=[float(v) for v in (g[:1] if gain != "colour" else g)],
