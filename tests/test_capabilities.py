@@ -61,6 +61,7 @@ EXAMPLES: dict[str, dict] = {
     "scene_tol": {"scene_tol": 0.01},
     "view_rank": {"view_rank": 1},
     "view_energy": {"view_energy": 0.9},
+    "light_errors": {"light_errors": 2},
     "workers": {"workers": 2},
     "dask": {"dask": "tcp://127.0.0.1:9"},  # not run: the same cells as workers
 }

@@ -521,3 +521,25 @@ def test_light_errors_refused_for_multiview():
 
     assert capability("light_errors", "fixed", "torch", "multi") is not None
     assert capability("light_errors", "fixed", "numpy", "single") is None
+
+
+def test_streamed_error_model_matches_the_in_memory_svd():
+    """The encoder's three passes over row blocks (variances, the lights' Gram matrix,
+    the modes) give the weights, strengths and modes of one SVD of all residuals."""
+    from btfcompress.codec.stages import Transfer
+    from btfcompress.lighting.error_model import (
+        ErrorModel,
+        estimate_error_model,
+        loo_residuals,
+    )
+
+    btf = simulate_surface("moss", size=40, lights=30, seed=6, quiet=True)  # 40 rows: 2 blocks
+    streamed = estimate_error_model(btf, "linear", modes=5)
+    vals = Transfer("linear").forward(btf.values.to(torch.float64).clamp(min=0.0))
+    whole = ErrorModel.from_residuals(
+        loo_residuals(vals.reshape(30, -1, 3), btf.light_dirs), modes=5
+    )
+    assert torch.allclose(streamed.weights, whole.weights, rtol=1e-9)
+    assert torch.allclose(streamed.strength, whole.strength, rtol=1e-6)
+    dots = (streamed.modes * whole.modes).sum(dim=(1, 2)).abs()  # modes up to their sign
+    assert torch.allclose(dots, torch.ones(5, dtype=torch.float64), atol=1e-6)
