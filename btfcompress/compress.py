@@ -299,7 +299,14 @@ def _run_single(source, path, settings, engine, quiet, read_options) -> dict[str
     if settings.light_errors is not None:  # after any engine: from the file and the stack
         from .lighting.error_model import store_error_model
 
-        report["light_errors_bytes"] = store_error_model(path, stack, settings.light_errors)
+        added = store_error_model(path, stack, settings.light_errors)
+        report["light_errors_bytes"] = added
+        if isinstance(report.get("bytes"), int):  # the sizes and ratios of the whole file
+            old, new = report["bytes"], report["bytes"] + added
+            report["bytes"] = new
+            for key in ("ratio", "ratio_vs_files"):
+                if isinstance(report.get(key), (int, float)):
+                    report[key] = report[key] * old / new
     return report
 
 

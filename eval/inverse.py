@@ -99,7 +99,7 @@ def run_capture(
     files hold the error model of that many modes, and the search uses it)."""
     btf = read(shared_data_dir() / CAPTURES[label])
     btf, box = _crop(btf, crop)
-    rows = []
+    rows, sizes = [], []
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="inverse-") as tmp:
         for f, (fit_idx, held_idx) in enumerate(stratified_folds(btf.light_dirs, folds)):
@@ -108,11 +108,13 @@ def run_capture(
             # auto goes through the front door (its cross-validation); a fixed basis is encoded
             # there too when the file gets an error model (the front door's post-step)
             if basis == "auto" or light_errors is not None:
-                compress(
+                rep = compress(
                     fit, path, quant="u8", quiet=True, light_errors=light_errors, **BASES[basis]
                 )
             else:
-                encode(fit, path, quant="u8", quiet=True, **BASES[basis])
+                rep = encode(fit, path, quant="u8", quiet=True, **BASES[basis])
+            # the file's bytes and those of its error model
+            sizes.append([path.stat().st_size, (rep or {}).get("light_errors_bytes", 0)])
             est = LightEstimator(open_compressed(path), grid=GRID)
             for i in held_idx:
                 e = est.estimate(btf.values[i].to(torch.float64), gain=gain, robust=robust)
@@ -145,6 +147,7 @@ def run_capture(
         "gain": gain,
         "robust": robust,
         "seconds": time.perf_counter() - start,
+        "file_bytes": sizes,
         "rows": rows,
     }
 

@@ -500,6 +500,7 @@ def test_light_errors_stored_through_the_front_door(tmp_path):
         btf, withe, basis="hsh", order=2, quant="u8", quiet=True, light_errors=3
     )
     assert rep["light_errors_bytes"] == withe.stat().st_size - plain.stat().st_size > 0
+    assert rep["bytes"] == withe.stat().st_size  # the report counts the whole file
     a, b = open_compressed(plain), open_compressed(withe)
     w = _unit(UNFITTED[0])[None]
     assert torch.equal(a.decode(w).values, b.decode(w).values)  # the model is untouched
