@@ -24,6 +24,13 @@ costs ``O(P^2)``, not one decoded image. The gain is eliminated in closed form
 clipped in the photo (stored value 0, or at least :data:`SATURATED`) get
 ``v = 0``: they only say the value is at or beyond the end of the range.
 
+With an **error model** (:mod:`btfcompress.lighting.error_model`, stored in the file
+by ``EncodeSettings.light_errors``), ``v`` also holds each sample's inverse
+error variance at unseen lights, and ``K`` error modes ``u_k`` are projected out:
+``F = sum v r^2 - sum_k d_k (u~_k . r)^2`` (generalised least squares; the
+sums ``sum u~ p``, ``sum u~ z``, ``sum u~`` join the statistics, so ``F`` still
+costs ``O(K P + P^2)`` per direction).
+
 Search (:meth:`LightEstimator.estimate`): ``F`` on a Fibonacci grid of the
 hemisphere (:data:`GRID` directions, all at once), the best few separated
 minima refined together by a pattern search in the tangent plane (3 x 3
