@@ -502,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
     with atomic_file(out / "inverse.md") as tmp:
         Path(tmp).write_text(markdown(summaries, overall, settings))
     if results:
-        figure(results, args.bases[0], out / "inverse_dome.png")
+        figure(results, results[0]["basis"], out / "inverse_dome.png")
     for basis, o in overall.items():
         print(
             f"OVERALL {basis}: median angular error {o['median_deg']:.2f} deg over "
