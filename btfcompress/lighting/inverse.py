@@ -121,9 +121,10 @@ CHI2_2_95 = -2.0 * math.log(0.05)
 #: (docs/inverse.md, "Uncertainty").
 MODEL_TOLERANCE = 0.562341
 #: The same with the file's error model (``light_errors``: the generalised least squares
-#: residual), calibrated the same way on the files encoded with ``light_errors``
-#: (``python -m eval.inverse --bases "hsh 3" auto --light-errors 16``, docs/inverse.md).
-ERROR_MODEL_TOLERANCE = 0.562341
+#: residual), calibrated the same way (``10^(-5/8)``) on the files encoded with
+#: ``light_errors=16`` (1,704 photos) by ``python -m eval.inverse --bases "hsh 3" auto
+#: --light-errors 16`` (docs/inverse.md, "Uncertainty").
+ERROR_MODEL_TOLERANCE = 0.237137
 
 
 @dataclass
