@@ -544,3 +544,45 @@ def test_streamed_error_model_matches_the_in_memory_svd():
     assert torch.allclose(streamed.strength, whole.strength, rtol=1e-6)
     dots = (streamed.modes * whole.modes).sum(dim=(1, 2)).abs()  # modes up to their sign
     assert torch.allclose(dots, torch.ones(5, dtype=torch.float64), atol=1e-6)
+
+
+def test_eval_error_model_sees_only_the_fitted_lights(monkeypatch):
+    """eval.inverse: each fold's file (and so its error model) is made from that fold's
+    fitted lights only; altering a photo withheld in fold 0 changes neither fold 0's file
+    nor the estimates of fold 0's other withheld photos (the other folds fit that light)."""
+    import eval.inverse as ev
+
+    btf = simulate_surface("gravel", size=12, lights=30, seed=7, quiet=True)
+    monkeypatch.setattr(ev, "read", lambda path: btf)
+    monkeypatch.setattr(ev, "CAPTURES", {"sim": "sim"})
+    monkeypatch.setattr(ev, "GRID", 1024)
+    seen = []
+    real = ev.compress
+
+    def spy(source, path, **kw):
+        seen.append((source.light_dirs.clone(), source.values.clone()))
+        return real(source, path, **kw)
+
+    monkeypatch.setattr(ev, "compress", spy)
+    first = ev.run_capture("sim", "hsh 3", crop=0, gain="none", light_errors=2, folds=3)
+    assert len(seen) == 3
+    for (dirs, _), (fit_idx, held_idx) in zip(seen, ev.stratified_folds(btf.light_dirs, 3)):
+        assert torch.equal(dirs, btf.light_dirs[fit_idx])
+        assert not any(bool((dirs == btf.light_dirs[i]).all(1).any()) for i in held_idx)
+    # a photo withheld in fold 0 altered
+    held = ev.stratified_folds(btf.light_dirs, 3)[0][1][0]
+    values = btf.values.clone()
+    values[held] = values[held] * 0.5 + 0.1
+    altered = type(btf)(
+        values, btf.light_dirs, color_space=btf.color_space, bit_depth=btf.bit_depth
+    )
+    monkeypatch.setattr(ev, "read", lambda path: altered)
+    files = list(seen)
+    second = ev.run_capture("sim", "hsh 3", crop=0, gain="none", light_errors=2, folds=3)
+    assert torch.equal(files[0][0], seen[3][0]) and torch.equal(files[0][1], seen[3][1])
+    assert not torch.equal(files[1][1], seen[4][1])  # fold 1 fits the altered light
+    rows = [(a, b) for a, b in zip(first["rows"], second["rows"]) if a["fold"] == 0]
+    assert len(rows) == 10
+    for a, b in rows:  # the same up to rounding (the encode is not bit-reproducible)
+        moved = float(angular_error_deg(a["direction"], b["direction"]))
+        assert (moved < 1e-4) == (a["light"] != held), (a["light"], moved)
