@@ -64,7 +64,7 @@ MULTI_CODING = (
     "codec", "coding_loss", "lossless", "codec_effort", "max_bytes", "target_psnr", "cv",
 )  # fmt: skip
 #: What the NumPy engine runs: basis=pca, coeffs=K, quant=u8 (it refuses any other value).
-NUMPY_FIELDS = ("basis", "coeffs", "quant", "engine")
+NUMPY_FIELDS = ("basis", "coeffs", "quant", "engine", "light_errors")
 NUMPY_VALUES = {"basis": ("pca",), "quant": ("u8",)}
 _ANY = object()
 
@@ -105,6 +105,7 @@ _TABLE: dict[str, dict[str, str]] = {
     "view_energy": {"single": "only for multi-view input (give all_views)"},
     # multi-view auto: its trial encodes spread the views over the workers
     "workers": {"auto/single": _REMOTE, "scene": _REMOTE},
+    "light_errors": {"multi": "not for multi-view files (the light search reads one view)"},
     "dask": {"auto/single": _REMOTE, "scene": _REMOTE},
 }
 
@@ -297,6 +298,22 @@ def _open_single(source, read_options):
 
 def _run_single(source, path, settings, engine, quiet, read_options) -> dict[str, Any]:
     stack = _open_single(source, read_options)
+    report = _encode_single(stack, path, settings, engine, quiet)
+    if settings.light_errors is not None:  # after any engine: from the file and the stack
+        from .lighting.error_model import store_error_model
+
+        added = store_error_model(path, stack, settings.light_errors)
+        report["light_errors_bytes"] = added
+        if isinstance(report.get("bytes"), int):  # the sizes and ratios of the whole file
+            old, new = report["bytes"], report["bytes"] + added
+            report["bytes"] = new
+            for key in ("ratio", "ratio_vs_files"):
+                if isinstance(report.get(key), (int, float)):
+                    report[key] = report[key] * old / new
+    return report
+
+
+def _encode_single(stack, path, settings, engine, quiet) -> dict[str, Any]:
     if engine == "numpy":
         from .codec.numpy_engine import (
             auto_refusal,
