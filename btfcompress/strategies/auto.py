@@ -430,10 +430,13 @@ def default_coding(chosen: Candidate, base) -> tuple[dict[str, float], str]:
 def meet_budget(
     cands: list[Candidate], trials: _Trials, max_bytes: int, quant: str | None, shape, quiet
 ) -> Pick:
-    """``--max-bytes``: up to :data:`TRIES` :func:`frontier` candidates (``shape`` is
-    ``(lights, channels)``), and the default's model (:func:`choose`), encoded to spend
+    """``--max-bytes``: up to :data:`TRIES` candidates of the :func:`frontier` of those whose
+    model fits in half of ``max_bytes`` (``shape`` is ``(lights, channels)``), and the
+    default's model (:func:`choose`), encoded to spend
     ``max_bytes``; the best file CV estimate wins."""
-    fits = [c for c in frontier(cands) if 2 * model_bytes(c, *shape) < max_bytes]
+    # the frontier of the models that fit: a data-driven model too big for the budget
+    # must not hide the smaller analytic ones it dominates
+    fits = frontier([c for c in cands if 2 * model_bytes(c, *shape) < max_bytes])
     if quant is not None:  # quantised planes cannot be sized: the largest that fits
         fits = frontier(cands)
     scored = []
