@@ -538,7 +538,6 @@ def encode_auto_views(
     ``fields``: the light-model keywords (all None but ``model_options``, which is laid
     over the chosen model's); ``coding``: the coding keywords; ``rest``: the others.
     """
-    from ..infra.atomic import atomic_file
     from ..settings import EncodeSettings
     from ..strategies import auto as autobasis
 
@@ -560,24 +559,11 @@ def encode_auto_views(
         trials = _ViewTrials(src, base, Path(tmp), quiet)
         trials.keywords = {**untargeted, **rest, "model_options": fields["model_options"]}
         trials.target, trials.cv = target, cv
-        if max_bytes is not None:
-            shape = (src.num_lights, src.channels)
-            pick = autobasis.meet_budget(cands, trials, max_bytes, coding["quant"], shape, quiet)
-        elif target is not None:
-            pick = autobasis.meet_target(cands, trials, target, cv, quiet)
-        else:
-            pick = autobasis.default_point(cands, trials)
-        best = pick.report.pop("_file")
-        with atomic_file(path) as out:
-            out.write_bytes(best.read_bytes())
-    report = pick.report
-    report["path"] = str(path)
-    report["encode_seconds"] = time.perf_counter() - t0
-    report["auto"] = autobasis.auto_report(pick, trials.tried, info, search_seconds)
-    if max_bytes is not None:
-        report["auto"]["budget_used"] = report["bytes"] / max_bytes
-        report["auto"]["budget_note"] = pick.note
-    return report
+        shape = (src.num_lights, src.channels)
+        pick = autobasis.pick_and_write(
+            cands, trials, path, max_bytes, target, cv, coding["quant"], shape, quiet
+        )
+    return autobasis.finish_report(pick, path, trials.tried, info, search_seconds, t0, max_bytes)
 
 
 class _ViewTrials(_Trials):

@@ -82,6 +82,13 @@ def loo_residuals(values: torch.Tensor, dirs: torch.Tensor, order: int = ERROR_O
     return resid / (1.0 - h)[:, None, None]
 
 
+def _weights(var: torch.Tensor, floor: float) -> torch.Tensor:
+    """Inverse variances ``(T, C)``, the variances floored at ``floor`` times their median,
+    scaled to mean 1."""
+    weights = 1.0 / (var + floor * float(var.median()) + 1e-30)
+    return weights / weights.mean()
+
+
 @dataclass
 class ErrorModel:
     """The file's error at unseen lights, as a covariance over the samples.
@@ -110,24 +117,23 @@ class ErrorModel:
         return self.strength / (1.0 + self.strength)
 
     @classmethod
+    def weights_only(cls, weights: torch.Tensor) -> ErrorModel:
+        """Per-sample weights and no error modes."""
+        empty = torch.zeros(0, dtype=torch.float64)
+        return cls(weights, torch.zeros(0, *weights.shape, dtype=torch.float64), empty)
+
+    @classmethod
     def from_residuals(
         cls, residuals: torch.Tensor, *, modes: int = ERROR_MODES, floor: float = ERROR_FLOOR
     ) -> ErrorModel:
         """From errors at unseen lights ``(N, T, C)`` (:func:`loo_residuals`)."""
         e = residuals.to(torch.float64)
         n = e.shape[0]
-        var = (e * e).mean(0)
-        var = var + floor * float(var.median()) + 1e-30
-        weights = 1.0 / var
-        weights = weights / weights.mean()
+        weights = _weights((e * e).mean(0), floor)
         white = (e * weights.sqrt()).reshape(n, -1) / math.sqrt(n)  # (N, T C)
         k = max(0, min(modes, n - 1))
         if k == 0:
-            return cls(
-                weights,
-                torch.zeros(0, *weights.shape, dtype=torch.float64),
-                torch.zeros(0, dtype=torch.float64),
-            )
+            return cls.weights_only(weights)
         _, sv, vh = torch.linalg.svd(white, full_matrices=False)
         return cls(weights, vh[:k].reshape(k, *weights.shape), sv[:k] ** 2)
 
@@ -174,17 +180,10 @@ def estimate_error_model(source, transfer: str, *, modes: int) -> ErrorModel:
             v = tr.forward(v.clamp(min=0.0)).reshape(n, -1, v.shape[-1])
             yield y0, y1, loo_residuals(v, dirs)
 
-    var = torch.cat([(e * e).mean(0) for _, _, e in residuals()])  # (T, C)
-    var = var + ERROR_FLOOR * float(var.median()) + 1e-30
-    weights = 1.0 / var
-    weights = weights / weights.mean()
+    weights = _weights(torch.cat([(e * e).mean(0) for _, _, e in residuals()]), ERROR_FLOOR)
     k = max(0, min(modes, n - 1))
     if k == 0:
-        return ErrorModel(
-            weights,
-            torch.zeros(0, *weights.shape, dtype=torch.float64),
-            torch.zeros(0, dtype=torch.float64),
-        )
+        return ErrorModel.weights_only(weights)
     gram = torch.zeros(n, n, dtype=torch.float64)
     sq = weights.sqrt()
     starts = []

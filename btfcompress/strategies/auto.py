@@ -78,9 +78,11 @@ __all__ = [
     "cross_validate",
     "default_point",
     "encode_auto",
+    "finish_report",
     "fitted_goal",
     "meet_budget",
     "meet_target",
+    "pick_and_write",
 ]
 
 SAMPLE_TEXELS = 2048
@@ -555,7 +557,6 @@ def encode_auto(
     cross-validation.
     """
     from .. import codec
-    from ..infra.atomic import atomic_file
     from ..settings import EncodeSettings
 
     t0 = time.perf_counter()
@@ -574,22 +575,38 @@ def encode_auto(
     base = s.replace(target_psnr=None, cv=False, max_bytes=None)
     with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
         trials = _Trials(source, base, Path(tmp), quiet)
-        if s.max_bytes is not None:
-            shape = (source.num_lights, source.channels)
-            pick = meet_budget(cands, trials, s.max_bytes, s.quant, shape, quiet)
-        elif s.target_psnr is not None:
-            pick = meet_target(cands, trials, s.target_psnr, s.cv, quiet)
-        else:
-            pick = default_point(cands, trials)
-        best_file = pick.report.pop("_file")
-        with atomic_file(path) as out:
-            out.write_bytes(best_file.read_bytes())
+        shape = (source.num_lights, source.channels)
+        pick = pick_and_write(cands, trials, path, s.max_bytes, s.target_psnr, s.cv, s.quant,
+                              shape, quiet)  # fmt: skip
+    return finish_report(pick, path, trials.tried, info, search_seconds, t0, s.max_bytes)
+
+
+def pick_and_write(cands, trials, path, max_bytes, target, cv, quant, shape, quiet) -> Pick:
+    """The mode's pick (:func:`meet_budget`, :func:`meet_target` or :func:`default_point`)
+    among ``trials``' encodes, its file written to ``path`` atomically."""
+    from ..infra.atomic import atomic_file
+
+    if max_bytes is not None:
+        pick = meet_budget(cands, trials, max_bytes, quant, shape, quiet)
+    elif target is not None:
+        pick = meet_target(cands, trials, target, cv, quiet)
+    else:
+        pick = default_point(cands, trials)
+    best_file = pick.report.pop("_file")
+    with atomic_file(path) as out:
+        out.write_bytes(best_file.read_bytes())
+    return pick
+
+
+def finish_report(pick: Pick, path, tried, info, search_seconds, t0, max_bytes) -> dict:
+    """The picked file's report with its path, the whole call's ``encode_seconds`` (from
+    ``t0``) and the ``"auto"`` entry (:func:`auto_report`; a budget's use and note)."""
     report = pick.report
     report["path"] = str(path)
     report["encode_seconds"] = time.perf_counter() - t0
-    report["auto"] = auto_report(pick, trials.tried, info, search_seconds)
-    if s.max_bytes is not None:
-        report["auto"]["budget_used"] = report["bytes"] / s.max_bytes
+    report["auto"] = auto_report(pick, tried, info, search_seconds)
+    if max_bytes is not None:
+        report["auto"]["budget_used"] = report["bytes"] / max_bytes
         report["auto"]["budget_note"] = pick.note
     return report
 
