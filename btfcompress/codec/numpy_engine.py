@@ -492,16 +492,7 @@ def _pca_coded(
     )
     setup = plane_setup(k, num_lights=n, channels=c)
     base_mse = base_sse / count
-    result = coded.encode_planes(
-        path,
-        planes.reshape(k, h, w),
-        parts,
-        setup,
-        base_mse=base_mse,
-        codec=settings.codec,
-        effort=settings.codec_effort,
-        coding_loss=settings.coding_loss,
-    )
+    result = _code_planes(path, planes.reshape(k, h, w), parts, setup, base_mse, settings)
     sse = _decoded_sse(path, planar, mean_t, comps_t, threads)
     report = _coded_report(source, path, sse / count, base_mse, result, len(block_tiles))
     report.update(basis="pca", num_coeffs=k, color="rgb")
@@ -567,16 +558,7 @@ def _analytic_coded(source, path: Path, planar: _Planar, cand, settings, threads
         counts=counts,
     )
     base_mse = base_sse / count_all
-    result = coded.encode_planes(
-        path,
-        planes.reshape(-1, h, w),
-        parts,
-        setup,
-        base_mse=base_mse,
-        codec=settings.codec,
-        effort=settings.codec_effort,
-        coding_loss=settings.coding_loss,
-    )
+    result = _code_planes(path, planes.reshape(-1, h, w), parts, setup, base_mse, settings)
     sse = 0.0
     width = w
     for y0, _y1, dec in coded.decoded_planes(path):
@@ -603,6 +585,22 @@ def _warn_condition(name: str, design: np.ndarray) -> None:
             IllConditionedWarning,
             stacklevel=3,
         )
+
+
+def _code_planes(path, planes, parts, setup, base_mse: float, settings):
+    """:func:`coded.encode_planes` with the settings' codec, effort and coding loss."""
+    from . import coded
+
+    return coded.encode_planes(
+        path,
+        planes,
+        parts,
+        setup,
+        base_mse=base_mse,
+        codec=settings.codec,
+        effort=settings.codec_effort,
+        coding_loss=settings.coding_loss,
+    )
 
 
 def _coded_report(source, path: Path, mse: float, base_mse: float, result, tiles: int) -> dict:
