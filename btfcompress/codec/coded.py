@@ -288,7 +288,7 @@ def write_within(
         for _ in range(6):
             write(trial, parts, plan)
             size = trial.stat().st_size
-            fixed = size - plan.allocation.bytes
+            fixed = size - plan.stream_bytes()
             if size <= max_bytes:
                 grown = size > have
                 if grown:
@@ -300,9 +300,9 @@ def write_within(
                 raise BtfError(
                     f"max_bytes {max_bytes}: the model and header alone take {fixed} bytes"
                 )
-            before = plan.allocation.bytes
+            before = plan.stream_bytes()
             plan.reallocate(max_bytes=max_bytes - fixed - 16, target_mse=target_mse)
-            if have and plan.allocation.bytes <= before:
+            if have and plan.stream_bytes() <= before:
                 break  # more codestream bytes cannot be spent (every plane at its finest)
         if not have:
             raise BtfError(f"max_bytes {max_bytes}: the allocation did not converge; raise it")
@@ -363,8 +363,10 @@ class CodedResult:
     """What :func:`encode_planes` did.
 
     ``coding``: the encode report's ``coding`` entry (codec, levels, dropped and
-    lossless planes, codestream bytes, predicted coding MSE, ``target_coding_mse``,
-    ``unquantised_mse``); ``plane_mse``: the coding MSE per stored plane (the loss
+    lossless planes, the file's codestream bytes and coding MSE, the allocation's
+    predictions, ``target_coding_mse``, ``unquantised_mse``:
+    :meth:`~btfcompress.codec.planes.CodingPlan.report`); ``plane_mse``: the coding MSE
+    per stored plane (the loss
     warning's shares); ``texel_orders``: the report of ``refine`` (None without).
     """
 
@@ -456,7 +458,8 @@ def encode_planes(
         write_coded(path, parts, plan)
     else:
         write_within(path, within, parts, plan, None if target is None else target - cut)
-    coding = plan.allocation.to_json(plane_codec)
+    coding = plan.report()
+    plane_mse = coding.pop("plane_mse")
     coding["target_coding_mse"] = target
     coding["unquantised_mse"] = base_mse
-    return CodedResult(plan, coding, list(plan.allocation.plane_mse), report)
+    return CodedResult(plan, coding, plane_mse, report)

@@ -160,18 +160,34 @@ class MultiViewHeader:
         return header
 
     def _check_coding(self, where: str) -> None:
-        """Version 2: a codestream length per tile and stored plane, a level per plane."""
+        """Version 2: a level per stored plane, per tile a codestream length per stream of
+        the layout (:mod:`btfcompress.codec.planes.streams`: per plane or per level)."""
+        from .planes.streams import STREAM_LAYOUTS
+        from .planes.streams import count as count_streams
+
         planes = int(self.num_latents) * (1 + int(self.view_rank))
         try:
             lengths, index = self.coding["lengths"], self.coding["level_index"]
-            ok = len(lengths) == len(self.tiles) and all(len(t) == planes for t in lengths)
-            ok = ok and len(index) == planes
+            layout = self.coding.get("streams", "plane")
+            if layout not in STREAM_LAYOUTS:
+                raise TypeError(f"streams {layout!r}")
+            ok = len(index) == planes
+            streams = (
+                count_streams(
+                    layout,
+                    [-1 if i == -1 else v for i, v in zip(index, self.coding["levels"])],
+                )
+                if ok
+                else -1
+            )
+            ok = ok and len(lengths) == len(self.tiles)
+            ok = ok and all(len(t) == streams for t in lengths)
         except (KeyError, TypeError) as exc:
             raise BtfError(f"{where}: incomplete multi-view coding header ({exc!r})") from None
         if not ok:
             raise BtfError(
-                f"{where}: header coding: expected a length per tile and each of the {planes} "
-                f"stored planes, and a level per plane"
+                f"{where}: header coding: expected a level per each of the {planes} stored "
+                f"planes and, per tile, a length per codestream of the {layout!r} layout"
             )
 
     @classmethod
@@ -998,7 +1014,8 @@ def _encode_coded(job, path, plane_codec, targets, max_bytes, view_rank, view_en
             )
         os.replace(trial, path)
     report = job.report(path, sse, count, pca.rank, pca.kept)
-    coding = plan.allocation.to_json(plan.coder.codec)
+    coding = plan.report()
+    coding.pop("plane_mse")
     coding.update(target_coding_mse=target_mse, unquantised_mse=base)
     report.update(
         quant=None,

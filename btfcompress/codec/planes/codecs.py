@@ -2,10 +2,13 @@
 
 A codec has quality ``levels`` from the coarsest to the finest (the last is
 lossless, ``None``); ``encode(image, level) -> bytes`` and ``decode(data, shape,
-level) -> uint16 array``. Every codec also takes the levels ``"zq5"`` ..
+level) -> uint16 array``. Every codec also takes the levels ``"zq1"`` ..
 ``"zq15"``: uniform quantisation to that many bits, then zstd (at high rates,
 on noise-like planes, they beat a transform codec; the allocation measures
-both families).
+both families), and ``"lq1"`` .. ``"lq15"``: the same quantisation, then the codec's
+own lossless mode (JPEG XL's or JPEG 2000's predictive coders take 20-30 % fewer
+bytes than zstd on loewenkopf's quantised planes; the JPEG XL and JPEG 2000 defaults
+offer ``lq`` in place of ``zq``, which older files still use).
 
 The registry :data:`CODECS` (name -> instance with the default levels and
 effort) is what ``encode --codec`` offers; :func:`register_codec` adds one.
@@ -48,7 +51,8 @@ class PlaneCodec:
     """The protocol of a plane codec (subclass it and implement :meth:`_encode`/:meth:`_decode`).
 
     ``levels`` run from the coarsest to the finest setting; ``None`` is lossless
-    (:attr:`lossless_level`), a ``"zqB"`` string is B-bit quantisation + zstd;
+    (:attr:`lossless_level`), a ``"zqB"`` string is B-bit quantisation + zstd, ``"lqB"``
+    B-bit quantisation + the codec's lossless mode;
     :attr:`knob` names what the codec's own (float) levels are. ``effort`` is the
     codec's speed/size trade-off where it has one.
     """
@@ -71,7 +75,10 @@ class PlaneCodec:
 
         image = np.ascontiguousarray(image, dtype=np.uint16)
         if isinstance(level, str):
-            return _zq_encode(image, _zq_bits(level))
+            q = _quantize(image, _zq_bits(level))
+            if level.startswith("zq"):
+                return _zstd(q.tobytes())
+            return self._encode(q, None)
         return self._encode(image, level)
 
     def decode(self, data: bytes, shape: tuple[int, int], level: Level = None) -> np.ndarray:
@@ -79,15 +86,23 @@ class PlaneCodec:
         import numpy as np
 
         if isinstance(level, str):
-            return _zq_decode(data, _zq_bits(level), shape)
+            bits = _zq_bits(level)
+            if level.startswith("zq"):
+                return _zq_decode(data, bits, shape)
+            return _dequantize(self._decode_checked(data, shape), bits)
+        return self._decode_checked(data, shape).astype(np.uint16, copy=False)
+
+    def _decode_checked(self, data: bytes, shape: tuple[int, int]) -> np.ndarray:
+        import numpy as np
+
         out = np.asarray(self._decode(data, tuple(shape)))
         if out.shape != tuple(shape):
             raise BtfError(f"plane codestream: decoded {out.shape}, expected {tuple(shape)}")
-        return out.astype(np.uint16, copy=False)
+        return out
 
     def with_levels(self, levels: tuple[Level, ...]) -> PlaneCodec:
         """The same codec on another level list (a file's stored levels); refuses unknown
-        ``"zq"`` levels."""
+        ``"zq"``/``"lq"`` levels."""
         for v in levels:
             if isinstance(v, str):
                 _zq_bits(v)
@@ -173,20 +188,32 @@ class Zstd(PlaneCodec):
 
 
 def _zq_bits(level: str) -> int:
-    if not level.startswith("zq") or not level[2:].isdigit() or not 1 <= int(level[2:]) <= 15:
-        raise BtfError(f"plane level {level!r}: expected zq1..zq15")
+    if level[:2] not in ("zq", "lq") or not level[2:].isdigit() or not 1 <= int(level[2:]) <= 15:
+        raise BtfError(f"plane level {level!r}: expected zq1..zq15 or lq1..lq15")
     return int(level[2:])
 
 
-def _zq_encode(image: np.ndarray, bits: int) -> bytes:
-    """Keep the top ``bits`` of each 16-bit value (rounded), zstd the integers."""
+def _quantize(image: np.ndarray, bits: int) -> np.ndarray:
+    """The top ``bits`` of each 16-bit value (rounded): uint8 up to 8 bits, else uint16."""
     import numpy as np
-    import zstandard
 
     shift = 16 - bits
     q = (image.astype(np.uint32) + (1 << (shift - 1))) >> shift
-    q = np.minimum(q, (1 << bits) - 1).astype(np.uint8 if bits <= 8 else "<u2")
-    return zstandard.ZstdCompressor(level=9).compress(q.tobytes())
+    return np.minimum(q, (1 << bits) - 1).astype(np.uint8 if bits <= 8 else "<u2")
+
+
+def _dequantize(q: np.ndarray, bits: int) -> np.ndarray:
+    import numpy as np
+
+    if int(q.max(initial=0)) >= 1 << bits:
+        raise BtfError(f"plane codestream: values beyond {bits} bits (a damaged file)")
+    return (q.astype(np.uint32) << (16 - bits)).astype(np.uint16)
+
+
+def _zstd(data: bytes) -> bytes:
+    import zstandard
+
+    return zstandard.ZstdCompressor(level=9).compress(data)
 
 
 def _zq_decode(data: bytes, bits: int, shape: tuple[int, int]) -> np.ndarray:
@@ -202,6 +229,8 @@ def _zq_decode(data: bytes, bits: int, shape: tuple[int, int]) -> np.ndarray:
 
 #: Uniform quantisation + zstd levels, a second family next to the codec's own.
 _ZQ_LEVELS = ("zq5", "zq6", "zq7", "zq8", "zq9", "zq10", "zq12")
+#: The same quantisations coded by the codec's lossless mode (JPEG XL, JPEG 2000).
+_LQ_LEVELS = tuple("l" + z[1:] for z in _ZQ_LEVELS)
 #: JPEG XL distances (butteraugli units relative to the plane's 16-bit range).
 _JXL_DISTANCES = (25.0, 15.0, 10.0, 6.0, 4.0, 2.5, 1.5, 1.0, 0.6, 0.35, 0.2, 0.1, 0.05)
 #: OpenJPEG target PSNRs (dB against the 16-bit peak).
@@ -218,8 +247,8 @@ def register_codec(codec: PlaneCodec) -> PlaneCodec:
     return codec
 
 
-register_codec(JpegXL((*_JXL_DISTANCES, *_ZQ_LEVELS, None), effort=3))
-register_codec(Jpeg2k((*_J2K_PSNRS, *_ZQ_LEVELS, None)))
+register_codec(JpegXL((*_JXL_DISTANCES, *_LQ_LEVELS, None), effort=3))
+register_codec(Jpeg2k((*_J2K_PSNRS, *_LQ_LEVELS, None)))
 register_codec(Zstd((*_ZQ_LEVELS, None)))
 
 

@@ -32,6 +32,9 @@ from .measure import (
 )
 from .rotation import LatentRotation, PlaneSetup
 from .search import MIN_TEXELS, SampleBands, initial_levels, refine
+from .streams import STREAM_LAYOUTS, STREAMS, decode_streams, encode_streams
+from .streams import count as count_streams
+from .streams import values as level_values
 
 __all__ = ["SEARCH", "SEARCHES", "CodingPlan", "PlaneCoder", "decode_tile", "plan_coding"]
 
@@ -45,23 +48,37 @@ def decode_tile(
     scale: np.ndarray,
     fill: np.ndarray,
     shape: tuple[int, int],
+    streams: str = "plane",
 ) -> np.ndarray:
-    """Planes ``(P, h, w)`` float32 from a tile's concatenated codestreams."""
+    """Planes ``(P, h, w)`` float32 from a tile's concatenated codestreams, in the stream
+    layout ``streams`` (:mod:`.streams`: one per plane, or one per level)."""
     data = memoryview(blob if isinstance(blob, bytes) else np.asarray(blob, np.uint8).tobytes())
     if sum(lengths) != len(data):
         raise BtfError(f"coded tile: {len(data)} bytes, the header lists {sum(lengths)}")
-    out = np.empty((len(lengths), *shape), dtype=np.float32)
+    if len(lengths) != count_streams(streams, level_values(codec, levels)):
+        raise BtfError(
+            f"coded tile: {len(lengths)} codestream lengths, the {streams!r} layout of "
+            f"{len(levels)} planes has {count_streams(streams, level_values(codec, levels))}"
+        )
+    out = np.empty((len(levels), *shape), dtype=np.float32)
     starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
+    parts = [bytes(data[starts[k] : starts[k + 1]]) for k in range(len(lengths))]
+    if streams == "level":
+        images = decode_streams(codec, levels, parts, shape)
+        for p in range(len(levels)):
+            q = images.get(p)
+            out[p] = fill[p] if q is None else _from_uint(q, offset[p], scale[p])
+        return out
 
     def one(p: int) -> None:
         if levels[p] == DROP:
             out[p] = fill[p]
         else:
             level = codec.levels[levels[p]]
-            q = codec.decode(bytes(data[starts[p] : starts[p + 1]]), shape, level)
+            q = codec.decode(parts[p], shape, level)
             out[p] = _from_uint(q, offset[p], scale[p])
 
-    _map(one, range(len(lengths)))
+    _map(one, range(len(levels)))
     return out
 
 
@@ -76,7 +93,9 @@ class PlaneCoder:
 
     ``levels[p]``: level index of plane ``p`` in ``codec.levels`` (:data:`DROP`:
     the constant ``fill[p]``); ``offset``/``scale``: the 16-bit map of the
-    stored (rotated) planes; ``rotation``: None or the per-channel ``R`` blocks.
+    stored (rotated) planes; ``rotation``: None or the per-channel ``R`` blocks;
+    ``streams``: the stream layout of a tile (:mod:`.streams`; ``"plane"`` for files
+    written before the ``"level"`` layout, which the header's ``coding.streams`` names).
     """
 
     codec: PlaneCodec
@@ -87,9 +106,12 @@ class PlaneCoder:
     rotation: LatentRotation | None = None
     #: Per-texel orders (:class:`~btfcompress.codec.planes.texelorders.TexelOrders`), or None.
     orders: Any = None
+    streams: str = "plane"
 
     def to_meta(self) -> dict[str, Any]:
+        extra = {} if self.streams == "plane" else {"streams": self.streams}
         return {
+            **extra,
             "codec": self.codec.name,
             "effort": self.codec.effort,
             "levels": [None if i == DROP else self.codec.levels[i] for i in self.levels],
@@ -114,6 +136,11 @@ class PlaneCoder:
             raise BtfError("coding header: levels and level_index differ in length")
         codec = base.with_levels(tuple(values))
         rot = meta.get("rotation")
+        streams = meta.get("streams", "plane")
+        if streams not in STREAM_LAYOUTS:
+            raise BtfError(
+                f"coding header: streams {streams!r}; expected one of {', '.join(STREAM_LAYOUTS)}"
+            )
         return cls(
             codec=codec,
             levels=[DROP if i == DROP else p for p, i in enumerate(index)],
@@ -121,12 +148,19 @@ class PlaneCoder:
             scale=np.asarray(meta["scale"], np.float64),
             fill=np.asarray(meta["fill"], np.float64),
             rotation=None if rot is None else LatentRotation.from_state(tensors, len(rot)),
+            streams=streams,
         )
 
     def encode_tile(self, stored: Any) -> list[bytes]:
         """Codestreams of a tile's stored planes ``(P, h, w)`` (an array or a tensor) at the
-        allocated levels (empty if dropped)."""
+        allocated levels, in the :attr:`streams` layout (``"plane"``: empty if dropped)."""
         x = as_array(stored)
+        if self.streams == "level":
+            images = [
+                None if lv == DROP else _to_uint(x[p], self.offset[p], self.scale[p])
+                for p, lv in enumerate(self.levels)
+            ]
+            return encode_streams(self.codec, self.levels, images)
         out = [b""] * len(self.levels)
 
         def one(p: int) -> None:
@@ -137,6 +171,20 @@ class PlaneCoder:
         _map(one, range(len(self.levels)))
         return out
 
+    def decode_stored(self, blob: bytes | np.ndarray, lengths: Sequence[int], shape) -> np.ndarray:
+        """The stored planes ``(P, h, w)`` float32 of a tile's codestreams (still rotated)."""
+        return decode_tile(
+            blob,
+            lengths,
+            self.levels,
+            self.codec,
+            self.offset,
+            self.scale,
+            self.fill,
+            shape,
+            self.streams,
+        )
+
     def decode_tile(
         self, blob: bytes | np.ndarray, lengths: Sequence[int], shape, y0: int = 0
     ) -> np.ndarray:
@@ -144,9 +192,7 @@ class PlaneCoder:
 
         With per-texel orders the stored planes beyond each texel's count are zeroed first.
         """
-        stored = decode_tile(
-            blob, lengths, self.levels, self.codec, self.offset, self.scale, self.fill, shape
-        )
+        stored = self.decode_stored(blob, lengths, shape)
         if self.orders is not None:
             self.orders.apply(stored, y0)
         return stored if self.rotation is None else self.rotation.inverse(stored)
@@ -154,7 +200,13 @@ class PlaneCoder:
 
 @dataclass
 class CodingPlan:
-    """The outcome of :func:`plan_coding`: the coder, its allocation, per-tile codestreams."""
+    """The outcome of :func:`plan_coding`: the coder, its allocation, per-tile codestreams.
+
+    In the ``"level"`` stream layout the codestreams are coded from the stored planes
+    (:meth:`code_streams`, kept for the allocation they were coded at); their bytes
+    and coding error are what the file holds (:meth:`report`), the allocation's
+    per-plane measures a prediction.
+    """
 
     coder: PlaneCoder
     allocation: Allocation
@@ -164,14 +216,47 @@ class CodingPlan:
     _tiles: Any = field(repr=False, default=None)
     _blobs: list | None = field(repr=False, default=None)
     _rows: list[int] = field(repr=False, default_factory=list)  # first row of each tile
+    _coded: dict = field(repr=False, default_factory=dict)  # levels -> (blobs, sse)
+    _num_tiles: int = 0
 
     def reallocate(self, **targets: Any) -> None:
-        """Allocate again on the same measurements (``max_bytes``, ``target_mse``)."""
+        """Allocate again on the same measurements (``max_bytes``, ``target_mse``); a budget
+        is one for the codestreams of the file's layout (:meth:`fit_streams`)."""
         self.allocation = allocate(self.measure, self.gains, exact=self.exact, **targets)
         self.coder.levels = self.allocation.levels
+        if targets.get("max_bytes") is not None:
+            self.fit_streams(**targets)
+
+    def fit_streams(self, max_bytes: float, target_mse: float | None = None) -> None:
+        """In the ``"level"`` layout, re-allocate with the per-plane budget scaled by the
+        measured ratio of the allocation's bytes to its grouped codestreams' (a few rounds),
+        keeping the allocation whose codestreams come nearest ``max_bytes`` within it."""
+        if self.coder.streams == "plane":
+            return
+        best = None
+        budget = float(max_bytes)
+        for _ in range(STREAM_ROUNDS):
+            coded = self.stream_bytes()
+            if coded <= max_bytes and (best is None or coded > best[1]):
+                best = (self.allocation, coded)
+            if coded <= 0 or abs(coded - max_bytes) <= 0.005 * max_bytes:
+                break
+            budget *= max_bytes / coded
+            new = allocate(
+                self.measure, self.gains, exact=self.exact, max_bytes=budget, target_mse=target_mse
+            )
+            if new.levels == self.allocation.levels:
+                break
+            self.allocation = new
+            self.coder.levels = new.levels
+        if best is not None:
+            self.allocation = best[0]
+            self.coder.levels = best[0].levels
 
     def tile_blobs(self, i: int) -> list[bytes]:
         """Codestreams of tile ``i`` (the measured ones when kept, else coded again)."""
+        if self.coder.streams == "level":
+            return self.code_streams()[0][i]
         if self._blobs is not None:
             return [
                 b"" if lv == DROP else self._blobs[i][p][lv]
@@ -179,12 +264,58 @@ class CodingPlan:
             ]
         return self.coder.encode_tile(self._stored(i))
 
+    def code_streams(self) -> tuple[list[list[bytes]], np.ndarray]:
+        """``(codestreams per tile, squared error per stored plane)`` of the current levels
+        in the coder's layout, coded once per allocation (the error measured on what the
+        codestreams decode to)."""
+        key = tuple(self.coder.levels)
+        if key not in self._coded:
+            blobs, sse = [], np.zeros(len(key))
+            for i in range(self._num_tiles):
+                z = self._stored(i)
+                streams = self.coder.encode_tile(z)
+                shape = z.shape[1:]
+                back = self.coder.decode_stored(b"".join(streams), [len(b) for b in streams], shape)
+                sse += np.square(back.astype(np.float64) - as_array(z)).reshape(len(key), -1).sum(1)
+                blobs.append(streams)
+            self._coded = {key: (blobs, sse)}
+        return self._coded[key]
+
+    def stream_bytes(self) -> int:
+        """The codestream bytes of the file (the allocation's in the ``"plane"`` layout)."""
+        if self.coder.streams == "plane":
+            return int(self.allocation.bytes)
+        return sum(len(b) for tile in self.code_streams()[0] for b in tile)
+
+    def report(self) -> dict[str, Any]:
+        """The encode report's ``coding`` entry: :meth:`Allocation.to_json`, with the file's
+        codestream ``bytes`` and ``coding_mse`` (measured on the codestreams in the ``"level"``
+        layout; ``predicted_coding_mse``/``predicted_bytes``: the allocation's) and
+        ``plane_mse`` (per stored plane, per texel, gains applied)."""
+        out = self.allocation.to_json(self.coder.codec)
+        out["streams"] = self.coder.streams
+        plane = list(self.allocation.plane_mse)
+        if self.coder.streams == "level":
+            sse = self.code_streams()[1]  # dropped planes too: they decode to their fill
+            texels = max(int(self.measure.texels), 1)
+            plane = (sse / texels * np.asarray(self.gains, np.float64)).tolist()
+            out["predicted_bytes"] = out["bytes"]
+            out["predicted_coding_mse"] = out["coding_mse"]
+            out["bytes"] = self.stream_bytes()
+            out["coding_mse"] = float(sum(plane))
+        out["plane_mse"] = plane
+        return out
+
     def _stored(self, i: int) -> np.ndarray:
         planes = as_array(self._tiles[i])
         rot = self.coder.rotation
         z = planes if rot is None else rot.forward(planes)
         orders = self.coder.orders
         return z if orders is None else orders.flatten(z, self._rows[i])
+
+
+#: Rounds of :meth:`CodingPlan.fit_streams` (each codes the file's streams once).
+STREAM_ROUNDS = 4
 
 
 #: The level search of :func:`plan_coding` when none is given: ``"auto"`` samples
@@ -238,7 +369,8 @@ def plan_coding(
     bands = SampleBands() if lossy and search != "exhaustive" else None
     offset, scale, fill, count = _ranges(stored, num_tiles, setup.exact, bands)
     p_count = len(offset)
-    keep = p_count * count <= KEEP_BLOBS_TEXELS
+    # the level layout codes its streams from the planes: the measured ones are not kept
+    keep = p_count * count <= KEEP_BLOBS_TEXELS and STREAMS == "plane"
     n = len(codec.levels)
     levels: list[list[int]] = [
         [n - 1] if lossless or q in setup.exact else [] for q in range(p_count)
@@ -263,7 +395,7 @@ def plan_coding(
         )
         measures = refine(run.tiles, first, order, setup.gains, setup.exact, **targets)
     else:
-        measures = run.exhaustive(levels, stop)
+        measures, order = run.exhaustive(levels, stop), None
     blobs = None
     if keep:
         blobs = []
@@ -272,8 +404,8 @@ def plan_coding(
             m.blobs = []
     merged = merge_measures(measures)
     alloc = allocate(merged, setup.gains, exact=setup.exact, **targets)
-    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot, orders)
-    return CodingPlan(
+    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot, orders, STREAMS)
+    plan = CodingPlan(
         coder,
         alloc,
         merged,
@@ -282,7 +414,32 @@ def plan_coding(
         _tiles=tiles,
         _blobs=blobs,
         _rows=list(rows),
+        _num_tiles=num_tiles,
     )
+    if targets["max_bytes"] is not None:
+        _fit_budget(plan, run, measures, order, **targets)
+    return plan
+
+
+def _fit_budget(plan: CodingPlan, run, measures, order, *, max_bytes, target_mse) -> None:
+    """A budget in the ``"level"`` layout: :meth:`CodingPlan.fit_streams`, and with a sampled
+    search the neighbours of the levels it moved to measured too (:func:`.search.window`)."""
+    from .search import combine, window
+
+    for _ in range(3):
+        plan.fit_streams(max_bytes, target_mse)
+        if order is None:
+            return
+        merged = plan.measure
+        extra = [
+            [j for j in window(order[p], lv) if merged.bytes[p, j] < 0]
+            for p, lv in enumerate(plan.coder.levels)
+        ]
+        if not any(extra):
+            return
+        measures = [combine(a, b) for a, b in zip(measures, run.tiles(extra))]
+        plan.measure = merge_measures(measures)
+        plan.reallocate(max_bytes=max_bytes, target_mse=target_mse)
 
 
 #: The stored planes of a plan's tiles stay in memory up to this many values in all (the
