@@ -36,9 +36,10 @@ def test_noise_in_rotated_planes_costs_exactly_its_variance(color):
     err = (rec(z + noise).to(torch.float64) - rec(z).to(torch.float64)).square().mean()
     plane_mse = noise.square().mean(dim=(1, 2)).numpy()
     predicted = pc.predicted_mse(plane_mse, setup.gains)
-    # RGB: exact per texel (Q orthonormal), up to the float32 planes; YCbCr: the cross
-    # terms between channels vanish in expectation only
-    assert float(err) == pytest.approx(predicted, rel=2e-4 if color == "rgb" else 2e-2)
+    # RGB: exact per texel (Q orthonormal up to R's storage in float16, F16_TOLERANCE), up
+    # to the float32 planes; YCbCr: the cross terms between channels vanish in expectation
+    rel = pc.F16_TOLERANCE + 2e-4 if color == "rgb" else 2e-2
+    assert float(err) == pytest.approx(predicted, rel=rel)
 
 
 def test_colour_mix_keeps_the_error_exact():
@@ -186,7 +187,8 @@ def test_unknown_codec_is_a_one_line_error():
 
 
 def test_plan_codes_tiles_and_the_header_decodes_them():
-    """The coding plan's predicted error is the error of the written codestreams."""
+    """The coding plan's report is the error and bytes of the written codestreams, and the
+    allocation's per-plane prediction is close to them (one codestream per level)."""
     dirs = directions.fibonacci_hemisphere(40)
     model = BasisModel(get_basis("legendre-fourier", order=2), [9])
     setup = pc.setup_for_model(model, dirs)
@@ -204,8 +206,11 @@ def test_plan_codes_tiles_and_the_header_decodes_them():
         back = coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], t.shape[1:])
         dz = setup.rotation.forward(back) - setup.rotation.forward(t.numpy())
         sse += float((np.square(dz.astype(np.float64)).sum(axis=(1, 2)) * setup.gains).sum())
-    assert nbytes == plan.allocation.bytes
-    assert sse / (50 * 40) == pytest.approx(plan.allocation.mse, rel=1e-3)
+    report = plan.report()
+    assert report["streams"] == "level" and len(blobs) < 9  # planes share codestreams
+    assert nbytes == report["bytes"] == plan.stream_bytes() < plan.allocation.bytes
+    assert sse / (50 * 40) == pytest.approx(report["coding_mse"], rel=1e-9)
+    assert report["coding_mse"] == pytest.approx(plan.allocation.mse, rel=0.1)
     lossless = pc.plan_coding(tiles, 2, setup, codec, lossless=True)
     assert all(codec.levels[lv] is None for lv in lossless.coder.levels)
 

@@ -43,7 +43,8 @@ def test_a_registered_codec_runs_through_the_stage_without_a_branch_on_its_name(
         setup = pc.setup_for_model(model, dirs)
         plan = pc.plan_coding([planes], 1, setup, codec, lossless=True)
         blobs = plan.tile_blobs(0)
-        assert [len(b) for b in blobs] == [2 * 16 * 20] * 3  # the raw bytes: its own encode
+        # the raw bytes of the three planes stacked: one codestream of its own encode
+        assert [len(b) for b in blobs] == [3 * 2 * 16 * 20]
         meta = plan.coder.to_meta()
         coder = pc.PlaneCoder.from_meta(meta, plan.coder.tensors())
         back = coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], (16, 20))
@@ -69,7 +70,7 @@ def test_codec_effort_is_refused_where_a_codec_has_none():
         pc.get_codec("jpeg2k", effort=3)
     with pytest.raises(BtfError, match="only jpegxl"):
         pc.get_codec("jpegxl", effort=12)
-    with pytest.raises(BtfError, match="zq1..zq15"):
+    with pytest.raises(BtfError, match="zq1..zq15 or lq1..lq15"):
         pc.get_codec("zstd").with_levels(("zq99",))
 
 
@@ -119,7 +120,8 @@ def test_setup_reads_only_the_layout_and_makes_the_planes_orthonormal():
     setup = pc.setup_for_model(_ThirdParty(basis, 9), dirs)
     a = basis.evaluate(dirs.to(torch.float64))
     q = a.numpy() @ np.linalg.inv(setup.rotation.blocks[0])
-    assert np.allclose(q.T @ q, np.eye(9), atol=1e-5)
+    eig = np.linalg.eigvalsh(q.T @ q)  # R is stored in float16 when it keeps this within
+    assert np.abs(eig - 1).max() <= pc.F16_TOLERANCE  # F16_TOLERANCE (else float32)
     assert setup.gains.tolist() == [1 / 40] * 9
     # the same numbers as the library's own analytic model
     same = pc.setup_for_model(BasisModel(basis, [9]), dirs)

@@ -3,7 +3,9 @@
 Tolerances (what the fast path may lose against measuring every level of every
 plane, on the same planes and targets): at a target error, at most 3% more
 codestream bytes; within a byte budget, at most 5% more coding error. Both
-searches allocate measured codestreams only, so the targets hold exactly.
+searches allocate measured levels only; the file's codestreams (one per level,
+:mod:`btfcompress.codec.planes.streams`) are measured again as written, and a
+budget holds on them exactly.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def test_at_a_target_error_the_sample_costs_at_most_3_percent_more_bytes(planes,
     fast = _plan(planes, codec, "sample", target_mse=2e-4)
     assert fast.allocation.mse <= 2e-4 and full.allocation.mse <= 2e-4
     assert fast.allocation.bytes <= BYTES_TOLERANCE * full.allocation.bytes
-    assert _written(fast) == fast.allocation.bytes  # the bytes are the codestreams'
+    assert _written(fast) == fast.report()["bytes"] <= fast.allocation.bytes
     assert _measured(fast) < 0.5 * _measured(full)  # and it measured far less
     # the error is measured too: decode what would be written
     sse = 0.0
@@ -75,7 +77,8 @@ def test_at_a_target_error_the_sample_costs_at_most_3_percent_more_bytes(planes,
         diff = back.astype(np.float64) - np.asarray(tile, np.float64)
         sse += float(np.square(diff).sum(axis=(1, 2)).mean())
     texels = sum(t.shape[1] * t.shape[2] for t in planes)
-    assert sse / texels == pytest.approx(fast.allocation.mse, rel=1e-3)
+    assert sse / texels == pytest.approx(fast.report()["coding_mse"], rel=1e-6)
+    assert sse / texels == pytest.approx(fast.allocation.mse, rel=0.05)  # the prediction
 
 
 @pytest.mark.parametrize("share", [0.3, 0.7])
@@ -85,8 +88,9 @@ def test_within_a_budget_the_sample_costs_at_most_5_percent_more_error(planes, c
     budget = share * ref
     full = _plan(planes, codec, "exhaustive", max_bytes=budget)
     fast = _plan(planes, codec, "sample", max_bytes=budget)
-    assert fast.allocation.bytes <= budget and _written(fast) <= budget
-    assert fast.allocation.mse <= MSE_TOLERANCE * full.allocation.mse
+    assert _written(fast) == fast.report()["bytes"] <= budget
+    assert _written(full) <= budget
+    assert fast.report()["coding_mse"] <= MSE_TOLERANCE * full.report()["coding_mse"]
 
 
 @pytest.mark.slow

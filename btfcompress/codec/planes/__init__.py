@@ -25,10 +25,14 @@ that cover its rows. One concern per module:
    replaced by its mean).
 4. **Allocation** (:mod:`.allocate`): one level per plane minimising
    ``D + lambda R`` on the measured curves, ``lambda`` bisected to meet
-   ``max_bytes`` or ``target_mse``. The chosen codestreams are the ones measured,
-   so the bytes and the coding error of the file are exact, not modelled.
+   ``max_bytes`` or ``target_mse``.
 5. **The stage** (:mod:`.coder`): :func:`plan_coding` -> :class:`CodingPlan`,
    :class:`PlaneCoder` (the header's ``coding`` entry, tile coding and decoding).
+   How a tile's planes become codestreams (:mod:`.streams`): one per level, the
+   planes sharing it stacked in one image (``coding.streams = "level"``; files
+   written before hold one per plane). The allocation's per-plane measures then
+   predict the file's bytes and error (the grouped ones are smaller, and measured:
+   :meth:`CodingPlan.report`); a budget is met on the grouped bytes.
    Which levels it measures (:mod:`.search`): every one, or, on larger images, those
    near the choice made on a sample of rows (the chosen codestreams are measured
    either way).
@@ -78,12 +82,15 @@ _LAZY = {
     "measure_tile": ".measure",
     "merge_measures": ".measure",
     "plane_map": ".measure",
+    "F16_TOLERANCE": ".rotation",
     "LatentRotation": ".rotation",
     "PlaneSetup": ".rotation",
     "plane_gains": ".rotation",
     "plane_setup": ".rotation",
     "setup_for_model": ".rotation",
     "spatial_setup": ".rotation",
+    "STREAMS": ".streams",
+    "STREAM_LAYOUTS": ".streams",
     "BLOCK": ".texelorders",
     "MAX_GROUPS": ".texelorders",
     "MODES": ".texelorders",
@@ -106,10 +113,13 @@ __all__ = [
     "CODECS",
     "DEFAULT_CODEC",
     "DROP",
+    "F16_TOLERANCE",
     "KEEP_BLOBS_TEXELS",
     "LEVELS_16",
     "SEARCH",
     "SEARCHES",
+    "STREAMS",
+    "STREAM_LAYOUTS",
     "MAX_GROUPS",
     "MODES",
     "TENSOR",

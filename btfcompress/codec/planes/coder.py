@@ -31,7 +31,7 @@ from .measure import (
     plane_map,
 )
 from .rotation import LatentRotation, PlaneSetup
-from .search import MIN_TEXELS, SampleBands, initial_levels, refine
+from .search import MIN_TEXELS, SampleBands, families, initial_levels, refine
 from .streams import STREAM_LAYOUTS, STREAMS, decode_streams, encode_streams
 from .streams import count as count_streams
 from .streams import values as level_values
@@ -228,30 +228,42 @@ class CodingPlan:
             self.fit_streams(**targets)
 
     def fit_streams(self, max_bytes: float, target_mse: float | None = None) -> None:
-        """In the ``"level"`` layout, re-allocate with the per-plane budget scaled by the
-        measured ratio of the allocation's bytes to its grouped codestreams' (a few rounds),
-        keeping the allocation whose codestreams come nearest ``max_bytes`` within it."""
+        """In the ``"level"`` layout, the allocation whose grouped codestreams come nearest
+        ``max_bytes`` within it: the per-plane budget (what the allocation measures) is
+        raised by the measured ratio of the allocation's bytes to its codestreams', then
+        bisected (:data:`STREAM_ROUNDS` codings of the file's streams at most)."""
         if self.coder.streams == "plane":
             return
-        best = None
-        budget = float(max_bytes)
-        for _ in range(STREAM_ROUNDS):
-            coded = self.stream_bytes()
-            if coded <= max_bytes and (best is None or coded > best[1]):
-                best = (self.allocation, coded)
-            if coded <= 0 or abs(coded - max_bytes) <= 0.005 * max_bytes:
-                break
-            budget *= max_bytes / coded
-            new = allocate(
+
+        def at(budget: float) -> tuple[Allocation, int]:
+            alloc = allocate(
                 self.measure, self.gains, exact=self.exact, max_bytes=budget, target_mse=target_mse
             )
-            if new.levels == self.allocation.levels:
+            self.coder.levels = alloc.levels
+            return alloc, self.stream_bytes()
+
+        best = (self.allocation, self.stream_bytes())
+        lo, hi = float(max_bytes), None
+        if best[1] > max_bytes:  # the grouped streams cost more than measured: lower it
+            lo, hi = 0.0, float(max_bytes)
+        for _ in range(STREAM_ROUNDS):
+            if hi is None:
+                probe = lo * max_bytes / max(best[1], 1) * 1.0001
+            else:
+                probe = 0.5 * (lo + hi)
+            alloc, coded = at(probe)
+            if coded <= max_bytes:
+                lo = probe
+                if coded >= best[1] or best[1] > max_bytes:
+                    best = (alloc, coded)
+            else:
+                hi = probe
+            if best[1] <= max_bytes and best[1] >= (1 - STREAM_SLACK) * max_bytes:
                 break
-            self.allocation = new
-            self.coder.levels = new.levels
-        if best is not None:
-            self.allocation = best[0]
-            self.coder.levels = best[0].levels
+            if hi is not None and hi - lo <= 1e-3 * max_bytes:
+                break
+        self.allocation = best[0]
+        self.coder.levels = best[0].levels
 
     def tile_blobs(self, i: int) -> list[bytes]:
         """Codestreams of tile ``i`` (the measured ones when kept, else coded again)."""
@@ -314,8 +326,10 @@ class CodingPlan:
         return z if orders is None else orders.flatten(z, self._rows[i])
 
 
-#: Rounds of :meth:`CodingPlan.fit_streams` (each codes the file's streams once).
-STREAM_ROUNDS = 4
+#: Rounds of :meth:`CodingPlan.fit_streams` (each codes the file's streams once), and the
+#: share of the budget it may leave unspent.
+STREAM_ROUNDS = 6
+STREAM_SLACK = 0.01
 
 
 #: The level search of :func:`plan_coding` when none is given: ``"auto"`` samples
@@ -390,10 +404,16 @@ def plan_coding(
         search == "sample" or (count >= MIN_TEXELS and 2 * bands.texels <= count)
     ):
         todo = [lv if lv else list(range(n)) for lv in levels]
+        family = families(codec.levels)
         first, order = initial_levels(
-            run.planes([sample], todo, stop, False)[0], count, setup.gains, setup.exact, **targets
+            run.planes([sample], todo, stop, False)[0],
+            count,
+            setup.gains,
+            setup.exact,
+            family,
+            **targets,
         )
-        measures = refine(run.tiles, first, order, setup.gains, setup.exact, **targets)
+        measures = refine(run.tiles, first, order, setup.gains, setup.exact, family, **targets)
     else:
         measures, order = run.exhaustive(levels, stop), None
     blobs = None
@@ -432,7 +452,11 @@ def _fit_budget(plan: CodingPlan, run, measures, order, *, max_bytes, target_mse
             return
         merged = plan.measure
         extra = [
-            [j for j in window(order[p], lv) if merged.bytes[p, j] < 0]
+            [
+                j
+                for j in window(order[p], lv, families(plan.coder.codec.levels))
+                if merged.bytes[p, j] < 0
+            ]
             for p, lv in enumerate(plan.coder.levels)
         ]
         if not any(extra):

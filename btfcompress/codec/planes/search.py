@@ -12,7 +12,7 @@ sampled search (``search="sample"``) measures far less and keeps the file exact:
    (:func:`scaled`), and allocated with the same targets: an estimate of every
    plane's level.
 2. **Verify.** Every tile is measured at the estimated level and its neighbours
-   in the sample's order by rate (:func:`window`). The allocation runs on these
+   in the sample's order by rate, and in its own family of levels (:func:`window`). The allocation runs on these
    full measurements; a plane whose chosen level has a neighbour not measured
    yet gets it measured, and the allocation runs again, until no plane asks for
    one (at most :data:`MAX_ROUNDS` rounds, :func:`refine`).
@@ -35,7 +35,15 @@ from .allocate import allocate
 from .arrays import as_array
 from .measure import DROP, TileMeasure, merge_measures
 
-__all__ = ["MAX_ROUNDS", "SAMPLE_BAND", "SAMPLE_STRIDE", "SampleBands", "refine", "window"]
+__all__ = [
+    "MAX_ROUNDS",
+    "SAMPLE_BAND",
+    "SAMPLE_STRIDE",
+    "SampleBands",
+    "families",
+    "refine",
+    "window",
+]
 
 #: Rows of one sample band (a multiple of JPEG XL's 8 x 8 blocks).
 SAMPLE_BAND = 32
@@ -126,19 +134,43 @@ def rate_order(m: TileMeasure) -> list[list[int]]:
     return out
 
 
-def window(order: Sequence[int], chosen: int) -> list[int]:
+def window(order: Sequence[int], chosen: int, family: Sequence[str] | None = None) -> list[int]:
     """The level ``chosen`` and its neighbours in ``order`` (a plane's levels by rate);
-    for :data:`~btfcompress.codec.planes.measure.DROP`, the cheapest level.
+    for :data:`~btfcompress.codec.planes.measure.DROP`, the cheapest level. With
+    ``family`` (level index -> its family, :func:`families`), also its neighbours among
+    the levels of its own family: where two families interleave in rate (the codec's own
+    levels and ``lq``), the next finer and coarser setting of the chosen one.
 
     >>> window([4, 0, 7, 2], 7), window([4, 0, 7, 2], DROP), window([4, 0], 4)
     ([0, 7, 2], [4], [4, 0])
+    >>> fam = ["a", "a", "b", "a", "b", "a", "a", "b"]  # level index -> family
+    >>> window([4, 0, 7, 1, 2], 7, fam)  # 7's family by rate: 4, 7, 2
+    [4, 0, 7, 1, 2]
+    >>> window([4, 0, 7, 1, 2], 0, fam)  # 0's: 0, 1
+    [4, 0, 7, 1]
     """
     if not order:
         return []
     if chosen == DROP or chosen not in order:
         return [order[0]]
     i = list(order).index(chosen)
-    return list(order[max(0, i - 1) : i + 2])
+    out = list(order[max(0, i - 1) : i + 2])
+    if family is not None:
+        own = [j for j in order if family[j] == family[chosen]]
+        k = own.index(chosen)
+        out += [j for j in own[max(0, k - 1) : k + 2] if j not in out]
+        out = [j for j in order if j in out]
+    return out
+
+
+def families(levels: Sequence) -> list[str]:
+    """Per level of a codec's list, its family: ``"zq"``, ``"lq"``, the codec's own
+    (``"own"``) or lossless (``"None"``).
+
+    >>> families([1.5, "lq5", "zq5", None])
+    ['own', 'lq', 'zq', 'None']
+    """
+    return [v[:2] if isinstance(v, str) else "None" if v is None else "own" for v in levels]
 
 
 def combine(a: TileMeasure, b: TileMeasure) -> TileMeasure:
@@ -160,13 +192,18 @@ def combine(a: TileMeasure, b: TileMeasure) -> TileMeasure:
 
 
 def initial_levels(
-    sample: TileMeasure, texels: int, gains: np.ndarray, exact: Sequence[int], **targets
+    sample: TileMeasure,
+    texels: int,
+    gains: np.ndarray,
+    exact: Sequence[int],
+    family: Sequence[str] | None = None,
+    **targets,
 ) -> tuple[list[list[int]], list[list[int]]]:
     """``(levels to measure on every tile, rate order per plane)`` from a sample's measurement:
     the window of each plane's level in the allocation of the scaled sample."""
     order = rate_order(sample)
     alloc = allocate(scaled(sample, texels), gains, exact=exact, **targets)
-    return [window(order[p], lv) for p, lv in enumerate(alloc.levels)], order
+    return [window(order[p], lv, family) for p, lv in enumerate(alloc.levels)], order
 
 
 def refine(
@@ -175,6 +212,7 @@ def refine(
     order: list[list[int]],
     gains: np.ndarray,
     exact: Sequence[int],
+    family: Sequence[str] | None = None,
     **targets,
 ) -> list[TileMeasure]:
     """Per-tile measurements: ``measure(todo)`` (levels per plane on every tile), then the
@@ -185,7 +223,7 @@ def refine(
         merged = merge_measures(per_tile)
         alloc = allocate(merged, gains, exact=exact, **targets)
         extra = [
-            [j for j in window(order[p], lv) if merged.bytes[p, j] < 0]
+            [j for j in window(order[p], lv, family) if merged.bytes[p, j] < 0]
             for p, lv in enumerate(alloc.levels)
         ]
         if not any(extra):
