@@ -190,10 +190,16 @@ def _coded_tiles(meta: dict, tensors: dict, path, w: int, block: int) -> None:
     tiles = meta["tiles"]
     if not isinstance(lengths, list) or len(lengths) != len(tiles):
         raise BtfError(f"{path}: header coding.lengths: expected one list per tile ({len(tiles)})")
+    streams, planes = _stream_count(meta["coding"], path)
     for i, ((y0, y1), per_plane) in enumerate(zip(tiles, lengths)):
         at = f"{path}: header coding.lengths[{i}]"
-        if not isinstance(per_plane, list) or not 1 <= len(per_plane) <= MAX_PLANES:
-            raise BtfError(f"{at}: expected a list of codestream lengths, one per plane")
+        if not isinstance(per_plane, list) or not 0 <= len(per_plane) <= MAX_PLANES:
+            raise BtfError(f"{at}: expected a list of codestream lengths, one per stream")
+        if streams is not None and len(per_plane) != streams:
+            raise BtfError(
+                f"{at}: {len(per_plane)} codestream lengths; the levels make {streams} "
+                f"streams (a damaged or forged file)"
+            )
         for n in per_plane:
             _int(n, at, 0, MAX_TENSOR_BYTES)
         entry = tensors[f"tile/{i:06d}"]
@@ -203,13 +209,40 @@ def _coded_tiles(meta: dict, tensors: dict, path, w: int, block: int) -> None:
                 f"{path}: tile {i} stores {stored} codestream bytes, the header lists "
                 f"{sum(per_plane)} (a damaged or forged file)"
             )
-        decoded = len(per_plane) * -(-(y1 - y0) // block) * -(-w // block) * 4
+        count = len(per_plane) if planes is None else planes
+        decoded = count * -(-(y1 - y0) // block) * -(-w // block) * 4
         if decoded > MAX_TILE_BYTES:
             raise BtfError(
                 f"{path}: tile {i} would decode to {decoded / 2**30:.1f} GiB "
-                f"({len(per_plane)} planes of {y1 - y0} x {w}); at most "
+                f"({count} planes of {y1 - y0} x {w}); at most "
                 f"{MAX_TILE_BYTES / 2**30:.0f} GiB per tile (a damaged or forged file)"
             )
+
+
+def _stream_count(coding: dict, path) -> tuple[int | None, int | None]:
+    """``(codestreams per tile, planes)`` the coding header declares
+    (:mod:`btfcompress.codec.planes.streams`); None when the level lists are malformed
+    (the plane coder refuses them in one line)."""
+    from .planes.streams import STREAM_LAYOUTS, count
+
+    layout = coding.get("streams", "plane")
+    if layout not in STREAM_LAYOUTS:
+        raise BtfError(
+            f"{path}: header coding.streams {layout!r}"[:200]
+            + f"; expected one of {', '.join(STREAM_LAYOUTS)}"
+        )
+    index, values = coding.get("level_index"), coding.get("levels")
+    if not (
+        isinstance(index, list)
+        and isinstance(values, list)
+        and len(index) == len(values)
+        and 1 <= len(index) <= MAX_PLANES
+    ):
+        return None, None
+    try:
+        return count(layout, [-1 if i == -1 else v for i, v in zip(index, values)]), len(index)
+    except TypeError:  # unhashable level values
+        return None, len(index)
 
 
 def check_multiview_meta(meta: Any, tensors: dict[str, dict], path) -> None:

@@ -226,6 +226,32 @@ class CodingPlan:
         self.coder.levels = self.allocation.levels
         if targets.get("max_bytes") is not None:
             self.fit_streams(**targets)
+        elif targets.get("target_mse") is not None:
+            self.fit_target(targets["target_mse"])
+
+    def stream_mse(self) -> float:
+        """The coding MSE of the file's codestreams (gains applied, mean over texels)."""
+        if self.coder.streams == "plane":
+            return float(self.allocation.mse)
+        sse = self.code_streams()[1]
+        return float((sse / max(int(self.measure.texels), 1) * self.gains).sum())
+
+    def fit_target(self, target_mse: float) -> None:
+        """In the ``"level"`` layout, meet ``target_mse`` on the grouped codestreams: while
+        their measured error exceeds it, allocate again for a target lowered by the ratio
+        (:data:`STREAM_ROUNDS` rounds at most; grouping moves the error by a few percent)."""
+        if self.coder.streams == "plane":
+            return
+        target = float(target_mse)
+        for _ in range(STREAM_ROUNDS):
+            real = self.stream_mse()
+            if real <= target_mse:
+                return
+            target *= target_mse / real * (1 - 1e-3)
+            self.allocation = allocate(
+                self.measure, self.gains, exact=self.exact, target_mse=target
+            )
+            self.coder.levels = self.allocation.levels
 
     def fit_streams(self, max_bytes: float, target_mse: float | None = None) -> None:
         """In the ``"level"`` layout, the allocation whose grouped codestreams come nearest
@@ -438,6 +464,8 @@ def plan_coding(
     )
     if targets["max_bytes"] is not None:
         _fit_budget(plan, run, measures, order, **targets)
+    elif targets["target_mse"] is not None:
+        plan.fit_target(targets["target_mse"])
     return plan
 
 
