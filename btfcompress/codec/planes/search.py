@@ -12,8 +12,8 @@ sampled search (``search="sample"``) measures far less and keeps the file exact:
    (:func:`scaled`), and allocated with the same targets: an estimate of every
    plane's level.
 2. **Verify.** Every tile is measured at the estimated level and its neighbours
-   in the sample's order by rate, and in its own family of levels (:func:`window`). The allocation runs on these
-   full measurements; a plane whose chosen level has a neighbour not measured
+   in the sample's order by rate, and in its own family of levels (:func:`window`).
+   The allocation runs on these full measurements; a plane whose chosen level has a neighbour not measured
    yet gets it measured, and the allocation runs again, until no plane asks for
    one (at most :data:`MAX_ROUNDS` rounds, :func:`refine`).
 
