@@ -14,8 +14,8 @@ sampled search (``search="sample"``) measures far less and keeps the file exact:
 2. **Verify.** Every tile is measured at the estimated level and its neighbours
    in the sample's order by rate, and in its own family of levels (:func:`window`).
    The allocation runs on these full measurements; a plane whose chosen level has
-   a neighbour not measured yet gets it measured, and the allocation runs again, until no plane asks for
-   one (at most :data:`MAX_ROUNDS` rounds, :func:`refine`).
+   a neighbour not measured yet gets it measured, and the allocation runs again,
+   until no plane asks for one (at most :data:`MAX_ROUNDS` rounds, :func:`refine`).
 
 The allocation therefore only ever picks measured codestreams: the bytes and
 the coding error of the file are measured, not modelled, as in the exhaustive
