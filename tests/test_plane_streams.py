@@ -92,6 +92,23 @@ def test_every_codec_and_layout_round_trips_to_the_reported_error(monkeypatch, c
     assert max(float(np.abs(b - t).max()) for b, t in zip(back, tiles)) <= step
 
 
+@pytest.mark.parametrize("target", [{"target_mse": 1e-4}, {"max_bytes": 3000}])
+def test_the_encoder_keeps_the_layout_that_measures_better(monkeypatch, target):
+    tiles = _planes()
+    setup = pc.PlaneSetup(None, np.full(6, 1 / 6), [])
+    plans = {}
+    for layout in ("plane", "level", "best"):
+        monkeypatch.setattr(coder_module, "STREAMS", layout)
+        plans[layout] = pc.plan_coding(tiles, 2, setup, pc.get_codec("jpegxl"), **target)
+    reports = {k: p.report() for k, p in plans.items()}
+    key = "coding_mse" if "max_bytes" in target else "bytes"
+    best = min(reports[k][key] for k in ("plane", "level"))
+    assert reports["best"][key] == best
+    assert reports["best"]["streams"] in ("plane", "level")
+    if "max_bytes" in target:
+        assert all(r["bytes"] <= 3000 for r in reports.values())
+
+
 @pytest.mark.parametrize("codec", ["jpegxl", "jpeg2k", "zstd"])
 def test_lq_quantises_as_zq_and_codes_it_losslessly(codec):
     c = pc.get_codec(codec)
@@ -205,7 +222,8 @@ def test_a_corrupt_group_length_is_refused_in_one_line(tmp_path, capsys, level_f
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::btfcompress.infra.errors.CodingLossWarning")  # the budget
 def test_grouped_codestreams_are_smaller_on_a_real_capture(shared_data, tmp_path, monkeypatch):
-    """loewenkopf, hsh K=5 YCbCr (the default's model): the level layout takes at least 10 %
+    """loewenkopf, hsh K=5 YCbCr (the default's model): the default keeps the level layout,
+    which takes at least 10 %
     fewer bytes at the same fitted PSNR (within 0.05 dB), its real coding error stays within
     5 % of the allocation's prediction, and a budget is spent to >= 95 %."""
     from btfcompress import EncodeSettings, compress, open_stack
@@ -213,12 +231,13 @@ def test_grouped_codestreams_are_smaller_on_a_real_capture(shared_data, tmp_path
     source = open_stack(shared_data / "loewenkopf_rti")
     model = {"basis": "hsh", "order": 5, "color": "ycbcr", "chroma_coeffs": 9}
     reports = {}
-    for layout in ("plane", "level"):
+    for layout in ("plane", "best"):  # one codestream per plane; the default
         monkeypatch.setattr(coder_module, "STREAMS", layout)
         out = tmp_path / f"{layout}.btfc"
         reports[layout] = compress(source, out, EncodeSettings(**model), quiet=True)
         assert reports[layout]["bytes"] == out.stat().st_size
-    plane, level = reports["plane"], reports["level"]
+    plane, level = reports["plane"], reports["best"]
+    assert level["coding"]["streams"] == "level"
     assert level["bytes"] < 0.9 * plane["bytes"]
     assert abs(level["psnr_db"] - plane["psnr_db"]) < 0.05
     coding = level["coding"]

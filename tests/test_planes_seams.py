@@ -43,8 +43,8 @@ def test_a_registered_codec_runs_through_the_stage_without_a_branch_on_its_name(
         setup = pc.setup_for_model(model, dirs)
         plan = pc.plan_coding([planes], 1, setup, codec, lossless=True)
         blobs = plan.tile_blobs(0)
-        # the raw bytes of the three planes stacked: one codestream of its own encode
-        assert [len(b) for b in blobs] == [3 * 2 * 16 * 20]
+        # the raw bytes: its own encode (stacking saves nothing here, so one per plane)
+        assert [len(b) for b in blobs] == [2 * 16 * 20] * 3
         meta = plan.coder.to_meta()
         coder = pc.PlaneCoder.from_meta(meta, plan.coder.tensors())
         back = coder.decode_tile(b"".join(blobs), [len(b) for b in blobs], (16, 20))

@@ -409,8 +409,7 @@ def plan_coding(
     bands = SampleBands() if lossy and search != "exhaustive" else None
     offset, scale, fill, count = _ranges(stored, num_tiles, setup.exact, bands)
     p_count = len(offset)
-    # the level layout codes its streams from the planes: the measured ones are not kept
-    keep = p_count * count <= KEEP_BLOBS_TEXELS and STREAMS == "plane"
+    keep = p_count * count <= KEEP_BLOBS_TEXELS  # (the plane layout writes them)
     n = len(codec.levels)
     levels: list[list[int]] = [
         [n - 1] if lossless or q in setup.exact else [] for q in range(p_count)
@@ -450,7 +449,8 @@ def plan_coding(
             m.blobs = []
     merged = merge_measures(measures)
     alloc = allocate(merged, setup.gains, exact=setup.exact, **targets)
-    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot, orders, STREAMS)
+    layout = "plane" if STREAMS == "plane" else "level"
+    coder = PlaneCoder(codec, alloc.levels, offset, scale, fill, rot, orders, layout)
     plan = CodingPlan(
         coder,
         alloc,
@@ -466,7 +466,27 @@ def plan_coding(
         _fit_budget(plan, run, measures, order, **targets)
     elif targets["target_mse"] is not None:
         plan.fit_target(targets["target_mse"])
+    if STREAMS == "best":
+        _choose_streams(plan, alloc, budget=targets["max_bytes"] is not None)
     return plan
+
+
+def _choose_streams(plan: CodingPlan, separate: Allocation, *, budget: bool) -> None:
+    """Keep the ``"level"`` layout only where it measures better than one codestream per
+    plane at the allocation ``separate`` (whose bytes and error are exact in that layout):
+    within a budget, the lower coding error; otherwise the fewer bytes. (On a large image
+    the groups save a few percent, and the error they move can push a target one level
+    finer: the plane layout is then the smaller file.)"""
+    if plan.coder.streams == "plane":
+        return
+    if budget:
+        better = plan.stream_mse() <= separate.mse
+    else:
+        better = plan.stream_bytes() < separate.bytes
+    if not better:
+        plan.allocation = separate
+        plan.coder.levels = separate.levels
+        plan.coder.streams = "plane"
 
 
 def _fit_budget(plan: CodingPlan, run, measures, order, *, max_bytes, target_mse) -> None:

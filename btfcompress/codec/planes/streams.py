@@ -4,7 +4,8 @@ The one place that defines the stream layout (the header's ``coding.streams``):
 
 * ``"plane"`` (files written before this layout; no ``streams`` key): one codestream per
   plane that is not dropped, in plane order (an empty codestream for a dropped plane).
-* ``"level"`` (:data:`STREAMS`, what the encoder writes): the planes of a tile that share a
+* ``"level"`` (what the encoder writes unless the other measures better, :data:`STREAMS`):
+  the planes of a tile that share a
   level form one group (:func:`groups`: levels in increasing index, planes in order), and a
   group is one codestream of its planes' 16-bit images stacked vertically
   (:func:`mosaic`, ``(n h, w)``), coded at that level (groups in the order of their
@@ -36,8 +37,10 @@ from .measure import DROP
 
 __all__ = ["STREAMS", "STREAM_LAYOUTS", "decode_streams", "encode_streams", "groups", "mosaic"]
 
-#: The layout the encoder writes.
-STREAMS = "level"
+#: What the encoder writes: ``"best"``, the ``"level"`` layout unless one codestream per
+#: plane measures better (fewer bytes at a target, less error within a budget:
+#: :func:`~btfcompress.codec.planes.coder.plan_coding`); ``"level"`` or ``"plane"`` force one.
+STREAMS = "best"
 #: Every layout a file may declare (``"plane"``: files without ``coding.streams``).
 STREAM_LAYOUTS = ("plane", "level")
 
