@@ -235,7 +235,7 @@ def _lengths(meta):
         (_lights, r"light_dirs: expected one light list per view \(5\), got 4"),
         (_kind, r"model kind 'os.system' is unknown"),
         (_width, r"tile 0 has shape .*; expected \["),
-        (_lengths, r"header coding: expected a length per tile and each of the 135 stored"),
+        (_lengths, r"header coding: expected a level for each of the 135 stored planes and"),
     ],
 )
 def test_forged_multiview_header_is_refused_before_reading(

@@ -186,7 +186,7 @@ class MultiViewHeader:
             raise BtfError(f"{where}: incomplete multi-view coding header ({exc!r})") from None
         if not ok:
             raise BtfError(
-                f"{where}: header coding: expected a level per each of the {planes} stored "
+                f"{where}: header coding: expected a level for each of the {planes} stored "
                 f"planes and, per tile, a length per codestream of the {layout!r} layout"
             )
 
