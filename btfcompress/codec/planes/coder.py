@@ -316,7 +316,9 @@ class CodingPlan:
                 back = self.coder.decode_stored(b"".join(streams), [len(b) for b in streams], shape)
                 sse += np.square(back.astype(np.float64) - as_array(z)).reshape(len(key), -1).sum(1)
                 blobs.append(streams)
-            self._coded = {key: (blobs, sse)}
+            while len(self._coded) >= STREAM_CACHE:  # the oldest codings go first
+                self._coded.pop(next(iter(self._coded)))
+            self._coded[key] = (blobs, sse)
         return self._coded[key]
 
     def stream_bytes(self) -> int:
@@ -356,6 +358,8 @@ class CodingPlan:
 #: share of the budget it may leave unspent.
 STREAM_ROUNDS = 6
 STREAM_SLACK = 0.01
+#: Codings of the file's streams kept (a fit returns to an allocation it coded before).
+STREAM_CACHE = 3
 
 
 #: The level search of :func:`plan_coding` when none is given: ``"auto"`` samples

@@ -33,7 +33,7 @@ import numpy as np
 
 from ...infra.errors import BtfError
 from .codecs import PlaneCodec
-from .measure import DROP
+from .measure import DROP, _map
 
 __all__ = ["STREAMS", "STREAM_LAYOUTS", "decode_streams", "encode_streams", "groups", "mosaic"]
 
@@ -86,10 +86,15 @@ def encode_streams(
 ) -> list[bytes]:
     """The level layout's codestreams of a tile: ``images[p]`` the 16-bit image of plane
     ``p`` (None where dropped), one codestream per :func:`groups` entry."""
-    return [
-        codec.encode(mosaic([images[p] for p in planes]), codec.levels[levels[first]])
-        for first, planes in groups(values(codec, levels))
-    ]
+    todo = groups(values(codec, levels))
+    out = [b""] * len(todo)
+
+    def one(k: int) -> None:
+        first, planes = todo[k]
+        out[k] = codec.encode(mosaic([images[p] for p in planes]), codec.levels[levels[first]])
+
+    _map(one, range(len(todo)))  # the codecs release the GIL
+    return out
 
 
 def decode_streams(
