@@ -10,7 +10,8 @@ Version 1 carries no version key and stores quantised planes (``quant``).
 Version 2 (``"header_version": 2``) stores image-coded planes instead: a
 ``coding`` entry (:class:`btfcompress.codec.planes.PlaneCoder`: codec, level per
 plane, the 16-bit map, the fill of dropped planes, the rotation's counts, and the
-codestream ``lengths`` per tile and plane) and no ``quant``.
+codestream ``lengths`` per tile and codestream: one per plane, or with ``coding.streams``
+``"level"`` one per level, :mod:`btfcompress.codec.planes.streams`) and no ``quant``.
 Version 3 is version 2 with per-texel orders: ``coefficients.texel_groups`` holds
 the counts per texel group, the rank of every stored plane and the shape of the
 group label map (the tensor ``coding/texel_groups``), see
@@ -396,7 +397,8 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
     ``width``, ``channels``, ``num_lights``, ``raw_bytes``, ``ratio``, ``files_bytes``,
     ``ratio_vs_files``,
     ``model`` (kind and configuration), ``num_latents``, ``color``, ``transfer``,
-    ``quant``, ``coding`` (codec, planes, dropped planes; None for ``--quant`` files),
+    ``quant``, ``coding`` (codec, planes, dropped planes, the stream layout; None for
+    ``--quant`` files),
     ``spatial``, ``spatial_rank``, ``coefficients``, ``tiles`` (count
     and rows per tile), ``bytes_by_part`` (stored bytes of model tensors,
     coefficient tiles, spatial tensors, other) and ``num_tensors``.
@@ -433,6 +435,7 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
             "codec": h.coding.get("codec"),
             "planes": len(h.coding.get("level_index", [])),
             "dropped": sum(1 for v in h.coding.get("level_index", []) if v < 0),
+            "streams": h.coding.get("streams", "plane"),
         },
         "spatial": h.spatial_kind,
         "spatial_rank": h.spatial.get("rank"),
