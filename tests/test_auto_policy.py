@@ -12,6 +12,7 @@ from btfcompress import codec, get_basis
 from btfcompress.core.btf import BTF
 from btfcompress.core.directions import fibonacci_hemisphere
 from btfcompress.core.protocol import psnr_from_mse
+from btfcompress.settings import EncodeSettings
 from btfcompress.strategies import auto as autobasis
 
 FAMILIES = [("hsh", {}, [1, 2, 3, 4])]
@@ -47,13 +48,16 @@ def test_coding_loss_for_costs_exactly_that_on_the_cv_estimate(fit, cv, loss):
     assert fitted >= loss - 1e-12  # a model never predicts unseen lights better than it fits
 
 
-def test_fitted_goal_is_where_the_file_reaches_a_cv_goal():
+def test_coding_room_is_where_the_file_reaches_a_cv_goal():
+    """The file's CV estimate (:func:`file_cv_mse`) with ``coding_room`` of coding MSE is
+    the goal, whatever the fitted error (the encoder measures that on the whole image)."""
     c = autobasis.Candidate("hsh", 2, {}, "rgb", None, 27, cv_psnr_db=30.0, fit_psnr_db=36.0)
-    goal = autobasis.fitted_goal(c, 29.5)
-    coding = 10 ** (-goal / 10) - 10 ** (-36.0 / 10)
-    assert psnr_from_mse(10 ** (-3.0) + coding) == pytest.approx(29.5, abs=1e-9)
-    assert autobasis.fitted_goal(c, 30.0) == pytest.approx(36.0)
-    assert autobasis.fitted_goal(c, 30.5) is None  # the model alone is below the goal
+    room = autobasis.coding_room(c, 29.5)
+    for unq in (33.0, 36.0):  # the whole image's unquantised PSNR, below or at the sample's
+        report = {"psnr_unquantised_db": unq, "psnr_db": psnr_from_mse(10 ** (-unq / 10) + room)}
+        assert psnr_from_mse(autobasis.file_cv_mse(c, report)) == pytest.approx(29.5, abs=1e-9)
+    assert autobasis.coding_room(c, 30.0) == 0.0
+    assert autobasis.coding_room(c, 30.5) is None  # the model alone is below the goal
 
 
 def test_the_default_codes_against_the_cv_estimate(known, tmp_path):
@@ -162,3 +166,61 @@ def test_rate_targets_measures_pooled_folds():
     rows[2] = _row("max-bytes 1B", 850, 33.5, 25.7, budget=[800, 880])  # below the default
     (m,) = measures(rows)
     assert "budget_used_min" not in m
+
+
+@pytest.fixture(scope="module")
+def clean_sample():
+    """hsh order 2 plus noise at 30 lights, 32 x 32, the noise larger (0.03 against 0.02)
+    off the 8 x 8 texels of the cross-validation's sample (``texels=64``): the sample's
+    fitted PSNR overstates the whole image's unquantised one by about 3 dB, as the
+    2,048-texel sample did on DiLiGenT cat (docs/auto.md)."""
+    from btfcompress.strategies.cv import sample_layout
+
+    gen = torch.Generator().manual_seed(11)
+    dirs = fibonacci_hemisphere(30)
+    fn = get_basis("hsh", order=2)
+    coef = torch.randn(fn.num_coeffs, 32 * 32, 3, dtype=torch.float64, generator=gen) * 0.15
+    clean = torch.einsum("lk,ktc->ltc", fn.evaluate(dirs), coef).reshape(30, 32, 32, 3) + 0.5
+    rows, step = sample_layout(32, 32, 64)
+    sigma = torch.full((32, 32), 0.03, dtype=torch.float64)
+    sigma[torch.tensor(rows)[:, None], torch.arange(0, 32, step)[None, :]] = 0.02
+    noise = torch.randn(clean.shape, dtype=torch.float64, generator=gen) * sigma[..., None]
+    return BTF((clean + noise).float(), dirs, color_space="linear", bit_depth=32)
+
+
+@pytest.mark.parametrize("cv", [False, True])
+def test_a_target_is_met_where_the_sample_overstates_the_fitted_psnr(clean_sample, tmp_path, cv):
+    """The floor's coding room is a cap on the coding MSE, met against the whole image's
+    unquantised error: a target the whole model reaches is met, though the fitted-light
+    goal the sample's estimate gives for the floor is above what the model reaches (the
+    old rule refused every trial as unreachable)."""
+    cands, info = autobasis.cross_validate(
+        clean_sample, texels=64, families=FAMILIES, colors=COLORS, data_driven=[], quant=None,
+        quiet=True,
+    )  # fmt: skip
+    best = max(c.cv_psnr_db for c in cands)
+    floor = best - autobasis.TARGET_MARGIN_DB
+    chosen = next(c for c in cands if c.label() == "hsh K=2")
+    fixed = codec.encode(clean_sample, tmp_path / "f.btfc", chosen.settings(
+        EncodeSettings(quant="f32")), quiet=True)  # fmt: skip
+    whole = fixed["psnr_unquantised_db"]
+    room = 10 ** (-floor / 10) - 10 ** (-chosen.cv_psnr_db / 10)
+    old_goal = psnr_from_mse(10 ** (-chosen.fit_psnr_db / 10) + room)  # the sample's
+    assert chosen.fit_psnr_db > whole + 2.0 and old_goal > whole + 0.5  # the case above
+    target = round(best - 0.3, 2) if cv else round(whole - 1.0, 2)
+    rep = autobasis.encode_auto(
+        clean_sample, tmp_path / "t.btfc", quant=None, scored=(cands, info),
+        target_psnr=target, cv=cv, quiet=True,
+    )  # fmt: skip
+    a = rep["auto"]
+    assert a["choice"]["label"] == "hsh K=2"
+    assert a["file_cv_estimate_db"] >= floor - 1e-6
+    if cv:
+        assert a["file_cv_estimate_db"] >= target
+    else:
+        assert target <= rep["psnr_db"] <= rep["psnr_unquantised_db"]
+    # the coding took the room the floor left, no more: its MSE is the room (within the
+    # allocation's last level), measured on the file, against the whole image's model
+    coding = 10 ** (-rep["psnr_db"] / 10) - 10 ** (-rep["psnr_unquantised_db"] / 10)
+    assert 0 < coding <= room * 1.02
+    assert rep["psnr_unquantised_db"] == pytest.approx(whole, abs=0.01)

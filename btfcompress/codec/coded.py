@@ -154,15 +154,22 @@ def coding_target(
     target_psnr: float | None = None,
     max_bytes: float | None = None,
     lossless: bool = False,
+    coding_mse: float | None = None,
 ) -> tuple[float | None, float | None]:
     """``(target coding MSE, codestream budget)`` from the user's targets.
 
     The coding error adds to the unquantised model's (``base_mse``, stored scale):
     in the orthonormal planes it is orthogonal to the fit residual; clipping to the
-    stored range only lowers it.
+    stored range only lowers it. ``coding_mse`` (an internal knob of auto's trials,
+    ``EncodeSettings.extra["coding_mse"]``, not a user option) caps the coding MSE
+    itself: alone it replaces ``coding_loss``, with ``target_psnr`` the smaller of the
+    two holds (:func:`btfcompress.strategies.auto.meet_target`: a file's CV estimate
+    adds the coding's MSE, whatever the whole image's unquantised error is).
 
     >>> coding_target(1e-3, coding_loss=0.2)[0] == 1e-3 * (10**0.02 - 1)
     True
+    >>> coding_target(1e-3, target_psnr=20.0, coding_mse=1e-4)[0]
+    0.0001
     """
     if lossless:
         return None, None
@@ -175,8 +182,12 @@ def coding_target(
             )
     elif max_bytes is not None:  # a budget is a target: the least error within it
         return None, max_bytes
+    elif coding_mse is not None:
+        target = coding_mse
     else:
         target = base_mse * (10 ** (coding_loss / 10) - 1)
+    if coding_mse is not None:
+        target = min(target, coding_mse)
     return target, max_bytes
 
 
@@ -387,6 +398,7 @@ def encode_planes(
     target_psnr: float | None = None,
     max_bytes: float | None = None,
     lossless: bool = False,
+    coding_mse: float | None = None,
     progress_fn=None,
     mapper=None,
     refine=None,
@@ -413,6 +425,8 @@ def encode_planes(
         ``effort``, or a codec).
     coding_loss, target_psnr, max_bytes, lossless
         As the encode settings of the same names (:func:`coding_target`).
+    coding_mse : float, optional
+        A cap on the coding MSE (auto's trials; :func:`coding_target`).
     progress_fn : callable, optional
         ``progress_fn(iterable) -> iterable`` around the measurement of the tiles.
     mapper : callable, optional
@@ -437,6 +451,7 @@ def encode_planes(
         target_psnr=target_psnr,
         max_bytes=max_bytes,
         lossless=lossless,
+        coding_mse=coding_mse,
     )
     plan, budget = plan_planes(
         tiles,

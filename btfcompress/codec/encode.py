@@ -381,6 +381,7 @@ def _passes(path, pipe, setup, encoder, s, spills, spatial_samples, quiet, mappe
         max_bytes=s.max_bytes,
         lossless=s.lossless,
         texel_orders=s.texel_orders,
+        coding_mse=s.extra.get("coding_mse"),  # auto's trials (coded.coding_target)
     )
     return _Passes(sse, count, unq, pca, coding, coding["plane_mse"])
 

@@ -297,6 +297,7 @@ def encode_multiview(
     model_options: dict[str, Any] | None = None,
     mapper=None,
     quiet: bool | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Compress every view of a BTF into one ``.btfc`` (see the module docstring).
 
@@ -326,6 +327,10 @@ def encode_multiview(
         ``map(fn, items, common=None) -> list`` that runs the per-view work (and the
         plane measurement) elsewhere, e.g.
         :func:`btfcompress.codec.distributed.dask_mapper`; the file is byte-identical.
+    extra : dict, optional
+        Internal knobs of the strategies, as ``EncodeSettings.extra`` (not user options):
+        ``coding_mse`` caps the coding MSE of image-coded planes
+        (:func:`btfcompress.codec.coded.coding_target`; auto's trials).
 
     Returns
     -------
@@ -375,6 +380,7 @@ def encode_multiview(
         report = _encode_quantised(job, path, quant, view_rank, view_energy, tile_rows or 64)
     else:
         targets = {"coding_loss": coding_loss, "target_psnr": target_psnr, "lossless": lossless}
+        targets["coding_mse"] = (extra or {}).get("coding_mse")  # auto's trials
         rows = tile_rows or CODING_TILE_ROWS
         report = _encode_coded(
             job, path, plane_codec, targets, max_bytes, view_rank, view_energy, rows
@@ -558,7 +564,6 @@ def encode_auto_views(
     with tempfile.TemporaryDirectory(dir=str(path.parent) or ".") as tmp:
         trials = _ViewTrials(src, base, Path(tmp), quiet)
         trials.keywords = {**untargeted, **rest, "model_options": fields["model_options"]}
-        trials.target, trials.cv = target, cv
         shape = (src.num_lights, src.channels)
         pick = autobasis.pick_and_write(
             cands, trials, path, max_bytes, target, cv, coding["quant"], shape, quiet
@@ -572,28 +577,8 @@ class _ViewTrials(_Trials):
     (the caller's ``model_options`` laid over the candidate's)."""
 
     keywords: dict[str, Any]
-    #: the user's fitted-light target (a goal auto derives is any other ``target_psnr``)
-    target: float | None = None
-    cv: bool = False
 
     def encode(self, cand, out: Path, **kw) -> dict[str, Any]:
-        rep = self._encode(cand, out, **kw)
-        goal = kw.get("target_psnr")
-        if goal is None or rep.get("psnr_unquantised_db") is None:
-            return rep
-        if not self.cv and goal == self.target:  # the user's own fitted target
-            return rep
-        # a goal auto set from the candidate's fitted estimate (autobasis.fitted_goal): the
-        # coding noise it allows, mse(goal) - that estimate, over the file's own unquantised
-        # error (the views scored need not fit as the whole file does)
-        room = 10 ** (-goal / 10) - 10 ** (-(cand.fit_psnr_db or math.inf) / 10)
-        real = psnr_from_mse(10 ** (-rep["psnr_unquantised_db"] / 10) + max(room, 0.0))
-        if room > 0 and abs(real - goal) > 0.01:
-            out.unlink()
-            rep = self._encode(cand, out, **{**kw, "target_psnr": real})
-        return rep
-
-    def _encode(self, cand, out: Path, **kw) -> dict[str, Any]:
         chosen = _model_fields(cand)
         given = self.keywords.get("model_options") or {}
         keywords = {**self.keywords, **chosen, **kw}

@@ -600,6 +600,7 @@ def _code_planes(path, planes, parts, setup, base_mse: float, settings):
         codec=settings.codec,
         effort=settings.codec_effort,
         coding_loss=settings.coding_loss,
+        coding_mse=settings.extra.get("coding_mse"),  # as the torch encoder (coding_target)
     )
 
 

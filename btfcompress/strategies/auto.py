@@ -79,7 +79,7 @@ __all__ = [
     "default_point",
     "encode_auto",
     "finish_report",
-    "fitted_goal",
+    "coding_room",
     "meet_budget",
     "meet_target",
     "pick_and_write",
@@ -340,15 +340,24 @@ def coding_loss_for(cand: Candidate, cv_loss_db: float) -> float:
     return 10 * math.log10(1 + allowed / fit)
 
 
-def fitted_goal(cand: Candidate, cv_goal_db: float) -> float | None:
-    """The fitted-light PSNR at which ``cand``'s file has the CV estimate ``cv_goal_db``
-    (:func:`file_cv_mse`); None if its model alone is below that goal."""
-    from ..core.protocol import psnr_from_mse
+def coding_room(cand: Candidate, cv_goal_db: float) -> float | None:
+    """The coding MSE at which ``cand``'s file has the CV estimate ``cv_goal_db``
+    (:func:`file_cv_mse`: the model's CV MSE plus the coding's); None if its model alone
+    is below that goal.
 
+    It does not depend on the fitted error: the encoder caps the coding MSE at it
+    (``EncodeSettings.extra["coding_mse"]``, :func:`btfcompress.codec.coded.coding_target`)
+    against the whole image's unquantised error, which the sample's fitted estimate
+    (``fit_psnr_db``) may overstate.
+
+    >>> c = Candidate("hsh", 2, {}, "rgb", None, 27, cv_psnr_db=30.0, fit_psnr_db=36.0)
+    >>> round(coding_room(c, 29.0) / 10 ** -3.0, 4)  # 10^0.1 - 1 of the model's CV MSE
+    0.2589
+    >>> coding_room(c, 30.5) is None
+    True
+    """
     room = _mse(cv_goal_db) - _mse(cand.cv_psnr_db)
-    if room < 0:
-        return None
-    return psnr_from_mse(_mse(cand.fit_psnr_db) + room)
+    return None if room < 0 else room
 
 
 @dataclass
@@ -491,11 +500,13 @@ def meet_target(
     met = []
     order = reaching(cands, target_psnr, cv=cv, slack=0.05)[:TRIES]
     for cand in progress(order, desc="encode trials", quiet=quiet):
-        kept = fitted_goal(cand, floor)  # the coding may not take the file below the floor
-        goal = fitted_goal(cand, max(target_psnr, floor)) if cv else target_psnr
-        if goal is None or kept is None:
+        # the coding may not take the file's CV estimate below the floor (cv: the target);
+        # a cap on the coding MSE, met against the whole image's unquantised error
+        room = coding_room(cand, max(target_psnr, floor) if cv else floor)
+        if not room:  # None or 0: the model alone is at or below the floor
             continue
-        rep = trials.run(cand, target_psnr=goal if cv else max(goal, kept))
+        goal = {"target_psnr": None if cv else target_psnr, "extra": {"coding_mse": room}}
+        rep = trials.run(cand, **goal)
         if rep is None:
             continue
         if cv:
