@@ -186,3 +186,41 @@ def test_target_met_on_fitted_lights_and_on_the_cv_estimate(mv, scored, tmp_path
     assert rep["auto"]["file_cv_estimate_db"] >= goal and "(cv)" in rep["auto"]["rule"]
     with pytest.raises(BtfError, match="cv: only with basis='auto'"):
         encode_multiview(mv, tmp_path / "x.btfc", target_psnr=30.0, cv=True, basis="hsh", order=2)
+
+
+@pytest.mark.slow
+def test_target_met_where_the_views_scored_overstate_the_file(tmp_path):
+    """Views 1 and 3 of 5, not scored (the estimate is over views 0, 2 and 4), get noise
+    of three times the chosen model's fitted MSE: the file's unquantised error is above
+    the scored views' fitted one plus the floor's room. The floor is a cap on the coding
+    MSE (``extra["coding_mse"]``), met against the file's own unquantised error, so a
+    target the file's model reaches is met (the old fitted goal was unreachable: every
+    trial refused)."""
+    import torch
+
+    from btfcompress.core.multiview_btf import MultiViewBTF
+
+    mv = simulate_views("gravel", views=5, size=24, lights=60, seed=2, quiet=True)
+    cands, info = scored_views(mv, quant=None, targeted=True, quiet=True)
+    assert info["views"] == [0, 2, 4]
+    best = max(c.cv_psnr_db for c in cands)
+    floor = best - autobasis.TARGET_MARGIN_DB
+    chosen, _ = autobasis.choose(cands)
+    gen = torch.Generator().manual_seed(3)
+    values = mv.values.clone()
+    sigma = (3 * _mse(chosen.fit_psnr_db)) ** 0.5
+    for v in (1, 3):
+        values[v] += sigma * torch.randn(values[v].shape, generator=gen)
+    noisy = MultiViewBTF(values, mv.view_dirs, mv.light_dirs)
+    fixed = encode_multiview(noisy, tmp_path / "f.btfc", quant="f32", **_model_fields(chosen))
+    target = round(fixed["psnr_db"] - 1.0, 2)
+    rep = encode_multiview(noisy, tmp_path / "t.btfc", basis="auto", target_psnr=target)
+    auto = rep["auto"]
+    assert target <= rep["psnr_db"] <= rep["psnr_unquantised_db"]
+    assert auto["file_cv_estimate_db"] >= floor - 1e-6
+    (picked,) = [c for c in cands if c.label() == auto["choice"]["label"]]
+    room = _mse(floor) - _mse(picked.cv_psnr_db)
+    old_goal = psnr_from_mse(_mse(picked.fit_psnr_db) + room)  # from the scored views
+    assert old_goal > rep["psnr_unquantised_db"] + 0.3  # the case above
+    coding = _mse(rep["psnr_db"]) - _mse(rep["psnr_unquantised_db"])
+    assert 0 < coding <= room * 1.02
