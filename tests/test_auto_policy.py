@@ -224,3 +224,23 @@ def test_a_target_is_met_where_the_sample_overstates_the_fitted_psnr(clean_sampl
     coding = 10 ** (-rep["psnr_db"] / 10) - 10 ** (-rep["psnr_unquantised_db"] / 10)
     assert 0 < coding <= room * 1.02
     assert rep["psnr_unquantised_db"] == pytest.approx(whole, abs=0.01)
+
+
+def test_a_target_is_met_with_quantised_planes(known, tmp_path):
+    """``quant=u8``: the planes' error is fixed by the model, so each trial is encoded as
+    it is and judged (a trial asked to meet the target was refused: no fixed basis meets
+    a target with quantised planes)."""
+    scored = autobasis.cross_validate(
+        known, families=FAMILIES, colors=COLORS, data_driven=[], quant="u8", quiet=True
+    )
+    chosen, _ = autobasis.choose(scored[0])
+    target = round(chosen.fit_psnr_db - 0.5, 2)
+    rep = autobasis.encode_auto(
+        known, tmp_path / "q.btfc", quant="u8", scored=scored, target_psnr=target, quiet=True
+    )
+    best = max(c.cv_psnr_db for c in scored[0])
+    assert rep["quant"] == "u8" and rep["psnr_db"] >= target
+    assert rep["auto"]["file_cv_estimate_db"] >= best - autobasis.TARGET_MARGIN_DB
+    dec = codec.open_compressed(tmp_path / "q.btfc").decode(known.light_dirs).values
+    mse = float((dec.double() - known.values.double()).square().mean())
+    assert psnr_from_mse(mse) == pytest.approx(rep["psnr_db"], abs=1e-4)

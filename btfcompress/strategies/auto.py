@@ -495,10 +495,13 @@ def meet_target(
 ) -> Pick:
     """``--target-psnr``: the smallest of up to :data:`TRIES` :func:`reaching` files that
     meets the target (fitted lights; ``cv``: the file's CV estimate) and whose CV estimate,
-    coding included, stays within :data:`TARGET_MARGIN_DB` of the best model's."""
+    coding included, stays within :data:`TARGET_MARGIN_DB` of the best model's (a cap on
+    the coding MSE, :func:`coding_room`; quantised planes, whose error is fixed, are
+    encoded as they are and judged)."""
     floor = max(_key(c) for c in cands) - TARGET_MARGIN_DB
     met = []
     order = reaching(cands, target_psnr, cv=cv, slack=0.05)[:TRIES]
+    quantised = trials.base.quant is not None  # its planes' error is what it is
     for cand in progress(order, desc="encode trials", quiet=quiet):
         # the coding may not take the file's CV estimate below the floor (cv: the target);
         # a cap on the coding MSE, met against the whole image's unquantised error
@@ -506,8 +509,8 @@ def meet_target(
         if not room:  # None or 0: the model alone is at or below the floor
             continue
         goal = {"target_psnr": None if cv else target_psnr, "extra": {"coding_mse": room}}
-        rep = trials.run(cand, **goal)
-        if rep is None:
+        rep = trials.run(cand, **({} if quantised else goal))
+        if rep is None or (quantised and file_cv_mse(cand, rep) > _mse(floor)):
             continue
         if cv:
             reached = file_cv_mse(cand, rep) <= _mse(target_psnr)
