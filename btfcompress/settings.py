@@ -111,7 +111,8 @@ class EncodeSettings:
     engine: str = "auto"
     workers: int | None = None
     dask: str | None = None
-    #: internal knobs of the strategies (not user options)
+    #: internal knobs of the strategies (not user options): ``coding_mse``, auto's cap on
+    #: a trial's coding MSE (:func:`btfcompress.codec.coded.coding_target`)
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     # ------------------------------------------------------------------ derived
