@@ -10,7 +10,8 @@ lights as the default encode scores them (``quant=None``), and the candidates as
 decoded at the withheld lights. Prints the default's choice per fold, one line per fold
 and candidate, then per capture the figures pooled over the folds (MSE weighted by
 lights): ``cv`` (the estimate) against ``held`` (measured), and the worst gap.
-``--json FILE`` writes the pooled rows.
+``--json FILE`` writes the pooled rows; ``--texels N`` scores on a larger sample than
+auto's 2,048 texels (how much of a gap is the sample's).
 """
 
 from __future__ import annotations
@@ -47,12 +48,16 @@ def _picked(cands, labels: list[str] | None, top: int) -> list:
     return [chosen, *(c for c in best if c is not chosen)]
 
 
-def measure(capture: str, folds: list[int], labels: list[str] | None, top: int) -> list[dict]:
-    """Pooled ``{"capture", "label", "cv_db", "held_db", "gap_db", "folds"}`` rows."""
+def measure(
+    capture: str, folds: list[int], labels: list[str] | None, top: int, texels: int | None = None
+) -> list[dict]:
+    """Pooled ``{"capture", "label", "cv_db", "held_db", "gap_db", "folds"}`` rows
+    (``texels``: the estimate's sample, default auto's :data:`SAMPLE_TEXELS`)."""
     from btfcompress import io
     from btfcompress.core.protocol import psnr_from_mse, split_btf
     from btfcompress.strategies import auto as autobasis
 
+    texels = texels or autobasis.SAMPLE_TEXELS
     btf = io.open_stack(capture).read()
     acc: dict[str, list] = {}
     pairs = split_btf(btf, {"scheme": "stratified", "folds": 5})
@@ -61,7 +66,7 @@ def measure(capture: str, folds: list[int], labels: list[str] | None, top: int) 
         for fi in folds:
             fit, held = pairs[fi]
             t0 = time.perf_counter()
-            cands, _ = autobasis.cross_validate(fit, quant=None, quiet=True)
+            cands, _ = autobasis.cross_validate(fit, quant=None, quiet=True, texels=texels)
             print(f"{capture} fold {fi}: cross-validation {time.perf_counter() - t0:.1f} s")
             # the same candidates on every fold: the first fold's picks, by label
             if labels is None:
@@ -106,12 +111,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--top", type=int, default=3, help="best candidates measured (default 3)")
     parser.add_argument("--folds", default="0,1,2,3,4", help="stratified folds, e.g. 0 or 0,1,2")
     parser.add_argument("--json", help="write the pooled rows to this file")
+    parser.add_argument(
+        "--texels", type=int, help="texels of the estimate's sample (default auto's, 2048)"
+    )
     args = parser.parse_args(argv)
     folds = [int(f) for f in args.folds.split(",")]
     labels = args.labels.split(",") if args.labels else None
     rows = []
     for capture in args.captures:
-        rows += measure(capture, folds, labels, args.top)
+        rows += measure(capture, folds, labels, args.top, args.texels)
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1))
     for cap in dict.fromkeys(r["capture"] for r in rows):
