@@ -28,6 +28,7 @@ import json
 import math
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -76,8 +77,25 @@ CACHE_VERSION = "v2"
 LEVEL = 0.95
 
 
-def _crop(btf, size: int):
+def _stride(btf, size: int) -> int:
+    """The texel stride that samples the whole image with at least ``size`` x ``size``
+    texels (1: every texel)."""
+    if size <= 0:
+        return 1
+    return max(1, int(math.isqrt(btf.height * btf.width) // size))
+
+
+def _crop(btf, size: int, sample: str = "crop"):
+    """``(btf, box)``: the central ``size`` x ``size`` texels (``sample="crop"``), or the whole
+    image sampled every ``k``-th texel in both axes at about that cost (``"stride"``; ``box``
+    is then ``(0, H, 0, W, k)``)."""
     h, w = btf.height, btf.width
+    if sample == "stride":
+        k = _stride(btf, size)
+        if k == 1:
+            return btf, (0, h, 0, w)
+        mask = None if btf.mask is None else btf.mask[::k, ::k]
+        return replace(btf, values=btf.values[:, ::k, ::k].contiguous(), mask=mask), (0, h, 0, w, k)
     if size <= 0 or (h <= size and w <= size):
         return btf, (0, h, 0, w)
     y0, x0 = max(0, (h - size) // 2), max(0, (w - size) // 2)
@@ -91,6 +109,7 @@ def run_capture(
     *,
     crop: int,
     gain: str,
+    sample: str = "crop",
     robust: bool = False,
     folds: int = FOLDS,
     light_errors: int | None = None,
@@ -98,7 +117,7 @@ def run_capture(
     """Every withheld photo's estimate for one capture and basis (``light_errors``: the
     files hold the error model of that many modes, and the search uses it)."""
     btf = read(shared_data_dir() / CAPTURES[label])
-    btf, box = _crop(btf, crop)
+    btf, box = _crop(btf, crop, sample)
     rows, sizes = [], []
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="inverse-") as tmp:
@@ -143,6 +162,7 @@ def run_capture(
         "basis": method_label(basis, light_errors),
         "light_errors": light_errors,
         "crop": list(box),
+        "sample": sample,
         "lights": btf.num_lights,
         "gain": gain,
         "robust": robust,
@@ -276,11 +296,13 @@ def figure(results: list[dict], basis: str, path: Path) -> None:
     plt.close(fig)
 
 
-def surface_figure(label: str, basis: str, path: Path, *, crop: int, gain: str, photos=4):
+def surface_figure(
+    label: str, basis: str, path: Path, *, crop: int, gain: str, sample: str = "crop", photos=4
+):
     """The residual ``F`` over the hemisphere for the first ``photos`` withheld photos of
     fold 0 (``log10 F / F_min``; red +: the light file's direction, white x: the estimate)."""
     btf = read(shared_data_dir() / CAPTURES[label])
-    btf, _ = _crop(btf, crop)
+    btf, _ = _crop(btf, crop, sample)
     fit_idx, held_idx = stratified_folds(btf.light_dirs, FOLDS)[0]
     plt = pyplot()
     fig, axes = plt.subplots(
@@ -394,7 +416,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--output", required=True, type=Path)
     ap.add_argument("--captures", nargs="*", default=list(CAPTURES), choices=list(CAPTURES))
     ap.add_argument("--bases", nargs="*", default=list(BASES), choices=list(BASES))
-    ap.add_argument("--crop", type=int, default=128, help="central crop size; 0: whole images")
+    ap.add_argument(
+        "--crop",
+        type=int,
+        default=128,
+        help="texels per side: the central crop's size, or with --sample stride the whole "
+        "image's per-side sample count (at least); 0: whole images",
+    )
+    ap.add_argument(
+        "--sample",
+        default="crop",
+        choices=["crop", "stride"],
+        help="crop: the central --crop x --crop texels; stride: the whole image, every k-th "
+        "texel in both axes (k = floor(sqrt(H W) / crop))",
+    )
     ap.add_argument("--gain", default="none", choices=["grey", "colour", "none"])
     ap.add_argument("--robust", action="store_true", help="Cauchy reweighting of residuals")
     ap.add_argument("--threads", type=int, default=1)
@@ -432,7 +467,12 @@ def main(argv: list[str] | None = None) -> int:
     for label in args.surfaces:
         name = label.replace(" ", "_")
         surface_figure(
-            label, args.bases[0], out / f"surface_{name}.png", crop=args.crop, gain=args.gain
+            label,
+            args.bases[0],
+            out / f"surface_{name}.png",
+            crop=args.crop,
+            gain=args.gain,
+            sample=args.sample,
         )
         print(f"wrote {out / f'surface_{name}.png'}", flush=True)
     cache = out / "cache"
@@ -443,7 +483,8 @@ def main(argv: list[str] | None = None) -> int:
         for basis, k in methods:
             robust = "-robust" if args.robust else ""
             errs = "" if k is None else f"-errors{k}"
-            key = f"{label}-{basis}-crop{args.crop}-{args.gain}{robust}{errs}-{CACHE_VERSION}"
+            samp = "" if args.sample == "crop" else f"-{args.sample}"
+            key = f"{label}-{basis}-crop{args.crop}{samp}-{args.gain}{robust}{errs}-{CACHE_VERSION}"
             key = key.replace(" ", "_").replace("+", "p")
             path = cache / f"{key}.json"
             if path.is_file():
@@ -456,6 +497,7 @@ def main(argv: list[str] | None = None) -> int:
                     basis,
                     crop=args.crop,
                     gain=args.gain,
+                    sample=args.sample,
                     robust=args.robust,
                     light_errors=k,
                 )
@@ -479,7 +521,13 @@ def main(argv: list[str] | None = None) -> int:
                 "p95_deg": _quantile(errs, 0.95),
                 "worst_deg": max(errs),
             }
-    settings = {"crop": args.crop, "gain": args.gain, "robust": args.robust, "folds": FOLDS}
+    settings = {
+        "crop": args.crop,
+        "sample": args.sample,
+        "gain": args.gain,
+        "robust": args.robust,
+        "folds": FOLDS,
+    }
     # the uncertainty's calibration, apart for plain least squares and the error model
     settings["calibrations"] = {}
     for group, tol in (("plain", MODEL_TOLERANCE), ("errors", ERROR_MODEL_TOLERANCE)):
