@@ -1,6 +1,7 @@
 """Light directions of withheld photos, estimated from a compressed texture.
 
-``python -m eval.inverse -o DIR [--captures NAME ...] [--bases NAME ...] [--crop 128]``
+``python -m eval.inverse -o DIR [--captures NAME ...] [--bases NAME ...] [--crop 128]
+[--sample stride|crop] [--light-errors off K ...]``
 
 For every shared capture and basis (``auto``: the encoder's default, its
 light model chosen by cross-validation on each fold's fitted lights only):
@@ -9,9 +10,12 @@ stratified 5-fold over the lights
 are encoded (``--quant u8``, a ``.btfc`` in a temporary folder) and the light
 of each withheld photo is estimated by :class:`btfcompress.lighting.inverse.LightEstimator`
 (gain model ``--gain``, default ``none``: the capture's own exposure). The
-angular error is against the capture's own light file. Captures are cropped to
-the central ``--crop`` x ``--crop`` texels for time (Loewenkopf, 64 x 43, is
-used whole).
+angular error is against the capture's own light file. For time, each capture is
+sampled at about ``--crop`` x ``--crop`` texels: by default (``--sample stride``)
+the whole image, every ``k``-th texel in both axes (``k = floor(sqrt(H W) /
+crop)``; Loewenkopf, 64 x 43, is used whole), as a user's photo shows the whole
+surface; ``--sample crop`` takes the central ``--crop`` x ``--crop`` texels (the
+protocol before, which on the gilded icons is mostly gold leaf).
 
 Writes ``DIR/inverse.json`` (every photo's estimate and error), ``DIR/inverse.md``
 (median, 95th percentile and worst per capture and basis; the uncertainty's
@@ -341,13 +345,17 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
         "# Light direction of withheld photos (eval.inverse)",
         "",
         f"Command: `python -m eval.inverse -o DIR --crop {settings['crop']} "
-        f"--gain {settings['gain']}`. Stratified {FOLDS}-fold over the lights; each fold's "
-        "fitted lights encoded with `--quant u8`; every withheld photo's light estimated "
-        f"from the file (gain model `{settings['gain']}`); "
+        f"--sample {settings['sample']} --gain {settings['gain']}`. Stratified {FOLDS}-fold "
+        "over the lights; each fold's fitted lights encoded with `--quant u8`; every withheld "
+        f"photo's light estimated from the file (gain model `{settings['gain']}`); "
         + (
-            f"crop: the central {settings['crop']} x {settings['crop']} texels (Loewenkopf whole)"
-            if settings["crop"]
-            else "whole images"
+            "whole images"
+            if not settings["crop"]
+            else f"the whole image, every k-th texel (about {settings['crop']} x "
+            f"{settings['crop']} texels; Loewenkopf whole)"
+            if settings["sample"] == "stride"
+            else f"crop: the central {settings['crop']} x {settings['crop']} texels "
+            "(Loewenkopf whole)"
         )
         + ". Error: the angle to the light file's direction.",
         "",
@@ -425,10 +433,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--sample",
-        default="crop",
+        default="stride",
         choices=["crop", "stride"],
-        help="crop: the central --crop x --crop texels; stride: the whole image, every k-th "
-        "texel in both axes (k = floor(sqrt(H W) / crop))",
+        help="stride (default): the whole image, every k-th texel in both axes (k = "
+        "floor(sqrt(H W) / crop)), as a user's photo shows the whole surface; crop: the "
+        "central --crop x --crop texels (the protocol before)",
     )
     ap.add_argument("--gain", default="none", choices=["grey", "colour", "none"])
     ap.add_argument("--robust", action="store_true", help="Cauchy reweighting of residuals")

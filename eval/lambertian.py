@@ -105,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--captures", nargs="*", default=list(CAPTURES), choices=list(CAPTURES))
     ap.add_argument("--crop", type=int, default=128, help="as eval.inverse --crop")
     ap.add_argument("--sample", default="stride", choices=["crop", "stride"])
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
     args.output.mkdir(parents=True, exist_ok=True)
     results = [run_capture(c, crop=args.crop, sample=args.sample) for c in args.captures]
     lines = [
