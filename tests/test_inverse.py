@@ -586,3 +586,19 @@ def test_eval_error_model_sees_only_the_fitted_lights(monkeypatch):
     for a, b in rows:  # the same up to rounding (the encode is not bit-reproducible)
         moved = float(angular_error_deg(a["direction"], b["direction"]))
         assert (moved < 1e-4) == (a["light"] != held), (a["light"], moved)
+
+
+def test_eval_stride_samples_the_whole_image():
+    """eval.inverse --sample stride: every k-th texel of the whole image, k =
+    floor(sqrt(H W) / size); the central crop is the old protocol; small images whole."""
+    from eval.inverse import _crop
+
+    values = torch.arange(3 * 12 * 10 * 1, dtype=torch.float32).reshape(3, 12, 10, 1)
+    btf = BTF(values, torch.tensor([[0.0, 0.0, 1.0]] * 3, dtype=torch.float64))
+    sub, box = _crop(btf, 4, "stride")  # isqrt(120) = 10, k = 2
+    assert box == (0, 12, 0, 10, 2)
+    assert torch.equal(sub.values, values[:, ::2, ::2])
+    crop, box = _crop(btf, 4, "crop")
+    assert box == (4, 8, 3, 7) and torch.equal(crop.values, values[:, 4:8, 3:7])
+    whole, box = _crop(btf, 12, "stride")
+    assert box == (0, 12, 0, 10) and whole is btf
