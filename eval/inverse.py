@@ -181,6 +181,27 @@ def method_label(basis: str, light_errors: int | None) -> str:
     return basis if light_errors is None else f"{basis} + errors {light_errors}"
 
 
+def smaller_radius(results: list[dict]) -> dict:
+    """Per withheld photo, the estimate of whichever of ``results`` (one capture, several
+    files of it, the same folds) reports the smaller uncertainty radius at the code's
+    tolerance: what ``btfcompress light A.btfc B.btfc PHOTO`` does. Reads no truth."""
+    rows = []
+    by_light = [{r["light"]: (r, res) for r in res["rows"]} for res in results]
+    for light in by_light[0]:
+        cands = [b[light] for b in by_light]
+        row, res = min(cands, key=lambda c: radius_at(c[0], _model_tolerance(c[1])))
+        rows.append({**row, "picked": res["basis"]})
+    first = results[0]
+    return {
+        "capture": first["capture"],
+        "basis": " or ".join(r["basis"] for r in results) + " (smaller radius)",
+        "light_errors": first.get("light_errors"),
+        "derived": True,
+        "seconds": sum(r["seconds"] for r in results),
+        "rows": rows,
+    }
+
+
 def _model_tolerance(result: dict) -> float:
     return MODEL_TOLERANCE if result.get("light_errors") is None else ERROR_MODEL_TOLERANCE
 
@@ -393,7 +414,7 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
             f"`uncertainty_deg`, the radius of the region "
             "`F <= (1 + tau) F_min`, `tau` = the white-noise term + the model tolerance): "
             f"the code's tolerance is {cal['code_tolerance']:g} ("
-            + ("`MODEL_TOLERANCE`" if group == "plain" else "`ERROR_MODEL_TOLERANCE`")
+            + ("`MODEL_TOLERANCE`" if group.startswith("plain") else "`ERROR_MODEL_TOLERANCE`")
             + "); calibrated on every photo "
             "here (the smallest recorded tolerance at which the error of "
             f"{100 * LEVEL:.0f} % of the photos is within the radius, pooled) it is "
@@ -519,10 +540,21 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
             results.append(res)
-    summaries = [summarize(r) for r in results]
+    # the smaller-radius choice between the bases' files of each capture (light A B PHOTO)
+    derived = []
+    if len(args.bases) > 1:
+        for label in args.captures:
+            for k in errors_list:
+                own = [r for r in results if r["capture"] == label and r["light_errors"] == k]
+                if len(own) == len(args.bases):
+                    derived.append(smaller_radius(own))
+    summaries = [summarize(r) for r in results + derived]
     overall = {}
-    for basis in dict.fromkeys(method_label(b, k) for b, k in methods):
-        errs = [row["error_deg"] for r in results if r["basis"] == basis for row in r["rows"]]
+    labels = [method_label(b, k) for b, k in methods] + [r["basis"] for r in derived]
+    for basis in dict.fromkeys(labels):
+        errs = [
+            row["error_deg"] for r in results + derived if r["basis"] == basis for row in r["rows"]
+        ]
         if errs:
             overall[basis] = {
                 "photos": len(errs),
@@ -539,8 +571,15 @@ def main(argv: list[str] | None = None) -> int:
     }
     # the uncertainty's calibration, apart for plain least squares and the error model
     settings["calibrations"] = {}
-    for group, tol in (("plain", MODEL_TOLERANCE), ("errors", ERROR_MODEL_TOLERANCE)):
-        own = [r for r in results if (r.get("light_errors") is None) == (group == "plain")]
+    groups = (
+        ("plain", MODEL_TOLERANCE, results),
+        ("errors", ERROR_MODEL_TOLERANCE, results),
+        ("plain, smaller radius", MODEL_TOLERANCE, derived),
+        ("errors, smaller radius", ERROR_MODEL_TOLERANCE, derived),
+    )
+    for group, tol, pool in groups:
+        plain = group.startswith("plain")
+        own = [r for r in pool if (r.get("light_errors") is None) == plain]
         if len({r["capture"] for r in own}) > 1:
             per = coverage(own)
             n = sum(c["photos"] for c in per)

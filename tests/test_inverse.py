@@ -602,3 +602,31 @@ def test_eval_stride_samples_the_whole_image():
     assert box == (4, 8, 3, 7) and torch.equal(crop.values, values[:, 4:8, 3:7])
     whole, box = _crop(btf, 12, "stride")
     assert box == (0, 12, 0, 10) and whole is btf
+
+
+def test_cli_light_several_files_reports_the_smallest_radius(gravel_file, tmp_path, capsys):
+    """``light A B PHOTO``: each file estimates the light; the one with the smaller
+    uncertainty radius is reported whatever the order (here the file the photo was decoded
+    from, against an order-1 fit of the same texture); a missing file is refused in one line."""
+    from btfcompress.io.writers import write_png16
+
+    btf = simulate_surface("gravel", size=24, lights=48, seed=1, quiet=True)
+    coarse = tmp_path / "coarse.btfc"
+    encode(btf, coarse, basis="hsh", order=1, quant="f32", quiet=True)
+    w = _unit(UNFITTED[0])
+    img = open_compressed(gravel_file).decode(w[None]).values[0].clamp(0, 1).numpy()
+    photo = tmp_path / "photo.png"
+    write_png16(photo, np.round(img * 65535).astype(np.uint16), transfer="linear")
+    for files in ([coarse, gravel_file], [gravel_file, coarse]):
+        code, out, err = _cli(["light", *map(str, files), str(photo), "--json"], capsys)
+        assert code == 0, err
+        doc = json.loads(out)
+        assert doc["file"] == str(gravel_file)
+        assert [f["file"] for f in doc["files"]] == [str(f) for f in files]
+        radii = {f["file"]: f["uncertainty_deg"] for f in doc["files"]}
+        assert radii[str(gravel_file)] < radii[str(coarse)]
+        assert float(angular_error_deg(doc["direction"], w)) < 0.1
+    code, out, err = _cli(["light", str(gravel_file), str(photo), "--json"], capsys)
+    assert code == 0 and "files" not in json.loads(out)
+    code, out, err = _cli(["light", str(gravel_file), str(tmp_path / "x.btfc"), str(photo)], capsys)
+    assert code == 2 and out == "" and "x.btfc" in err and len(err.strip().splitlines()) == 1

@@ -18,7 +18,14 @@ def register(subparsers) -> None:
         "Integer photos are on the capture's stored scale (sRGB for 8-bit captures); EXR is "
         "linear. See docs/inverse.md.",
     )
-    p.add_argument("file", metavar="FILE.btfc", help="the compressed texture")
+    p.add_argument(
+        "file",
+        metavar="FILE.btfc",
+        nargs="+",
+        help="the compressed texture; several files of the same capture (e.g. encoded with "
+        "different bases): each estimates the light and the one with the smallest "
+        "uncertainty radius is reported",
+    )
     p.add_argument("photo", metavar="PHOTO", help="a photo of it (JPEG, PNG, TIFF or EXR)")
     p.add_argument(
         "--gain",
@@ -50,11 +57,11 @@ def run(args) -> dict:
     from pathlib import Path
 
     from ..codec import open_compressed
-    from ..lighting.inverse import LightEstimator, read_photo
+    from ..lighting.inverse import LightEstimator, read_photo, smallest_uncertainty
 
-    if not Path(args.file).is_file():
-        raise BtfError(f"{args.file}: no such file")
-    stack = open_compressed(args.file)
+    for file in args.file:
+        if not Path(file).is_file():
+            raise BtfError(f"{file}: no such file")
     region = None
     if args.region is not None:
         try:
@@ -63,17 +70,27 @@ def run(args) -> dict:
             region = ()
         if len(region) != 4:
             raise BtfError(f"--region: expected Y0,Y1,X0,X1 (four integers), got {args.region!r}")
-    estimator = LightEstimator(
-        stack, region=region, error_model=False if args.no_error_model else None
-    )
-    photo = read_photo(args.photo, stack)
-    result = estimator.estimate(photo, gain=args.gain, robust=args.robust, name=str(args.photo))
-    return {
-        "file": str(args.file),
-        "photo": str(args.photo),
-        "gain_model": args.gain,
-        "robust": args.robust,
-        # the file's error model weighed the search (encode --light-errors K)
-        "error_model": estimator.error is not None,
-        **result.to_dict(),
-    }
+    outs = []
+    for file in args.file:
+        stack = open_compressed(file)
+        estimator = LightEstimator(
+            stack, region=region, error_model=False if args.no_error_model else None
+        )
+        photo = read_photo(args.photo, stack)
+        result = estimator.estimate(photo, gain=args.gain, robust=args.robust, name=str(args.photo))
+        outs.append(
+            {
+                "file": str(file),
+                "photo": str(args.photo),
+                "gain_model": args.gain,
+                "robust": args.robust,
+                # the file's error model weighed the search (encode --light-errors K)
+                "error_model": estimator.error is not None,
+                **result.to_dict(),
+            }
+        )
+    best = outs[smallest_uncertainty([o["uncertainty_deg"] for o in outs])]
+    if len(outs) == 1:
+        return best
+    keys = ("file", "direction", "uncertainty_deg", "error_model")
+    return {**best, "files": [{k: o[k] for k in keys} for o in outs]}

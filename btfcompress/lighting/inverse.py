@@ -90,6 +90,7 @@ __all__ = [
     "angular_error_deg",
     "estimate_light",
     "read_photo",
+    "smallest_uncertainty",
 ]
 
 #: Gain models: one gain for all channels, one per channel, or the capture's exposure.
@@ -697,6 +698,23 @@ def read_photo(path: str | Path, stack) -> torch.Tensor:
     else:
         return torch.from_numpy(np.asarray(arr, dtype=np.float64))
     return srgb_to_linear(values) if stack.color_space == "srgb" else values
+
+
+def smallest_uncertainty(radii) -> int:
+    """The index of the smallest ``uncertainty_deg`` (the first of equals): of several
+    files' estimates of one photo, the best-determined one (``btfcompress light A B PHOTO``).
+
+    On the shared captures, the smaller radius of an ``hsh 3`` and an ``auto`` file (both
+    with ``light_errors=16``) gives a pooled median error of 1.91 degrees against 2.56 and
+    2.08 for either alone (docs/inverse.md).
+
+    >>> smallest_uncertainty([3.0, 1.5, 1.5])
+    1
+    """
+    radii = [float(r) for r in radii]
+    if not radii:
+        raise BtfError("light: expected at least one estimate")
+    return min(range(len(radii)), key=lambda i: (radii[i], i))
 
 
 def estimate_light(path_btfc, photo, *, gain: str = "grey") -> LightEstimate:
