@@ -545,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.bases) > 1:
         for label in args.captures:
             for k in errors_list:
-                own = [r for r in results if r["capture"] == label and r["light_errors"] == k]
+                own = [r for r in results if r["capture"] == label and r.get("light_errors") == k]
                 if len(own) == len(args.bases):
                     derived.append(smaller_radius(own))
     summaries = [summarize(r) for r in results + derived]
