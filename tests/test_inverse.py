@@ -630,3 +630,23 @@ def test_cli_light_several_files_reports_the_smallest_radius(gravel_file, tmp_pa
     assert code == 0 and "files" not in json.loads(out)
     code, out, err = _cli(["light", str(gravel_file), str(tmp_path / "x.btfc"), str(photo)], capsys)
     assert code == 2 and out == "" and "x.btfc" in err and len(err.strip().splitlines()) == 1
+
+
+def test_eval_smaller_radius_picks_per_photo_without_the_truth():
+    """eval.inverse.smaller_radius: per light, the row of the result whose radius at the
+    code's tolerance is smaller, whatever the errors (the truth is not read)."""
+    from eval.inverse import TAUS, smaller_radius
+
+    def result(basis, radii, errors):
+        rows = [
+            {"light": i, "error_deg": e, "radius_profile": [r] * len(TAUS)}
+            for i, (r, e) in enumerate(zip(radii, errors))
+        ]
+        return {"capture": "c", "basis": basis, "light_errors": 16, "seconds": 1.0, "rows": rows}
+
+    a = result("a", [1.0, 5.0, 2.0], [9.0, 0.1, 3.0])
+    b = result("b", [2.0, 4.0, 3.0], [0.5, 8.0, 0.2])
+    out = smaller_radius([a, b])
+    assert [r["picked"] for r in out["rows"]] == ["a", "b", "a"]
+    assert [r["error_deg"] for r in out["rows"]] == [9.0, 8.0, 3.0]
+    assert out["basis"] == "a or b (smaller radius)" and out["light_errors"] == 16
