@@ -1,6 +1,7 @@
 """Light directions of withheld photos, estimated from a compressed texture.
 
-``python -m eval.inverse -o DIR [--captures NAME ...] [--bases NAME ...] [--crop 128]``
+``python -m eval.inverse -o DIR [--captures NAME ...] [--bases NAME ...] [--crop 128]
+[--sample stride|crop] [--light-errors off K ...]``
 
 For every shared capture and basis (``auto``: the encoder's default, its
 light model chosen by cross-validation on each fold's fitted lights only):
@@ -9,9 +10,12 @@ stratified 5-fold over the lights
 are encoded (``--quant u8``, a ``.btfc`` in a temporary folder) and the light
 of each withheld photo is estimated by :class:`btfcompress.lighting.inverse.LightEstimator`
 (gain model ``--gain``, default ``none``: the capture's own exposure). The
-angular error is against the capture's own light file. Captures are cropped to
-the central ``--crop`` x ``--crop`` texels for time (Loewenkopf, 64 x 43, is
-used whole).
+angular error is against the capture's own light file. For time, each capture is
+sampled at about ``--crop`` x ``--crop`` texels: by default (``--sample stride``)
+the whole image, every ``k``-th texel in both axes (``k = floor(sqrt(H W) /
+crop)``; Loewenkopf, 64 x 43, is used whole), as a user's photo shows the whole
+surface; ``--sample crop`` takes the central ``--crop`` x ``--crop`` texels (the
+protocol before, which on the gilded icons is mostly gold leaf).
 
 Writes ``DIR/inverse.json`` (every photo's estimate and error), ``DIR/inverse.md``
 (median, 95th percentile and worst per capture and basis; the uncertainty's
@@ -28,6 +32,7 @@ import json
 import math
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -76,8 +81,25 @@ CACHE_VERSION = "v2"
 LEVEL = 0.95
 
 
-def _crop(btf, size: int):
+def _stride(btf, size: int) -> int:
+    """The texel stride that samples the whole image with at least ``size`` x ``size``
+    texels (1: every texel)."""
+    if size <= 0:
+        return 1
+    return max(1, int(math.isqrt(btf.height * btf.width) // size))
+
+
+def _crop(btf, size: int, sample: str = "crop"):
+    """``(btf, box)``: the central ``size`` x ``size`` texels (``sample="crop"``), or the whole
+    image sampled every ``k``-th texel in both axes at about that cost (``"stride"``; ``box``
+    is then ``(0, H, 0, W, k)``)."""
     h, w = btf.height, btf.width
+    if sample == "stride":
+        k = _stride(btf, size)
+        if k == 1:
+            return btf, (0, h, 0, w)
+        mask = None if btf.mask is None else btf.mask[::k, ::k]
+        return replace(btf, values=btf.values[:, ::k, ::k].contiguous(), mask=mask), (0, h, 0, w, k)
     if size <= 0 or (h <= size and w <= size):
         return btf, (0, h, 0, w)
     y0, x0 = max(0, (h - size) // 2), max(0, (w - size) // 2)
@@ -91,6 +113,7 @@ def run_capture(
     *,
     crop: int,
     gain: str,
+    sample: str = "crop",
     robust: bool = False,
     folds: int = FOLDS,
     light_errors: int | None = None,
@@ -98,7 +121,7 @@ def run_capture(
     """Every withheld photo's estimate for one capture and basis (``light_errors``: the
     files hold the error model of that many modes, and the search uses it)."""
     btf = read(shared_data_dir() / CAPTURES[label])
-    btf, box = _crop(btf, crop)
+    btf, box = _crop(btf, crop, sample)
     rows, sizes = [], []
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="inverse-") as tmp:
@@ -143,6 +166,7 @@ def run_capture(
         "basis": method_label(basis, light_errors),
         "light_errors": light_errors,
         "crop": list(box),
+        "sample": sample,
         "lights": btf.num_lights,
         "gain": gain,
         "robust": robust,
@@ -155,6 +179,27 @@ def run_capture(
 def method_label(basis: str, light_errors: int | None) -> str:
     """``"hsh 3"``, or ``"hsh 3 + errors 16"`` with the file's error model."""
     return basis if light_errors is None else f"{basis} + errors {light_errors}"
+
+
+def smaller_radius(results: list[dict]) -> dict:
+    """Per withheld photo, the estimate of whichever of ``results`` (one capture, several
+    files of it, the same folds) reports the smaller uncertainty radius at the code's
+    tolerance: what ``btfcompress light A.btfc B.btfc PHOTO`` does. Reads no truth."""
+    rows = []
+    by_light = [{r["light"]: (r, res) for r in res["rows"]} for res in results]
+    for light in by_light[0]:
+        cands = [b[light] for b in by_light]
+        row, res = min(cands, key=lambda c: radius_at(c[0], _model_tolerance(c[1])))
+        rows.append({**row, "picked": res["basis"]})
+    first = results[0]
+    return {
+        "capture": first["capture"],
+        "basis": " or ".join(r["basis"] for r in results) + " (smaller radius)",
+        "light_errors": first.get("light_errors"),
+        "derived": True,
+        "seconds": sum(r["seconds"] for r in results),
+        "rows": rows,
+    }
 
 
 def _model_tolerance(result: dict) -> float:
@@ -276,11 +321,13 @@ def figure(results: list[dict], basis: str, path: Path) -> None:
     plt.close(fig)
 
 
-def surface_figure(label: str, basis: str, path: Path, *, crop: int, gain: str, photos=4):
+def surface_figure(
+    label: str, basis: str, path: Path, *, crop: int, gain: str, sample: str = "crop", photos=4
+):
     """The residual ``F`` over the hemisphere for the first ``photos`` withheld photos of
     fold 0 (``log10 F / F_min``; red +: the light file's direction, white x: the estimate)."""
     btf = read(shared_data_dir() / CAPTURES[label])
-    btf, _ = _crop(btf, crop)
+    btf, _ = _crop(btf, crop, sample)
     fit_idx, held_idx = stratified_folds(btf.light_dirs, FOLDS)[0]
     plt = pyplot()
     fig, axes = plt.subplots(
@@ -319,13 +366,17 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
         "# Light direction of withheld photos (eval.inverse)",
         "",
         f"Command: `python -m eval.inverse -o DIR --crop {settings['crop']} "
-        f"--gain {settings['gain']}`. Stratified {FOLDS}-fold over the lights; each fold's "
-        "fitted lights encoded with `--quant u8`; every withheld photo's light estimated "
-        f"from the file (gain model `{settings['gain']}`); "
+        f"--sample {settings['sample']} --gain {settings['gain']}`. Stratified {FOLDS}-fold "
+        "over the lights; each fold's fitted lights encoded with `--quant u8`; every withheld "
+        f"photo's light estimated from the file (gain model `{settings['gain']}`); "
         + (
-            f"crop: the central {settings['crop']} x {settings['crop']} texels (Loewenkopf whole)"
-            if settings["crop"]
-            else "whole images"
+            "whole images"
+            if not settings["crop"]
+            else f"the whole image, every k-th texel (about {settings['crop']} x "
+            f"{settings['crop']} texels; Loewenkopf whole)"
+            if settings["sample"] == "stride"
+            else f"crop: the central {settings['crop']} x {settings['crop']} texels "
+            "(Loewenkopf whole)"
         )
         + ". Error: the angle to the light file's direction.",
         "",
@@ -363,7 +414,7 @@ def markdown(summaries: list[dict], overall: dict, settings: dict) -> str:
             f"`uncertainty_deg`, the radius of the region "
             "`F <= (1 + tau) F_min`, `tau` = the white-noise term + the model tolerance): "
             f"the code's tolerance is {cal['code_tolerance']:g} ("
-            + ("`MODEL_TOLERANCE`" if group == "plain" else "`ERROR_MODEL_TOLERANCE`")
+            + ("`MODEL_TOLERANCE`" if group.startswith("plain") else "`ERROR_MODEL_TOLERANCE`")
             + "); calibrated on every photo "
             "here (the smallest recorded tolerance at which the error of "
             f"{100 * LEVEL:.0f} % of the photos is within the radius, pooled) it is "
@@ -394,7 +445,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--output", required=True, type=Path)
     ap.add_argument("--captures", nargs="*", default=list(CAPTURES), choices=list(CAPTURES))
     ap.add_argument("--bases", nargs="*", default=list(BASES), choices=list(BASES))
-    ap.add_argument("--crop", type=int, default=128, help="central crop size; 0: whole images")
+    ap.add_argument(
+        "--crop",
+        type=int,
+        default=128,
+        help="texels per side: the central crop's size, or with --sample stride the whole "
+        "image's per-side sample count (at least); 0: whole images",
+    )
+    ap.add_argument(
+        "--sample",
+        default="stride",
+        choices=["crop", "stride"],
+        help="stride (default): the whole image, every k-th texel in both axes (k = "
+        "floor(sqrt(H W) / crop)), as a user's photo shows the whole surface; crop: the "
+        "central --crop x --crop texels (the protocol before)",
+    )
     ap.add_argument("--gain", default="none", choices=["grey", "colour", "none"])
     ap.add_argument("--robust", action="store_true", help="Cauchy reweighting of residuals")
     ap.add_argument("--threads", type=int, default=1)
@@ -432,7 +497,12 @@ def main(argv: list[str] | None = None) -> int:
     for label in args.surfaces:
         name = label.replace(" ", "_")
         surface_figure(
-            label, args.bases[0], out / f"surface_{name}.png", crop=args.crop, gain=args.gain
+            label,
+            args.bases[0],
+            out / f"surface_{name}.png",
+            crop=args.crop,
+            gain=args.gain,
+            sample=args.sample,
         )
         print(f"wrote {out / f'surface_{name}.png'}", flush=True)
     cache = out / "cache"
@@ -443,7 +513,8 @@ def main(argv: list[str] | None = None) -> int:
         for basis, k in methods:
             robust = "-robust" if args.robust else ""
             errs = "" if k is None else f"-errors{k}"
-            key = f"{label}-{basis}-crop{args.crop}-{args.gain}{robust}{errs}-{CACHE_VERSION}"
+            samp = "" if args.sample == "crop" else f"-{args.sample}"
+            key = f"{label}-{basis}-crop{args.crop}{samp}-{args.gain}{robust}{errs}-{CACHE_VERSION}"
             key = key.replace(" ", "_").replace("+", "p")
             path = cache / f"{key}.json"
             if path.is_file():
@@ -456,6 +527,7 @@ def main(argv: list[str] | None = None) -> int:
                     basis,
                     crop=args.crop,
                     gain=args.gain,
+                    sample=args.sample,
                     robust=args.robust,
                     light_errors=k,
                 )
@@ -468,10 +540,21 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
             results.append(res)
-    summaries = [summarize(r) for r in results]
+    # the smaller-radius choice between the bases' files of each capture (light A B PHOTO)
+    derived = []
+    if len(args.bases) > 1:
+        for label in args.captures:
+            for k in errors_list:
+                own = [r for r in results if r["capture"] == label and r.get("light_errors") == k]
+                if len(own) == len(args.bases):
+                    derived.append(smaller_radius(own))
+    summaries = [summarize(r) for r in results + derived]
     overall = {}
-    for basis in dict.fromkeys(method_label(b, k) for b, k in methods):
-        errs = [row["error_deg"] for r in results if r["basis"] == basis for row in r["rows"]]
+    labels = [method_label(b, k) for b, k in methods] + [r["basis"] for r in derived]
+    for basis in dict.fromkeys(labels):
+        errs = [
+            row["error_deg"] for r in results + derived if r["basis"] == basis for row in r["rows"]
+        ]
         if errs:
             overall[basis] = {
                 "photos": len(errs),
@@ -479,11 +562,24 @@ def main(argv: list[str] | None = None) -> int:
                 "p95_deg": _quantile(errs, 0.95),
                 "worst_deg": max(errs),
             }
-    settings = {"crop": args.crop, "gain": args.gain, "robust": args.robust, "folds": FOLDS}
+    settings = {
+        "crop": args.crop,
+        "sample": args.sample,
+        "gain": args.gain,
+        "robust": args.robust,
+        "folds": FOLDS,
+    }
     # the uncertainty's calibration, apart for plain least squares and the error model
     settings["calibrations"] = {}
-    for group, tol in (("plain", MODEL_TOLERANCE), ("errors", ERROR_MODEL_TOLERANCE)):
-        own = [r for r in results if (r.get("light_errors") is None) == (group == "plain")]
+    groups = (
+        ("plain", MODEL_TOLERANCE, results),
+        ("errors", ERROR_MODEL_TOLERANCE, results),
+        ("plain, smaller radius", MODEL_TOLERANCE, derived),
+        ("errors, smaller radius", ERROR_MODEL_TOLERANCE, derived),
+    )
+    for group, tol, pool in groups:
+        plain = group.startswith("plain")
+        own = [r for r in pool if (r.get("light_errors") is None) == plain]
         if len({r["capture"] for r in own}) > 1:
             per = coverage(own)
             n = sum(c["photos"] for c in per)

@@ -586,3 +586,67 @@ def test_eval_error_model_sees_only_the_fitted_lights(monkeypatch):
     for a, b in rows:  # the same up to rounding (the encode is not bit-reproducible)
         moved = float(angular_error_deg(a["direction"], b["direction"]))
         assert (moved < 1e-4) == (a["light"] != held), (a["light"], moved)
+
+
+def test_eval_stride_samples_the_whole_image():
+    """eval.inverse --sample stride: every k-th texel of the whole image, k =
+    floor(sqrt(H W) / size); the central crop is the old protocol; small images whole."""
+    from eval.inverse import _crop
+
+    values = torch.arange(3 * 12 * 10 * 1, dtype=torch.float32).reshape(3, 12, 10, 1)
+    btf = BTF(values, torch.tensor([[0.0, 0.0, 1.0]] * 3, dtype=torch.float64))
+    sub, box = _crop(btf, 4, "stride")  # isqrt(120) = 10, k = 2
+    assert box == (0, 12, 0, 10, 2)
+    assert torch.equal(sub.values, values[:, ::2, ::2])
+    crop, box = _crop(btf, 4, "crop")
+    assert box == (4, 8, 3, 7) and torch.equal(crop.values, values[:, 4:8, 3:7])
+    whole, box = _crop(btf, 12, "stride")
+    assert box == (0, 12, 0, 10) and whole is btf
+
+
+def test_cli_light_several_files_reports_the_smallest_radius(gravel_file, tmp_path, capsys):
+    """``light A B PHOTO``: each file estimates the light; the one with the smaller
+    uncertainty radius is reported whatever the order (here the file the photo was decoded
+    from, against an order-1 fit of the same texture); a missing file is refused in one line."""
+    from btfcompress.io.writers import write_png16
+
+    btf = simulate_surface("gravel", size=24, lights=48, seed=1, quiet=True)
+    coarse = tmp_path / "coarse.btfc"
+    encode(btf, coarse, basis="hsh", order=1, quant="f32", quiet=True)
+    w = _unit(UNFITTED[0])
+    img = open_compressed(gravel_file).decode(w[None]).values[0].clamp(0, 1).numpy()
+    photo = tmp_path / "photo.png"
+    write_png16(photo, np.round(img * 65535).astype(np.uint16), transfer="linear")
+    for files in ([coarse, gravel_file], [gravel_file, coarse]):
+        code, out, err = _cli(["light", *map(str, files), str(photo), "--json"], capsys)
+        assert code == 0, err
+        doc = json.loads(out)
+        assert doc["file"] == str(gravel_file)
+        assert [f["file"] for f in doc["files"]] == [str(f) for f in files]
+        radii = {f["file"]: f["uncertainty_deg"] for f in doc["files"]}
+        assert radii[str(gravel_file)] < radii[str(coarse)]
+        assert float(angular_error_deg(doc["direction"], w)) < 0.1
+    code, out, err = _cli(["light", str(gravel_file), str(photo), "--json"], capsys)
+    assert code == 0 and "files" not in json.loads(out)
+    code, out, err = _cli(["light", str(gravel_file), str(tmp_path / "x.btfc"), str(photo)], capsys)
+    assert code == 2 and out == "" and "x.btfc" in err and len(err.strip().splitlines()) == 1
+
+
+def test_eval_smaller_radius_picks_per_photo_without_the_truth():
+    """eval.inverse.smaller_radius: per light, the row of the result whose radius at the
+    code's tolerance is smaller, whatever the errors (the truth is not read)."""
+    from eval.inverse import TAUS, smaller_radius
+
+    def result(basis, radii, errors):
+        rows = [
+            {"light": i, "error_deg": e, "radius_profile": [r] * len(TAUS)}
+            for i, (r, e) in enumerate(zip(radii, errors))
+        ]
+        return {"capture": "c", "basis": basis, "light_errors": 16, "seconds": 1.0, "rows": rows}
+
+    a = result("a", [1.0, 5.0, 2.0], [9.0, 0.1, 3.0])
+    b = result("b", [2.0, 4.0, 3.0], [0.5, 8.0, 0.2])
+    out = smaller_radius([a, b])
+    assert [r["picked"] for r in out["rows"]] == ["a", "b", "a"]
+    assert [r["error_deg"] for r in out["rows"]] == [9.0, 8.0, 3.0]
+    assert out["basis"] == "a or b (smaller radius)" and out["light_errors"] == 16
