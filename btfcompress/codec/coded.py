@@ -147,6 +147,20 @@ def coded_tiles(height: int, block_rows: int, rows: int = CODING_TILE_ROWS) -> l
     return merged
 
 
+def settings_targets(settings) -> dict[str, Any]:
+    """The coding targets of ``settings`` (an :class:`~btfcompress.settings.EncodeSettings`)
+    as :func:`encode_planes` takes them: ``coding_loss``, ``target_psnr``, ``max_bytes``,
+    ``lossless`` and auto's internal cap ``coding_mse`` (``settings.extra``). Both engines'
+    encoders read them from here, so a coding target is added in one place."""
+    return {
+        "coding_loss": settings.coding_loss,
+        "target_psnr": settings.target_psnr,
+        "max_bytes": settings.max_bytes,
+        "lossless": settings.lossless,
+        "coding_mse": settings.extra.get("coding_mse"),  # auto's trials (coding_target)
+    }
+
+
 def coding_target(
     base_mse: float,
     *,

@@ -376,12 +376,8 @@ def _passes(path, pipe, setup, encoder, s, spills, spatial_samples, quiet, mappe
         unq,
         quiet,
         mapper=mapper,
-        coding_loss=s.coding_loss,
-        target_psnr=s.target_psnr,
-        max_bytes=s.max_bytes,
-        lossless=s.lossless,
         texel_orders=s.texel_orders,
-        coding_mse=s.extra.get("coding_mse"),  # auto's trials (coded.coding_target)
+        **coded.settings_targets(s),
     )
     return _Passes(sse, count, unq, pca, coding, coding["plane_mse"])
 

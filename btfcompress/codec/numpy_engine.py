@@ -588,7 +588,9 @@ def _warn_condition(name: str, design: np.ndarray) -> None:
 
 
 def _code_planes(path, planes, parts, setup, base_mse: float, settings):
-    """:func:`coded.encode_planes` with the settings' codec, effort and coding loss."""
+    """:func:`coded.encode_planes` with the settings' codec, effort and coding targets
+    (:func:`coded.settings_targets`, as the torch encoder; this engine refuses
+    ``target_psnr``, ``max_bytes`` and ``lossless`` before it gets here)."""
     from . import coded
 
     return coded.encode_planes(
@@ -599,8 +601,7 @@ def _code_planes(path, planes, parts, setup, base_mse: float, settings):
         base_mse=base_mse,
         codec=settings.codec,
         effort=settings.codec_effort,
-        coding_loss=settings.coding_loss,
-        coding_mse=settings.extra.get("coding_mse"),  # as the torch encoder (coding_target)
+        **coded.settings_targets(settings),
     )
 
 
