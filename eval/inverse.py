@@ -47,6 +47,7 @@ from btfcompress.lighting.inverse import (
     MODEL_TOLERANCE,
     LightEstimator,
     angular_error_deg,
+    smallest_uncertainty,
 )
 from eval.paths import shared_data_dir
 from eval.plotting import pyplot
@@ -189,7 +190,9 @@ def smaller_radius(results: list[dict]) -> dict:
     by_light = [{r["light"]: (r, res) for r in res["rows"]} for res in results]
     for light in by_light[0]:
         cands = [b[light] for b in by_light]
-        row, res = min(cands, key=lambda c: radius_at(c[0], _model_tolerance(c[1])))
+        row, res = cands[
+            smallest_uncertainty([radius_at(r, _model_tolerance(x)) for r, x in cands])
+        ]
         rows.append({**row, "picked": res["basis"]})
     first = results[0]
     return {
